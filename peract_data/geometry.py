@@ -1,0 +1,56 @@
+"""Small rigid-body helpers. Quaternions are xyzw (PyBullet's order) throughout peract."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, np.float64)
+    return q / np.linalg.norm(q)
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of xyzw quaternions (apply b first, then a)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ])
+
+
+def quat_from_axis_angle(axis, angle: float) -> np.ndarray:
+    axis = np.asarray(axis, np.float64)
+    axis = axis / np.linalg.norm(axis)
+    s = np.sin(angle / 2.0)
+    return np.array([axis[0] * s, axis[1] * s, axis[2] * s, np.cos(angle / 2.0)])
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = quat_normalize(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def quat_angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """Rotation angle (rad) taking orientation a to b; q and -q are the same rotation."""
+    d = abs(float(np.dot(quat_normalize(a), quat_normalize(b))))
+    return 2.0 * float(np.arccos(min(1.0, d)))
+
+
+def top_down_quat(yaw: float = 0.0) -> np.ndarray:
+    """Gripper pointing straight down (hand z = world -z), rotated by ``yaw`` about world z.
+
+    yaw = 0 puts the finger-closing axis (hand y) along world -y... i.e. fingers close along y.
+    """
+    down = np.array([1.0, 0.0, 0.0, 0.0])  # pi about x: z -> -z
+    return quat_multiply(quat_from_axis_angle([0, 0, 1], yaw), down)
+
+
+def wrap_angle(a: float) -> float:
+    return float((a + np.pi) % (2 * np.pi) - np.pi)

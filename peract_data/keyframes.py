@@ -1,0 +1,49 @@
+"""Keyframe discovery (the paper's heuristic, §3.2) from recorded low-dimensional state only.
+
+A frame is a keyframe when (a) the gripper's open state changes, (b) it is the last frame, or
+(c) the arm has stopped: every joint velocity within ``velocity_threshold`` while the gripper state
+is unchanged over frames i-2 .. i+1, and not within ``refractory_frames`` of the previous keyframe.
+If the last two keyframes are adjacent the earlier is dropped (the final stop and the last frame
+are one event).
+
+One deviation from RLBench's ``keypoint_discovery``: there the refractory window starts only at a
+stop; here every keyframe starts it, so the arm holding still while the gripper closes does not
+yield a second, duplicate keyframe (RLBench's demos have such duplicates; their average keyframe
+counts are non-integers partly because of it).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class KeyframeConfig:
+    velocity_threshold: float = 0.1
+    """rad/s; RLBench's ``stopping_delta``."""
+    refractory_frames: int = 4
+    """Frames after a keyframe in which no stop is detected (RLBench's ``stopped_buffer``)."""
+
+
+def discover_keyframes(joint_velocities: np.ndarray, gripper_open: np.ndarray,
+                       config: KeyframeConfig = KeyframeConfig()) -> list[int]:
+    """Indices of the keyframes of one episode, from (T, 7) joint velocities and (T,) open flags."""
+    vel = np.asarray(joint_velocities)
+    g = np.asarray(gripper_open).astype(bool)
+    n = len(g)
+    keyframes: list[int] = []
+    buffer = 0
+    for i in range(n):
+        small = bool(np.all(np.abs(vel[i]) <= config.velocity_threshold))
+        steady = 2 <= i < n - 2 and g[i] == g[i + 1] == g[i - 1] == g[i - 2]
+        stopped = buffer <= 0 and small and steady and i != n - 2
+        changed = i > 0 and g[i] != g[i - 1]
+        last = i == n - 1
+        is_key = i > 0 and (changed or last or stopped)
+        if is_key:
+            keyframes.append(i)
+        buffer = config.refractory_frames if (stopped or (is_key and not last)) else buffer - 1
+    if len(keyframes) > 1 and keyframes[-1] - 1 == keyframes[-2]:
+        keyframes.pop(-2)
+    return keyframes

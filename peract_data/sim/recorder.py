@@ -1,0 +1,105 @@
+"""Records an oracle demonstration: reset a task from a seed, execute its waypoints, and capture
+the four cameras and the robot state every ``SimConfig.record_every`` physics steps."""
+from __future__ import annotations
+
+import numpy as np
+
+from peract_data.demos import CAMERA_NAMES, EpisodeRecord, Waypoint
+from peract_data.errors import DemoFailure
+from peract_data.sim.cameras import CameraRig
+from peract_data.sim.executor import MotionExecutor
+from peract_data.sim.world import HAND_LINK, SimConfig, World
+
+
+class FrameRecorder:
+    """Collects frames as lists and stacks them into time-major arrays at the end."""
+
+    def __init__(self, world: World, executor: MotionExecutor, cameras: CameraRig | None):
+        self.world = world
+        self.executor = executor
+        self.cameras = cameras
+        self.columns: dict[str, list] = {}
+
+    def __call__(self, world: World) -> None:
+        if world.step_count % world.config.record_every == 0:
+            self.capture()
+
+    def capture(self) -> None:
+        w = self.world
+        q, dq = w.arm_state()
+        pos, quat = w.tool_pose()
+        row = {
+            "joint_positions": q,
+            "joint_velocities": dq,
+            "gripper_open": np.uint8(w.gripper_open),
+            "finger_positions": w.finger_positions(),
+            "gripper_pose": np.concatenate([pos, quat]),
+            "ignore_collisions": np.uint8(self.executor.ignore_collisions),
+            "timestep": np.int32(len(self.columns.get("timestep", []))),
+        }
+        images = self.cameras.render(w.link_pose(HAND_LINK)) if self.cameras is not None else {}
+        for name, image in images.items():
+            row[f"{name}_rgb"] = image.rgb
+            row[f"{name}_depth"] = image.depth
+            row[f"{name}_mask"] = image.mask
+            row[f"{name}_intrinsics"] = image.intrinsics
+            row[f"{name}_extrinsics"] = image.extrinsics
+        for k, v in row.items():
+            self.columns.setdefault(k, []).append(v)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.stack(v) for k, v in self.columns.items()}
+
+
+def make_task(name: str):
+    from peract_data.tasks import TASKS
+
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid: {', '.join(sorted(TASKS))}")
+    return TASKS[name]()
+
+
+def variation_for_seed(task_cls, seed: int) -> tuple[int, np.random.Generator]:
+    """The episode's variation and scene RNG both come from its seed alone."""
+    rng = np.random.default_rng(seed)
+    return int(rng.integers(task_cls.num_variations)), rng
+
+
+def record_demo(task: str, seed: int, image_size: int = 128, sim_config: SimConfig | None = None,
+                max_waypoints: int = 64, render: bool = True) -> EpisodeRecord:
+    """One oracle demo of ``task`` from ``seed``. Raises DemoFailure when a motion fails or the task's
+    success check does not pass (the caller retries with the next seed and counts it).
+
+    ``render=False`` records the low-dimensional state only (no camera arrays): for measuring the
+    oracle and the keyframe heuristic quickly."""
+    cfg = sim_config or SimConfig(image_size=image_size)
+    if cfg.image_size != image_size:
+        raise ValueError("image_size disagrees with sim_config.image_size")
+    t = make_task(task)
+    variation, rng = variation_for_seed(type(t), seed)
+    world = World(cfg)
+    try:
+        t.reset(world, variation, rng)
+        world.step(t.settle_steps)
+        world.step_count = 0
+        executor = MotionExecutor(world, seed=seed)
+        cameras = CameraRig(world.client, image_size=image_size) if render else None
+        assert cameras is None or cameras.names == CAMERA_NAMES
+        recorder = FrameRecorder(world, executor, cameras)
+        recorder.capture()
+        world.step_hooks.append(recorder)
+        waypoints: list[Waypoint] = []
+        for wp in t.oracle(world):
+            waypoints.append(wp)
+            if len(waypoints) > max_waypoints:
+                raise DemoFailure(f"{task}: oracle yielded more than {max_waypoints} waypoints", "oracle")
+            executor.execute(wp)
+        # No extra frames here: the executor's dwell (or the gripper's motion) after the last
+        # waypoint already recorded the final state, and another stop frame would add a keyframe.
+        success = bool(t.success(world))
+        if not success:
+            raise DemoFailure(f"{task} seed {seed}: success check failed", "task_failed")
+        return EpisodeRecord(task=task, variation=variation, goal=t.goal(variation), seed=seed,
+                             success=success, waypoints=waypoints, frames=recorder.arrays())
+    finally:
+        world.close()

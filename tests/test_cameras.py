@@ -1,0 +1,61 @@
+"""Cameras: the stored K and T reproject depth to true world geometry."""
+import numpy as np
+import pytest
+
+from peract_data.demos import CAMERA_NAMES
+from peract_data.sim.cameras import CameraRig, depth_to_points
+from peract_data.sim.world import HAND_LINK, World
+
+BOX_HALF = (0.06, 0.06, 0.04)
+BOX_CENTER = (0.5, 0.05, 0.04)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    world = World()
+    box = world.add_box("box", BOX_HALF, BOX_CENTER, rgba=(0.9, 0.2, 0.2, 1), mass=0.0)
+    rig = CameraRig(world.client, image_size=128)
+    images = rig.render(world.link_pose(HAND_LINK))
+    yield world, box, images
+    world.close()
+
+
+def test_four_paper_cameras(scene):
+    _, _, images = scene
+    assert tuple(images) == CAMERA_NAMES
+    for im in images.values():
+        assert im.rgb.shape == (128, 128, 3) and im.rgb.dtype == np.uint8
+        assert im.depth.shape == (128, 128) and im.depth.dtype == np.float32
+        assert im.mask.shape == (128, 128)
+        assert np.allclose(im.extrinsics[3], [0, 0, 0, 1])
+        assert np.allclose(im.extrinsics[:3, :3] @ im.extrinsics[:3, :3].T, np.eye(3), atol=1e-6)
+
+
+@pytest.mark.parametrize("camera", CAMERA_NAMES)
+def test_box_top_reprojects_to_true_height(scene, camera):
+    """Points on the box's top face land at its true height within 5 mm: this fails with the
+    textbook principal point (W/2-0.5, H/2-0.5) because TinyRenderer samples pixel corners."""
+    _, box, images = scene
+    im = images[camera]
+    pts = depth_to_points(im.depth, im.intrinsics, im.extrinsics)
+    on_box = (im.mask.reshape(-1) == box)
+    top = BOX_CENTER[2] + BOX_HALF[2]
+    # Top-face pixels: on the box and within the face's xy footprint, well inside the edges.
+    inner = (np.abs(pts[:, 0] - BOX_CENTER[0]) < BOX_HALF[0] - 0.01) & \
+            (np.abs(pts[:, 1] - BOX_CENTER[1]) < BOX_HALF[1] - 0.01) & (pts[:, 2] > top - 0.02)
+    sel = on_box & inner
+    assert sel.sum() >= 10, f"{camera} sees too little of the box top ({sel.sum()} px)"
+    err = np.abs(pts[sel, 2] - top)
+    assert np.percentile(err, 95) < 0.005, f"{camera}: p95 height error {np.percentile(err, 95) * 1000:.1f} mm"
+    # The corner-sampled principal point is exact to the millimetre (the textbook one is ~3 mm off).
+    assert np.median(err) < 0.001, f"{camera}: median height error {np.median(err) * 1000:.2f} mm"
+
+
+def test_table_points_lie_on_table_plane(scene):
+    _, _, images = scene
+    world = scene[0]
+    im = images["front"]
+    pts = depth_to_points(im.depth, im.intrinsics, im.extrinsics)
+    table = im.mask.reshape(-1) == world.table
+    assert table.sum() > 1000
+    assert np.median(np.abs(pts[table, 2])) < 0.005
