@@ -40,9 +40,9 @@ class CameraSpec:
 # behind and above the base looking at the workspace, and a camera on the hand looking along the
 # approach axis (hand frame: z points out between the fingers, x across the fingers).
 DEFAULT_CAMERAS: tuple[CameraSpec, ...] = (
-    CameraSpec("front", eye=(1.35, 0.0, 0.62), target=(0.45, 0.0, 0.12), fov_deg=50.0),
-    CameraSpec("left_shoulder", eye=(0.05, 0.55, 0.80), target=(0.55, 0.0, 0.05), fov_deg=55.0),
-    CameraSpec("right_shoulder", eye=(0.05, -0.55, 0.80), target=(0.55, 0.0, 0.05), fov_deg=55.0),
+    CameraSpec("front", eye=(1.15, 0.0, 0.60), target=(0.45, 0.0, 0.05), fov_deg=55.0),
+    CameraSpec("left_shoulder", eye=(0.15, 0.65, 0.80), target=(0.55, -0.10, 0.0), fov_deg=55.0),
+    CameraSpec("right_shoulder", eye=(0.15, -0.65, 0.80), target=(0.55, 0.10, 0.0), fov_deg=55.0),
     CameraSpec("wrist", eye=(0.06, 0.0, 0.02), target=(0.06, 0.0, 0.30), up=(1.0, 0.0, 0.0),
                fov_deg=70.0, near=0.01, far=2.0, on_hand=True),
 )
