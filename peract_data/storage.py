@@ -1,0 +1,442 @@
+"""Artifact storage primitives shared by every stage.
+
+An *artifact* is a folder written by one stage: its data plus ``manifest.json`` (what it is, the
+resolved config, the content ids of its inputs, a summary). Artifacts are written atomically:
+
+* everything goes into a temporary sibling folder ``<out>.tmp-<pid>-<hex>`` (same filesystem);
+* ``manifest.json`` is the last file written inside it;
+* the folder is ``os.replace``d onto ``<out>`` only when complete. An existing ``<out>`` is
+  refused unless ``overwrite=True``; even then the old folder is only moved aside (and deleted)
+  after the new one is complete, never before.
+
+Zarr arrays are always created through :func:`create_array`: directory stores only, Blosc/zstd and
+a Crc32c checksum on every chunk, ``write_empty_chunks=True`` so every chunk exists on disk and a
+missing file can be told from data that happens to equal the fill value. :func:`verify_store`
+checks that every expected chunk (shard file, and every inner chunk inside it) is there.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import secrets
+import shutil
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import numpy as np
+
+from .errors import ArtifactError
+
+__all__ = [
+    "ArtifactError", "MANIFEST_NAME", "code_version", "canonical_json", "content_id",
+    "make_manifest", "write_manifest", "read_manifest", "check_output", "atomic_artifact",
+    "commit_folder", "open_group", "create_array", "verify_store", "SHARD_FRAMES",
+]
+
+MANIFEST_NAME = "manifest.json"
+MANIFEST_FIELDS = ("kind", "schema_version", "content_id", "created_by", "config", "inputs", "summary")
+CONTENT_ID_CHARS = 16
+SHARD_FRAMES = 64  # frames per shard file on the time axis (see docs/data-format.md)
+
+
+# ---------------------------------------------------------------------------------------------
+# Manifests and content ids
+# ---------------------------------------------------------------------------------------------
+
+def code_version() -> str:
+    """The installed ``peract`` version (``0+unknown`` when not installed)."""
+    try:
+        from importlib.metadata import PackageNotFoundError, version
+        try:
+            return version("peract")
+        except PackageNotFoundError:
+            return "0+unknown"
+    except Exception:  # pragma: no cover
+        return "0+unknown"
+
+
+def _jsonable(obj: Any) -> Any:
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return _jsonable(asdict(obj))
+    if isinstance(obj, Mapping):
+        out = {}
+        for k, v in obj.items():
+            if not isinstance(k, str):
+                raise TypeError(f"manifest keys must be strings, got {k!r}")
+            out[k] = _jsonable(v)
+        return out
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, Path):
+        return str(obj)
+    if obj is None or isinstance(obj, (str, int, float, bool)):
+        if isinstance(obj, float) and not math.isfinite(obj):
+            raise TypeError(f"non-finite float {obj!r} in manifest")
+        return obj
+    raise TypeError(f"cannot store {type(obj).__name__} in a manifest: {obj!r}")
+
+
+def canonical_json(obj: Any) -> str:
+    """Deterministic JSON: sorted keys, no whitespace, tuples as lists, numpy scalars as numbers."""
+    return json.dumps(_jsonable(obj), sort_keys=True, separators=(",", ":"), ensure_ascii=True,
+                      allow_nan=False)
+
+
+def content_id(config: Mapping[str, Any], code_version: str, inputs: Mapping[str, str] | None = None) -> str:
+    """sha256 (first 16 hex digits) of the canonical JSON of config, code version and input ids."""
+    payload = canonical_json({"config": config, "code_version": code_version, "inputs": dict(inputs or {})})
+    return hashlib.sha256(payload.encode("ascii")).hexdigest()[:CONTENT_ID_CHARS]
+
+
+def make_manifest(kind: str, config: Mapping[str, Any], *, schema_version: int,
+                  inputs: Mapping[str, str] | None = None, summary: Mapping[str, Any] | None = None,
+                  identity: Mapping[str, Any] | None = None, version: str | None = None) -> dict:
+    """Build a manifest dict. ``identity`` (default: ``config``) is what the content id hashes;
+    pass a subset of the config when some fields (e.g. worker count) cannot change the data."""
+    version = version or code_version()
+    inputs = dict(inputs or {})
+    cfg = _jsonable(config)
+    return {
+        "kind": kind,
+        "schema_version": int(schema_version),
+        "content_id": content_id(cfg if identity is None else identity, version, inputs),
+        "created_by": f"peract {version}",
+        "config": cfg,
+        "inputs": inputs,
+        "summary": _jsonable(dict(summary or {})),
+    }
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # pragma: no cover
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write JSON to ``path`` through a temporary file + fsync + os.replace."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(_jsonable(obj), f, indent=2, sort_keys=True, allow_nan=False)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_manifest(folder: str | os.PathLike, manifest: Mapping[str, Any]) -> Path:
+    """Write ``manifest.json`` into ``folder`` (call it last, after all data is written)."""
+    missing = [k for k in MANIFEST_FIELDS if k not in manifest]
+    if missing:
+        raise ArtifactError(f"internal error: manifest lacks {', '.join(missing)}")
+    path = Path(folder) / MANIFEST_NAME
+    write_json_atomic(path, manifest)
+    return path
+
+
+def read_manifest(path: str | os.PathLike, kind: str | None = None) -> dict:
+    """Read an artifact's manifest; clear ArtifactErrors for a missing, incomplete or foreign folder."""
+    path = Path(path)
+    if path.name == MANIFEST_NAME and path.is_file():
+        path = path.parent
+    if not path.exists():
+        hint = ""
+        partial = path.with_name(path.name + ".partial")
+        if partial.exists():
+            hint = f" (an interrupted run left {partial}; rerun it with --resume)"
+        raise ArtifactError(f"no artifact at {path}: it does not exist{hint}; check the path")
+    if not path.is_dir():
+        raise ArtifactError(f"{path} is a file, not an artifact folder; point at the folder a peract stage wrote")
+    mpath = path / MANIFEST_NAME
+    if not mpath.is_file():
+        if path.name.endswith(".partial") or ".tmp-" in path.name:
+            raise ArtifactError(f"{path} is an unfinished run's working folder, not an artifact; "
+                                "rerun the stage (with --resume) to finish it")
+        raise ArtifactError(f"{path} is not a peract artifact (no {MANIFEST_NAME}); "
+                            "point at a folder written by a peract stage")
+    try:
+        manifest = json.loads(mpath.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ArtifactError(f"{mpath} is unreadable ({e}); the artifact is damaged, regenerate it") from None
+    if not isinstance(manifest, dict) or not str(manifest.get("created_by", "")).startswith("peract "):
+        raise ArtifactError(f"{mpath} was not written by peract; point at a folder written by a peract stage")
+    missing = [k for k in MANIFEST_FIELDS if k not in manifest]
+    if missing:
+        raise ArtifactError(f"{mpath} lacks {', '.join(missing)}; the artifact is damaged, regenerate it")
+    if kind is not None and manifest["kind"] != kind:
+        raise ArtifactError(f"{path} is a {manifest['kind']!r} artifact, expected {kind!r}; "
+                            f"point at a {kind} artifact")
+    return manifest
+
+
+# ---------------------------------------------------------------------------------------------
+# Atomic artifact folders
+# ---------------------------------------------------------------------------------------------
+
+def _nearest_existing(path: Path) -> Path:
+    p = path
+    while not p.exists():
+        if p.parent == p:
+            break
+        p = p.parent
+    return p
+
+
+def check_output(out: str | os.PathLike, *, overwrite: bool = False) -> Path:
+    """Validate an output path without writing anything; returns it as an absolute Path.
+
+    Raises ArtifactError if ``out`` exists and ``overwrite`` is False, or if its parent cannot hold
+    a new folder (a file in the way, no write permission).
+    """
+    out = Path(os.path.abspath(os.fspath(out)))
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise ArtifactError(f"output {out} already exists; pass --overwrite to replace it or choose another --out")
+        if not out.is_dir():
+            raise ArtifactError(f"output {out} exists and is not a folder; remove it or choose another --out")
+    anchor = _nearest_existing(out.parent)
+    if not anchor.is_dir():
+        raise ArtifactError(f"cannot write {out}: {anchor} is not a folder; choose another --out")
+    if not os.access(anchor, os.W_OK | os.X_OK):
+        raise ArtifactError(f"cannot write {out}: no write permission in {anchor}; choose another --out")
+    return out
+
+
+def make_dirs(path: Path, *, for_out: str | os.PathLike | None = None) -> None:
+    """``mkdir -p`` that reports failures as ArtifactError (naming ``for_out`` if given, the
+    output the folder is for) and removes what it created on failure."""
+    created: list[Path] = []
+    p = Path(path)
+    todo = []
+    while not p.exists():
+        todo.append(p)
+        if p.parent == p:
+            break
+        p = p.parent
+    try:
+        for d in reversed(todo):
+            os.mkdir(d)
+            created.append(d)
+    except OSError as e:
+        for d in reversed(created):
+            with contextlib.suppress(OSError):
+                os.rmdir(d)
+        target = path if for_out is None else for_out
+        raise ArtifactError(f"cannot write {target}: {e.strerror or e} ({d}); choose a writable --out") from None
+
+
+def commit_folder(tmp: str | os.PathLike, out: str | os.PathLike, *, overwrite: bool = False) -> Path:
+    """Move a finished folder ``tmp`` onto ``out`` (same filesystem).
+
+    ``tmp`` must hold ``manifest.json``. An existing ``out`` is moved aside only once ``tmp`` is
+    complete, then ``tmp`` takes its place and the old folder is deleted.
+    """
+    tmp, out = Path(tmp), Path(out)
+    if not (tmp / MANIFEST_NAME).is_file():
+        raise ArtifactError(f"internal error: {tmp} has no {MANIFEST_NAME}; an artifact is committed only after its manifest")
+    _fsync_dir(tmp)
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise ArtifactError(f"output {out} already exists; pass --overwrite to replace it or choose another --out")
+        old = out.with_name(f"{out.name}.old-{os.getpid()}-{secrets.token_hex(4)}")
+        os.rename(out, old)
+        try:
+            os.replace(tmp, out)
+        except OSError:
+            os.rename(old, out)
+            raise
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            old.unlink(missing_ok=True)
+    else:
+        try:
+            os.replace(tmp, out)
+        except OSError as e:
+            raise ArtifactError(f"cannot move the finished artifact to {out}: {e.strerror or e}; "
+                                "another process may have created it, choose another --out") from None
+    _fsync_dir(out.parent)
+    return out
+
+
+@contextlib.contextmanager
+def atomic_artifact(out: str | os.PathLike, *, overwrite: bool = False,
+                    tmp: str | os.PathLike | None = None, keep_tmp_on_error: bool = False) -> Iterator[Path]:
+    """Context manager yielding a temporary folder to write an artifact into.
+
+    On normal exit the folder must contain ``manifest.json`` (write it last, with
+    :func:`write_manifest`); it is then moved onto ``out``. On an exception the temporary folder
+    is deleted (unless ``keep_tmp_on_error``) and ``out`` is left untouched.
+    """
+    out = check_output(out, overwrite=overwrite)
+    tmp_path = Path(tmp) if tmp is not None else out.with_name(f"{out.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    if tmp_path.parent != out.parent:
+        raise ArtifactError(f"internal error: temporary folder {tmp_path} must be a sibling of {out}")
+    make_dirs(out.parent, for_out=out)
+    try:
+        tmp_path.mkdir(exist_ok=tmp is not None)
+    except OSError as e:
+        raise ArtifactError(f"cannot write {out}: {e.strerror or e}; choose a writable --out") from None
+    try:
+        yield tmp_path
+        commit_folder(tmp_path, out, overwrite=overwrite)
+    except BaseException:
+        if not keep_tmp_on_error:
+            shutil.rmtree(tmp_path, ignore_errors=True)
+        raise
+
+
+# ---------------------------------------------------------------------------------------------
+# Zarr helpers
+# ---------------------------------------------------------------------------------------------
+
+def open_group(path: str | os.PathLike, mode: str = "r"):
+    """Open a zarr v3 group in a directory store. ``mode``: 'r' (read only), 'w-' (create, fail
+    if it exists), 'r+' (read/write existing)."""
+    import zarr
+    from zarr.storage import LocalStore
+
+    path = Path(path)
+    if mode == "r":
+        if not (path / "zarr.json").is_file():
+            raise ArtifactError(f"{path} is not a zarr v3 store (no zarr.json); the artifact is incomplete, regenerate it")
+        return zarr.open_group(store=LocalStore(path, read_only=True), mode="r")
+    return zarr.open_group(store=LocalStore(path), mode=mode, zarr_format=3)
+
+
+def compressors_for(dtype: np.dtype | str) -> list:
+    from zarr.codecs import BloscCodec, Crc32cCodec
+
+    dtype = np.dtype(dtype)
+    shuffle = "shuffle" if dtype.itemsize > 1 else "noshuffle"
+    return [BloscCodec(cname="zstd", clevel=3, shuffle=shuffle, typesize=dtype.itemsize), Crc32cCodec()]
+
+
+def create_array(group, name: str, *, shape: tuple[int, ...], dtype, chunks: tuple[int, ...],
+                 shards: tuple[int, ...] | None = None, fill_value=0, attributes: dict | None = None):
+    """Create a zarr array with Blosc(zstd, clevel 3) + Crc32c and every chunk written to disk."""
+    dtype = np.dtype(dtype)
+    return group.create_array(
+        name, shape=tuple(int(s) for s in shape), dtype=dtype, chunks=tuple(int(c) for c in chunks),
+        shards=None if shards is None else tuple(int(s) for s in shards),
+        compressors=compressors_for(dtype), fill_value=fill_value,
+        attributes=attributes or {}, config={"write_empty_chunks": True},
+    )
+
+
+def _sharding_codec(array):
+    from zarr.codecs import ShardingCodec
+
+    codecs = array.metadata.codecs
+    if len(codecs) == 1 and isinstance(codecs[0], ShardingCodec):
+        return codecs[0]
+    return None
+
+
+def _check_shard_index(fpath: Path, codec, shard_coords: tuple[int, ...], shape: tuple[int, ...],
+                       shard_shape: tuple[int, ...], label: str) -> None:
+    """Parse a shard's index (offsets/lengths of its inner chunks, crc32c-protected) and check that
+    every inner chunk inside the array's bounds is present and lies inside the file."""
+    import google_crc32c
+    from zarr.codecs import Crc32cCodec
+
+    inner = tuple(codec.chunk_shape)
+    per_shard = tuple(s // c for s, c in zip(shard_shape, inner))
+    n = int(np.prod(per_shard))
+    has_crc = any(isinstance(c, Crc32cCodec) for c in codec.index_codecs)
+    index_size = 16 * n + (4 if has_crc else 0)
+    size = fpath.stat().st_size
+    if size < index_size:
+        raise ArtifactError(f"{label}: shard file {fpath} is truncated ({size} bytes); the artifact is damaged, regenerate it")
+    at_end = str(getattr(codec.index_location, "value", codec.index_location)) == "end"
+    with open(fpath, "rb") as f:
+        if at_end:
+            f.seek(size - index_size)
+        raw = f.read(index_size)
+    body = raw[:16 * n]
+    if has_crc:
+        stored = int.from_bytes(raw[16 * n:], "little")
+        if google_crc32c.value(body) != stored:
+            raise ArtifactError(f"{label}: shard {fpath} has a corrupt index (checksum mismatch); "
+                                "the artifact is damaged, regenerate it")
+    table = np.frombuffer(body, dtype="<u8").reshape(per_shard + (2,))
+    missing_marker = np.uint64(2**64 - 1)
+    data_end = size - index_size if at_end else size
+    data_start = 0 if at_end else index_size
+    for local in np.ndindex(*per_shard):
+        glob = tuple(s * p + l for s, p, l in zip(shard_coords, per_shard, local))
+        if any(g * c >= dim for g, c, dim in zip(glob, inner, shape)):
+            continue  # inner chunk beyond the array's edge: never written
+        off, length = table[local]
+        if off == missing_marker:
+            raise ArtifactError(f"{label}: chunk {glob} is missing from shard {fpath}; "
+                                "the artifact is damaged, regenerate it")
+        if int(off) < data_start or int(off) + int(length) > data_end:
+            raise ArtifactError(f"{label}: chunk {glob} points outside shard {fpath} (truncated?); "
+                                "the artifact is damaged, regenerate it")
+
+
+def verify_store(path: str | os.PathLike, *, deep: bool = False, inner: bool = True) -> dict:
+    """Check that every array of a zarr store has all its chunk files.
+
+    For each array: every chunk (or shard) file of its chunk grid must exist; for sharded arrays
+    with ``inner=True`` every inner chunk must be listed in the shard's index (checksum verified).
+    ``deep=True`` also reads and decodes every chunk, which verifies each chunk's crc32c.
+    Returns ``{"arrays": n, "files": n}``; raises ArtifactError naming the array and chunk.
+    """
+    path = Path(path)
+    group = open_group(path, "r")
+    n_arrays = n_files = 0
+    import zarr
+
+    arrays = [(name, node) for name, node in group.members(max_depth=None) if isinstance(node, zarr.Array)]
+    for name, array in sorted(arrays, key=lambda t: t[0]):
+        n_arrays += 1
+        label = f"{path.name}/{name}"
+        shape = tuple(array.shape)
+        outer = tuple(array.metadata.chunk_grid.chunk_shape)
+        codec = _sharding_codec(array)
+        grid = tuple(math.ceil(s / c) for s, c in zip(shape, outer))
+        adir = path / name
+        for coords in np.ndindex(*grid):
+            key = array.metadata.encode_chunk_key(tuple(int(c) for c in coords))
+            fpath = adir / key
+            if not fpath.is_file():
+                what = "shard" if codec is not None else "chunk"
+                raise ArtifactError(f"{label}: {what} {tuple(int(c) for c in coords)} is missing ({fpath}); "
+                                    "the artifact is damaged, regenerate it")
+            n_files += 1
+            if codec is not None and inner:
+                _check_shard_index(fpath, codec, tuple(int(c) for c in coords), shape, outer, label)
+        if deep and all(s > 0 for s in shape):
+            step = max(outer[0], 1) if outer else 1
+            start = 0
+            try:
+                if not shape:
+                    array[...]
+                for start in range(0, shape[0] if shape else 0, step):
+                    array[start:start + step]
+            except Exception as e:  # checksum mismatch, decompression failure
+                raise ArtifactError(f"{label}: chunk data near index {start} is corrupt ({type(e).__name__}: {e}); "
+                                    "the artifact is damaged, regenerate it") from None
+    return {"arrays": n_arrays, "files": n_files}

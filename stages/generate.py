@@ -1,0 +1,606 @@
+"""The ``generate`` stage: record oracle demonstrations into a demos artifact.
+
+    generate_demos(GenerateConfig(tasks=("open_drawer",), episodes=10, split="train"), "runs/demos")
+
+How a run works
+---------------
+* The job list is every (task, episode index) pair, ``index`` in ``range(episodes)``; with
+  ``shard=(k, n)`` only the indices with ``index % n == k``. Episode ``index`` of a task tries the
+  seeds ``peract_data.seeds.episode_seed(split, seed, index, attempt, max_attempts_per_episode)``
+  for attempt 0, 1, ... until the recorder returns a successful episode; failed attempts
+  (``success=False`` or a ``DemoFailure``) are counted. Seeds depend on nothing else, so any worker
+  count or sharding records the same episodes.
+* Work happens in ``<out>.partial/`` (next to ``<out>``): each finished episode is a small zarr
+  store ``episodes/<task>/<index:06d>.zarr``, written under a temporary name and renamed when
+  complete. When all jobs are done the main process concatenates them in canonical order (task
+  order, then episode index) into ``final/demos.zarr``, writes ``final/manifest.json`` last and
+  renames ``final`` onto ``<out>``; then ``<out>.partial`` is deleted.
+* An interrupted run leaves ``<out>.partial`` (and never ``<out>``). Rerunning the same command
+  with ``resume=True`` keeps the finished episodes and gives the same data as an uninterrupted
+  run; a different configuration (content id) is refused.
+"""
+from __future__ import annotations
+
+import contextlib
+import importlib
+import json
+import os
+import re
+import shutil
+import sys
+from collections import Counter
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+from peract_data.demo_store import DEMOS_KIND, SCHEMA_VERSION, ZARR_NAME, DemoReader, DemoWriter, demos_summary
+from peract_data.demos import CAMERA_NAMES, EpisodeRecord
+from peract_data.errors import ArtifactError, DemoFailure
+from peract_data.seeds import check_split, episode_seed, last_seed
+from peract_data.storage import (
+    check_output, code_version, commit_folder, content_id, make_dirs, make_manifest, read_manifest,
+    verify_store, write_json_atomic, write_manifest,
+)
+
+__all__ = [
+    "GenerateConfig", "generate_demos", "merge_demos", "available_tasks", "resolve_tasks", "tasks_from_spec",
+    "parse_shard", "format_summary", "DEFAULT_RECORDER", "FALLBACK_TASKS", "partial_path",
+]
+
+DEFAULT_RECORDER = "peract_data.sim.recorder:record_demo"
+# Used only while peract_data.tasks.TASKS does not exist yet (the task registry is being written).
+FALLBACK_TASKS: tuple[str, ...] = ("open_drawer", "push_buttons")
+PARTIAL_SUFFIX = ".partial"
+PARTIAL_STATE = "partial.json"
+EPISODE_BLOCK = 64  # frames copied per block while concatenating
+_TASK_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+
+Recorder = Callable[[str, int, int], EpisodeRecord]
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    tasks: tuple[str, ...]
+    """Task names, in the order their episodes are stored (see ``peract_data.tasks.TASKS``)."""
+    episodes: int
+    """Successful episodes to store per task (before sharding); must be >= 1."""
+    split: str
+    """``train``, ``val`` or ``test``: picks the disjoint seed range (``peract_data.seeds``)."""
+    seed: int = 0
+    """Base seed, an offset inside the split's seed range (default 0)."""
+    workers: int = 1
+    """Worker processes (spawn start method); 1 records in this process. Does not change the data."""
+    shard: tuple[int, int] = (0, 1)
+    """``(k, n)``: record only episode indices with ``index % n == k`` (default: everything)."""
+    max_attempts_per_episode: int = 10
+    """Seeds tried per episode before the run fails (default 10)."""
+    image_size: int = 128
+    """Camera image height = width in pixels (default 128)."""
+
+    def validated(self, tasks_available: Sequence[str] | None = None) -> "GenerateConfig":
+        """A normalised copy; raises ArtifactError (one line, naming the fix) for bad values."""
+        tasks = tuple(self.tasks) if not isinstance(self.tasks, str) else (self.tasks,)
+        if not tasks:
+            raise ArtifactError("no tasks given; pass --tasks with one or more task names (or all)")
+        for t in tasks:
+            if not isinstance(t, str) or not _TASK_NAME.match(t):
+                raise ArtifactError(f"invalid task name {t!r}")
+        dup = [t for t, c in Counter(tasks).items() if c > 1]
+        if dup:
+            raise ArtifactError(f"task(s) listed twice: {', '.join(dup)}; list each task once")
+        if tasks_available is not None:
+            unknown = [t for t in tasks if t not in tasks_available]
+            if unknown:
+                raise ArtifactError(f"unknown task(s) {', '.join(unknown)}; valid tasks: {', '.join(tasks_available)}")
+        episodes = _int(self.episodes, "episodes")
+        if episodes < 1:
+            raise ArtifactError(f"--episodes must be >= 1, got {episodes}")
+        check_split(self.split)
+        seed = _int(self.seed, "seed")
+        if seed < 0:
+            raise ArtifactError(f"--seed must be >= 0, got {seed}")
+        workers = _int(self.workers, "workers")
+        if workers < 1:
+            raise ArtifactError(f"--workers must be >= 1, got {workers}")
+        shard = tuple(self.shard)
+        if len(shard) != 2:
+            raise ArtifactError(f"shard must be (k, n), got {self.shard!r}")
+        k, n = _int(shard[0], "shard"), _int(shard[1], "shard")
+        if n < 1 or not 0 <= k < n:
+            raise ArtifactError(f"--shard {k}/{n} is invalid; use i/n with 0 <= i < n (e.g. 0/4)")
+        attempts = _int(self.max_attempts_per_episode, "max_attempts_per_episode")
+        if attempts < 1:
+            raise ArtifactError(f"--max-attempts must be >= 1, got {attempts}")
+        size = _int(self.image_size, "image_size")
+        if size < 1:
+            raise ArtifactError(f"--image-size must be >= 1, got {size}")
+        last_seed(self.split, seed, episodes, attempts)  # SeedRangeError if the run leaves its range
+        return GenerateConfig(tasks=tasks, episodes=episodes, split=self.split, seed=seed, workers=workers,
+                              shard=(k, n), max_attempts_per_episode=attempts, image_size=size)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["tasks"] = list(self.tasks)
+        d["shard"] = list(self.shard)
+        return d
+
+    def jobs(self) -> list[tuple[str, int]]:
+        """(task, episode index) pairs of this shard, in canonical (storage) order."""
+        k, n = self.shard
+        return [(t, i) for t in self.tasks for i in range(self.episodes) if i % n == k]
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "GenerateConfig":
+        names = {f.name for f in fields(cls)}
+        kw = {k: v for k, v in d.items() if k in names}
+        kw["tasks"] = tuple(kw.get("tasks", ()))
+        if "shard" in kw:
+            kw["shard"] = tuple(kw["shard"])
+        return cls(**kw)
+
+
+def _int(v: Any, name: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int,)) and not (hasattr(v, "__index__")):
+        raise ArtifactError(f"{name} must be an integer, got {v!r}")
+    return int(v)
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"i/n"`` -> ``(i, n)``; ArtifactError for anything else or ``i >= n``."""
+    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", str(text))
+    if not m:
+        raise ArtifactError(f"--shard {text!r} is invalid; use i/n with 0 <= i < n (e.g. 0/4)")
+    k, n = int(m.group(1)), int(m.group(2))
+    if n < 1 or k >= n:
+        raise ArtifactError(f"--shard {text} is invalid; use i/n with 0 <= i < n (e.g. 0/4)")
+    return k, n
+
+
+def available_tasks(recorder: Any = None) -> tuple[str, ...]:
+    """Valid task names: the recorder's own ``tasks`` attribute if it has one, else the task
+    registry ``peract_data.tasks.TASKS`` (or FALLBACK_TASKS while that registry does not exist)."""
+    own = getattr(recorder, "tasks", None)
+    if own is not None:
+        return tuple(own)
+    try:
+        from peract_data.tasks import TASKS  # noqa: PLC0415 - lazy: pulls in the simulator
+    except ImportError:
+        return FALLBACK_TASKS
+    return tuple(TASKS)
+
+
+def resolve_tasks(spec: str | Sequence[str], available: Sequence[str]) -> tuple[str, ...]:
+    """``"open_drawer,push_buttons"`` or ``"all"`` -> a task tuple, validated against ``available``."""
+    if isinstance(spec, str):
+        names = [s.strip() for s in spec.split(",") if s.strip()]
+    else:
+        names = [str(s).strip() for s in spec]
+    if names == ["all"]:
+        return tuple(available)
+    if not names:
+        raise ArtifactError(f"no tasks given; pass --tasks with comma-separated names or all (valid: {', '.join(available)})")
+    if "all" in names:
+        raise ArtifactError("--tasks all cannot be combined with task names; pass either all or a list")
+    unknown = [t for t in names if t not in available]
+    if unknown:
+        raise ArtifactError(f"unknown task(s) {', '.join(unknown)}; valid tasks: {', '.join(available)}")
+    return tuple(names)
+
+
+def tasks_from_spec(spec: str | Sequence[str], recorder: "Recorder | str | None" = None) -> tuple[str, ...]:
+    """Resolve ``--tasks`` text (``"a,b"`` or ``"all"``) against the tasks valid for ``recorder``
+    (the task registry for the default recorder, which is not imported here)."""
+    if recorder is None or recorder == DEFAULT_RECORDER:
+        return resolve_tasks(spec, available_tasks(None))
+    rec, _ = _resolve_recorder(recorder)
+    return resolve_tasks(spec, available_tasks(rec))
+
+
+# ---------------------------------------------------------------------------------------------
+# Recorder resolution
+# ---------------------------------------------------------------------------------------------
+
+def _load_recorder(ref: str) -> Recorder:
+    mod_name, _, attr = ref.partition(":")
+    if not mod_name or not attr:
+        raise ArtifactError(f"recorder {ref!r} must be written module:function")
+    try:
+        mod = importlib.import_module(mod_name)
+    except ImportError as e:
+        if ref == DEFAULT_RECORDER:
+            raise ArtifactError(f"the simulator recorder {ref} is not available ({type(e).__name__}: {e}); "
+                                "install the simulator dependencies (make install)") from None
+        raise ArtifactError(f"cannot import recorder module {mod_name!r} ({e}); check --recorder") from None
+    obj: Any = mod
+    for part in attr.split("."):
+        obj = getattr(obj, part, None)
+        if obj is None:
+            raise ArtifactError(f"recorder {ref!r}: {mod_name} has no {attr}; check --recorder")
+    if not callable(obj):
+        raise ArtifactError(f"recorder {ref!r} is not callable")
+    return obj
+
+
+def _recorder_ref(recorder: Recorder) -> str:
+    return f"{getattr(recorder, '__module__', '?')}:{getattr(recorder, '__qualname__', type(recorder).__name__)}"
+
+
+def _resolve_recorder(recorder: Recorder | str | None) -> tuple[Recorder, str]:
+    if recorder is None:
+        recorder = DEFAULT_RECORDER
+    if isinstance(recorder, str):
+        return _load_recorder(recorder), recorder
+    return recorder, _recorder_ref(recorder)
+
+
+def _check_importable(recorder: Recorder, ref: str) -> None:
+    """Worker processes (spawn) import the recorder by name: it must resolve to the same object."""
+    try:
+        ok = _load_recorder(ref) is recorder
+    except ArtifactError:
+        ok = False
+    if not ok:
+        raise ArtifactError(f"recorder {ref} cannot be imported by worker processes; "
+                            "use a module-level function or --workers 1")
+
+
+# ---------------------------------------------------------------------------------------------
+# One episode (runs in a worker process with the spawn start method, or in-process)
+# ---------------------------------------------------------------------------------------------
+
+def _episode_path(episodes_dir: Path, task: str, index: int) -> Path:
+    return episodes_dir / task / f"{index:06d}.zarr"
+
+
+def _record_episode(job: dict, recorder: Recorder | None = None) -> dict:
+    """Try seeds for one (task, index) until a demo succeeds; store it; return its stats."""
+    task, index = job["task"], job["index"]
+    if recorder is None:
+        recorder = _load_recorder(job["recorder"])
+    failures: list[dict] = []
+    attempts = job["max_attempts"]
+    for attempt in range(attempts):
+        seed = episode_seed(job["split"], job["seed"], index, attempt, attempts)
+        try:
+            ep = recorder(task, seed, job["image_size"])
+        except DemoFailure as e:
+            failures.append({"attempt": attempt, "seed": seed, "reason": str(getattr(e, "reason", "") or type(e).__name__),
+                             "message": f"{type(e).__name__}: {e}"[:200]})
+            continue
+        if not getattr(ep, "success", False):
+            failures.append({"attempt": attempt, "seed": seed, "reason": "success=False"})
+            continue
+        if ep.task != task or int(ep.seed) != seed:
+            raise ArtifactError(f"recorder {job['recorder']} returned task {ep.task!r} seed {ep.seed} when asked "
+                                f"for task {task!r} seed {seed}; fix the recorder")
+        stats = {"task": task, "index": index, "seed": seed, "attempts": attempt + 1, "failures": failures,
+                 "frames": ep.num_frames}
+        final = _episode_path(Path(job["episodes_dir"]), task, index)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.with_name(f"{final.name}.tmp-{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        with DemoWriter(tmp, job["image_size"], job["cameras"], tasks=[task], attrs={"generate": stats},
+                        compact=True) as w:
+            w.append(ep, episode_index=index)
+        try:
+            os.replace(tmp, final)
+        except OSError:
+            if not final.exists():
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)  # another process finished the same job first
+        return stats
+    last = failures[-1].get("message", failures[-1]["reason"]) if failures else "?"
+    seeds = f"{failures[0]['seed']}..{failures[-1]['seed']}" if failures else "?"
+    raise ArtifactError(f"task {task!r} episode {index}: all {attempts} attempts failed (seeds {seeds}; last: {last}); "
+                        f"fix the task or raise --max-attempts")
+
+
+def _worker_main(job: dict) -> dict:
+    return _record_episode(job)
+
+
+# ---------------------------------------------------------------------------------------------
+# The stage
+# ---------------------------------------------------------------------------------------------
+
+def partial_path(out: str | os.PathLike) -> Path:
+    out = Path(os.path.abspath(os.fspath(out)))
+    return out.with_name(out.name + PARTIAL_SUFFIX)
+
+
+@contextlib.contextmanager
+def _locked(folder: Path):
+    import fcntl
+
+    fd = os.open(folder / "lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise ArtifactError(f"another run is writing {folder}; wait for it to finish or choose another --out") from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def _resolved(config: GenerateConfig, recorder_ref: str) -> tuple[dict, dict]:
+    """(resolved config for the manifest, identity hashed into the content id)."""
+    resolved = config.to_dict()
+    resolved["recorder"] = recorder_ref
+    resolved["cameras"] = list(CAMERA_NAMES)
+    identity = {k: v for k, v in resolved.items() if k != "workers"}
+    return resolved, identity
+
+
+def generate_demos(config: GenerateConfig, out: str | os.PathLike, *, overwrite: bool = False,
+                   resume: bool = False, recorder: Recorder | str | None = None,
+                   progress: bool = True) -> dict:
+    """Record demonstrations into a demos artifact at ``out``; returns its manifest.
+
+    ``recorder``: a callable ``(task, seed, image_size) -> EpisodeRecord`` or a ``"module:function"``
+    string; default ``peract_data.sim.recorder:record_demo`` (imported lazily). With
+    ``workers > 1`` it must be importable by name. Validation happens before anything is written.
+    """
+    config = config.validated()
+    if recorder is None or recorder == DEFAULT_RECORDER:
+        config.validated(available_tasks(None))  # report unknown tasks before importing the simulator
+    rec, recorder_ref = _resolve_recorder(recorder)
+    config = config.validated(available_tasks(rec))
+    if config.workers > 1:
+        _check_importable(rec, recorder_ref)
+    resolved, identity = _resolved(config, recorder_ref)
+    version = code_version()
+    cid = content_id(identity, version, {})
+
+    out = Path(os.path.abspath(os.fspath(out)))
+    partial = partial_path(out)
+    if out.exists() and resume and not overwrite:
+        existing = read_manifest(out)
+        if existing.get("content_id") == cid:
+            shutil.rmtree(partial, ignore_errors=True)
+            return existing
+        raise ArtifactError(f"output {out} already exists with different content (content id {existing.get('content_id')} "
+                            f"vs {cid}); pass --overwrite to replace it or choose another --out")
+    check_output(out, overwrite=overwrite)
+
+    state = {"content_id": cid, "config": resolved, "created_by": f"peract {version}"}
+    if partial.exists():
+        prev = _read_partial_state(partial)
+        if prev is None:  # killed before its state file was written: it holds no episodes yet
+            with _locked(partial):
+                pass
+            shutil.rmtree(partial)
+        elif resume and prev.get("content_id") != cid and overwrite:
+            with _locked(partial):
+                pass
+            shutil.rmtree(partial)
+        elif resume:
+            if prev.get("content_id") != cid:
+                raise ArtifactError(
+                    f"{partial} was started with a different configuration (content id "
+                    f"{prev.get('content_id')} vs {cid}); rerun the original command "
+                    "with --resume, or pass --overwrite to discard it")
+        elif overwrite:
+            with _locked(partial):
+                pass
+            shutil.rmtree(partial)
+        else:
+            raise ArtifactError(f"an interrupted run left {partial}; pass --resume to continue it or --overwrite to discard it")
+    make_dirs(partial, for_out=out)
+    with _locked(partial):
+        if not (partial / PARTIAL_STATE).exists():
+            write_json_atomic(partial / PARTIAL_STATE, state)
+        episodes_dir = partial / "episodes"
+        episodes_dir.mkdir(exist_ok=True)
+        for stale in episodes_dir.glob("*/*.tmp-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        jobs = config.jobs()
+        pending = [(t, i) for t, i in jobs if not _episode_path(episodes_dir, t, i).exists()]
+        _run_jobs(config, rec, recorder_ref, episodes_dir, pending, total=len(jobs), progress=progress)
+        manifest = _assemble(config, resolved, identity, version, episodes_dir, jobs, partial / "final")
+        commit_folder(partial / "final", out, overwrite=overwrite)
+    shutil.rmtree(partial, ignore_errors=True)
+    return manifest
+
+
+def _read_partial_state(partial: Path) -> dict | None:
+    try:
+        return json.loads((partial / PARTIAL_STATE).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _run_jobs(config: GenerateConfig, rec: Recorder, recorder_ref: str, episodes_dir: Path,
+              pending: list[tuple[str, int]], *, total: int, progress: bool) -> None:
+    from tqdm import tqdm
+
+    payloads = [{
+        "task": t, "index": i, "split": config.split, "seed": config.seed,
+        "max_attempts": config.max_attempts_per_episode, "image_size": config.image_size,
+        "cameras": list(CAMERA_NAMES), "recorder": recorder_ref, "episodes_dir": str(episodes_dir),
+    } for t, i in pending]
+    bar = tqdm(total=total, initial=total - len(pending), desc="generate", unit="episode",
+               disable=not progress, file=sys.stderr, dynamic_ncols=True)
+    try:
+        if config.workers == 1 or len(payloads) <= 1:
+            for p in payloads:
+                _record_episode(p, rec)
+                bar.update()
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")  # fork after PyBullet/Blosc initialisation deadlocks
+            pool = ctx.Pool(processes=min(config.workers, len(payloads)))
+            try:
+                for _ in pool.imap_unordered(_worker_main, payloads, chunksize=1):
+                    bar.update()
+                pool.close()
+            except BaseException:
+                pool.terminate()
+                raise
+            finally:
+                pool.join()
+    finally:
+        bar.close()
+
+
+def _copy_episode(writer: DemoWriter, store: Path, episode_index: int) -> dict:
+    r = DemoReader(store, verify=True)
+    if r.num_episodes != 1:
+        raise ArtifactError(f"{store} holds {r.num_episodes} episodes, expected 1; delete it and rerun with --resume")
+    m = r.episode_meta(0)
+    writer.begin_episode(task=m["task"], variation=m["variation"], goal=m["goal"], seed=m["seed"],
+                         waypoints=r.waypoint_array(0), success=m["success"], episode_index=episode_index)
+    for start in range(0, m["num_frames"], EPISODE_BLOCK):
+        writer.add_frames(r.episode_frames(0, start=start, stop=start + EPISODE_BLOCK))
+    writer.end_episode()
+    return dict(r.attrs.get("generate", {}))
+
+
+def _task_stats(per_episode: list[dict], tasks: Sequence[str]) -> dict[str, dict]:
+    out = {t: {"attempts": 0, "failures": 0, "retries": 0, "failure_reasons": {}} for t in tasks}
+    for s in per_episode:
+        d = out[s["task"]]
+        d["attempts"] += int(s["attempts"])
+        d["failures"] += len(s["failures"])
+        d["retries"] += int(s["attempts"]) - 1
+        reasons = Counter(d["failure_reasons"])
+        reasons.update(f["reason"] for f in s["failures"])
+        d["failure_reasons"] = dict(sorted(reasons.items()))
+    return out
+
+
+def _assemble(config: GenerateConfig, resolved: dict, identity: dict, version: str, episodes_dir: Path,
+              jobs: list[tuple[str, int]], final: Path) -> dict:
+    shutil.rmtree(final, ignore_errors=True)
+    final.mkdir()
+    per_episode = []
+    attrs = {"split": config.split, "shard": list(config.shard)}
+    with DemoWriter(final / ZARR_NAME, config.image_size, CAMERA_NAMES, tasks=config.tasks, attrs=attrs) as w:
+        for t, i in jobs:
+            per_episode.append(_copy_episode(w, _episode_path(episodes_dir, t, i), i))
+    verify_store(final / ZARR_NAME)
+    summary = _summary(DemoReader(final / ZARR_NAME, verify=False), per_episode, config)
+    manifest = make_manifest(DEMOS_KIND, resolved, schema_version=SCHEMA_VERSION, inputs={},
+                             summary=summary, identity=identity, version=version)
+    write_manifest(final, manifest)
+    return manifest
+
+
+def _summary(reader: DemoReader, per_episode: list[dict], config: GenerateConfig) -> dict:
+    summary = demos_summary(reader)
+    stats = _task_stats(per_episode, reader.tasks)
+    for t, d in summary["tasks"].items():
+        d.update(stats[t])
+    summary["split"] = config.split
+    summary["shard"] = list(config.shard)
+    summary["attempts"] = sum(d["attempts"] for d in stats.values())
+    summary["failures"] = sum(d["failures"] for d in stats.values())
+    return summary
+
+
+# ---------------------------------------------------------------------------------------------
+# Merging shards
+# ---------------------------------------------------------------------------------------------
+
+def merge_demos(paths: Sequence[str | os.PathLike], out: str | os.PathLike, *, overwrite: bool = False,
+                progress: bool = False) -> dict:
+    """Merge the n shard artifacts of one run (``--shard 0/n`` ... ``n-1/n``) into one artifact
+    equal to an unsharded run (same arrays, same content id)."""
+    from tqdm import tqdm
+
+    if not paths:
+        raise ArtifactError("merge needs at least one shard artifact")
+    manifests = [read_manifest(p, kind=DEMOS_KIND) for p in paths]
+    base = {k: v for k, v in manifests[0]["config"].items() if k not in ("shard", "workers")}
+    for p, m in zip(paths, manifests):
+        other = {k: v for k, v in m["config"].items() if k not in ("shard", "workers")}
+        if other != base:
+            raise ArtifactError(f"{p} was generated with a different configuration than {paths[0]}; merge only shards of one run")
+        if m["created_by"] != manifests[0]["created_by"]:
+            raise ArtifactError(f"{p} was made by {m['created_by']}, {paths[0]} by {manifests[0]['created_by']}; "
+                                "regenerate the shards with one peract version")
+    shards = sorted(tuple(m["config"]["shard"]) for m in manifests)
+    n = shards[0][1]
+    if shards != [(k, n) for k in range(n)]:
+        raise ArtifactError(f"shards {['%d/%d' % s for s in shards]} do not cover one run exactly; pass every shard 0/n..{n - 1}/n once")
+    config = GenerateConfig.from_dict({**base, "shard": (0, 1), "workers": manifests[0]["config"].get("workers", 1)})
+    resolved, identity = _resolved(config, base["recorder"])
+    resolved["cameras"] = base.get("cameras", list(CAMERA_NAMES))
+    identity["cameras"] = resolved["cameras"]
+    version = manifests[0]["created_by"].split(" ", 1)[1]
+    readers = [DemoReader(p) for p in paths]
+    where: dict[tuple[str, int], tuple[DemoReader, int]] = {}
+    for r in readers:
+        for e in range(r.num_episodes):
+            m = r.episode_meta(e)
+            where[(m["task"], m["episode_index"])] = (r, e)
+    jobs = config.jobs()
+    if set(where) != set(jobs):
+        raise ArtifactError("the shards do not hold exactly the episodes of one run; regenerate the missing shard")
+    per_task_stats = {t: {"attempts": 0, "failures": 0, "retries": 0, "failure_reasons": Counter()} for t in config.tasks}
+    for m in manifests:
+        for t, d in m["summary"]["tasks"].items():
+            s = per_task_stats[t]
+            for k in ("attempts", "failures", "retries"):
+                s[k] += d.get(k, 0)
+            s["failure_reasons"].update(d.get("failure_reasons", {}))
+    out_path = check_output(out, overwrite=overwrite)
+    tmp = out_path.with_name(f"{out_path.name}.tmp-{os.getpid()}")
+    make_dirs(out_path.parent, for_out=out_path)
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        attrs = {"split": config.split, "shard": [0, 1]}
+        with DemoWriter(tmp / ZARR_NAME, config.image_size, tuple(resolved["cameras"]), tasks=config.tasks, attrs=attrs) as w:
+            for t, i in tqdm(jobs, desc="merge", disable=not progress):
+                r, e = where[(t, i)]
+                m = r.episode_meta(e)
+                w.begin_episode(task=t, variation=m["variation"], goal=m["goal"], seed=m["seed"],
+                                waypoints=r.waypoint_array(e), success=m["success"], episode_index=i)
+                for start in range(0, m["num_frames"], EPISODE_BLOCK):
+                    w.add_frames(r.episode_frames(e, start=start, stop=start + EPISODE_BLOCK))
+                w.end_episode()
+        verify_store(tmp / ZARR_NAME)
+        summary = demos_summary(DemoReader(tmp / ZARR_NAME, verify=False))
+        for t, d in summary["tasks"].items():
+            s = per_task_stats[t]
+            d.update({"attempts": s["attempts"], "failures": s["failures"], "retries": s["retries"],
+                      "failure_reasons": dict(sorted(s["failure_reasons"].items()))})
+        summary["split"] = config.split
+        summary["shard"] = [0, 1]
+        summary["attempts"] = sum(d["attempts"] for d in summary["tasks"].values())
+        summary["failures"] = sum(d["failures"] for d in summary["tasks"].values())
+        inputs = {f"shard_{m['config']['shard'][0]}": m["content_id"] for m in manifests}
+        manifest = make_manifest(DEMOS_KIND, {**resolved, "merged_from": inputs}, schema_version=SCHEMA_VERSION,
+                                 inputs={}, summary=summary, identity=identity, version=version)
+        write_manifest(tmp, manifest)
+        commit_folder(tmp, out_path, overwrite=overwrite)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return manifest
+
+
+# ---------------------------------------------------------------------------------------------
+# Reporting
+# ---------------------------------------------------------------------------------------------
+
+def format_summary(manifest: Mapping[str, Any], out: str | os.PathLike | None = None) -> str:
+    """Human-readable end-of-run summary: per task stored episodes, attempts, failures, frames."""
+    s = manifest["summary"]
+    cfg = manifest["config"]
+    head = (f"generated {s['episodes']} episodes ({s['frames']} frames) for {len(s['tasks'])} task(s), "
+            f"split {cfg['split']}, shard {cfg['shard'][0]}/{cfg['shard'][1]}, content id {manifest['content_id']}")
+    if out is not None:
+        head += f" -> {out}"
+    width = max([4] + [len(t) for t in s["tasks"]])
+    lines = [head, f"{'task':<{width}}  {'stored':>6}  {'attempts':>8}  {'failures':>8}  {'frames':>7}"]
+    for t, d in s["tasks"].items():
+        lines.append(f"{t:<{width}}  {d['episodes']:>6}  {d.get('attempts', 0):>8}  {d.get('failures', 0):>8}  {d['frames']:>7}")
+    return "\n".join(lines)
+
