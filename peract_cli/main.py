@@ -86,6 +86,39 @@ def merge(paths, out, overwrite) -> None:
     click.echo(format_summary(manifest, out))
 
 
+@cli.command("tasks")
+@click.option("--json", "as_json", is_flag=True, help="Print the list as JSON.")
+def tasks_command(as_json) -> None:
+    """List the task suite: name, number of variations, language template."""
+    from peract_data.tasks import TASKS  # noqa: PLC0415
+
+    rows = [{"name": n, "variations": t.num_variations, "template": t.template, "example": t().goal(0)}
+            for n, t in TASKS.items()]
+    if as_json:
+        click.echo(json.dumps(rows, indent=2))
+        return
+    width = max(len(r["name"]) for r in rows)
+    click.echo(f"{'task':{width}s}  variations  template")
+    for r in rows:
+        click.echo(f"{r['name']:{width}s}  {r['variations']:10d}  {r['template']}")
+
+
+@cli.command()
+@click.option("--preset", default="default", show_default=True, help="A preset in stages/presets/.")
+@click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Folder for all artifacts.")
+@click.option("--progress/--no-progress", default=True, help="Show progress bars.")
+def pipeline(preset, out, progress) -> None:
+    """Run the whole chain from a preset; finished stages are skipped on a rerun."""
+    from stages.pipeline import load_preset, run_pipeline  # noqa: PLC0415
+
+    try:
+        timings = run_pipeline(load_preset(preset), out, progress=progress)
+    except ArtifactError as e:
+        raise _fail(e) from None
+    for stage, seconds in timings.items():
+        click.echo(f"{stage:12s} {seconds:8.1f} s")
+
+
 def main() -> None:  # pragma: no cover
     cli(prog_name="peract")
 

@@ -332,6 +332,14 @@ def _resolved(config: GenerateConfig, recorder_ref: str) -> tuple[dict, dict]:
     resolved = config.to_dict()
     resolved["recorder"] = recorder_ref
     resolved["cameras"] = list(CAMERA_NAMES)
+    if recorder_ref == DEFAULT_RECORDER:
+        # Physics, control and recording settings (grasp_assist among them) are part of what a
+        # demo is: record them, and let a change in them change the content id.
+        from dataclasses import asdict
+
+        from peract_data.sim.world import SimConfig
+
+        resolved["sim"] = asdict(SimConfig(image_size=config.image_size))
     identity = {k: v for k, v in resolved.items() if k != "workers"}
     return resolved, identity
 
