@@ -104,6 +104,28 @@ def tasks_command(as_json) -> None:
 
 
 @cli.command()
+@click.argument("demos", type=click.Path())
+@click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Output artifact folder.")
+@click.option("--velocity-threshold", type=float, default=0.1, show_default=True,
+              help="Joint speed (rad/s) under which the arm counts as stopped.")
+@click.option("--refractory-frames", type=int, default=4, show_default=True,
+              help="Frames after a keyframe in which no stop is detected.")
+@click.option("--every-n", type=int, default=10, show_default=True,
+              help="Demo augmentation: also pair every n-th frame with the next keyframe (0 = off).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing --out (only once the new one is complete).")
+def keyframe(demos, out, velocity_threshold, refractory_frames, every_n, overwrite) -> None:
+    """Extract keyframes and training samples from a demos artifact."""
+    from stages.keyframe import KeyframeStageConfig, extract_keyframes, format_keyframe_summary  # noqa: PLC0415
+
+    try:
+        manifest = extract_keyframes(demos, out, KeyframeStageConfig(velocity_threshold, refractory_frames, every_n),
+                                     overwrite=overwrite)
+    except ArtifactError as e:
+        raise _fail(e) from None
+    click.echo(format_keyframe_summary(manifest))
+
+
+@cli.command()
 @click.option("--preset", default="default", show_default=True, help="A preset in stages/presets/.")
 @click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Folder for all artifacts.")
 @click.option("--progress/--no-progress", default=True, help="Show progress bars.")

@@ -5,6 +5,7 @@ Later stages plug in their own kinds with ``@register_info("kind")``.
 """
 from __future__ import annotations
 
+import importlib
 import os
 from pathlib import Path
 from typing import Any, Callable
@@ -12,6 +13,9 @@ from typing import Any, Callable
 from peract_data.storage import read_manifest, verify_store
 
 __all__ = ["info", "format_info", "register_info", "INFO_HANDLERS"]
+
+# Stage modules that register an info handler for their artifact kind, imported on demand.
+KIND_MODULES = {"keyframes": "stages.keyframe", "voxels": "stages.voxelize"}
 
 InfoHandler = Callable[[Path, dict, bool], dict]
 INFO_HANDLERS: dict[str, InfoHandler] = {}
@@ -54,6 +58,9 @@ def info(path: str | os.PathLike, *, verify: bool = False) -> dict:
         "inputs": manifest["inputs"],
         "bytes": _disk_bytes(path),
     }
+    module = KIND_MODULES.get(manifest["kind"])
+    if module is not None:
+        importlib.import_module(module)  # registers the kind's handler
     handler = INFO_HANDLERS.get(manifest["kind"])
     if handler is not None:
         d.update(handler(path, manifest, verify))

@@ -1,17 +1,18 @@
 """The whole chain from a preset: each stage writes its artifact under ``out/`` and is skipped when
 that artifact already exists with the same content id, so an interrupted run resumes.
 
-Stages so far: generate (train demos). keyframe, voxelize, train and eval join as they land.
+Stages so far: generate (train demos), keyframe. voxelize, train and eval join as they land.
 """
 from __future__ import annotations
 
 import json
 import os
 import time
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from peract_data.errors import ArtifactError
+from peract_data.storage import code_version, content_id, read_manifest
 
 PRESET_DIR = Path(__file__).parent / "presets"
 
@@ -62,4 +63,19 @@ def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bo
                                   seed=preset.seed, workers=preset.workers, image_size=preset.image_size),
                    out / "demos_train", resume=True, progress=progress)
     timings["generate"] = time.perf_counter() - start
+
+    from stages.keyframe import KeyframeStageConfig, extract_keyframes
+
+    start = time.perf_counter()
+    kf_config = KeyframeStageConfig()
+    if not _is_current(out / "keyframes", asdict(kf_config), {"demos": read_manifest(out / "demos_train")["content_id"]}):
+        extract_keyframes(out / "demos_train", out / "keyframes", kf_config, overwrite=True)
+    timings["keyframe"] = time.perf_counter() - start
     return timings
+
+
+def _is_current(path: Path, config: dict, inputs: dict) -> bool:
+    """Whether ``path`` holds an artifact made from exactly this config, these inputs and this code."""
+    if not (path / "manifest.json").exists():
+        return False
+    return read_manifest(path)["content_id"] == content_id(config, code_version(), inputs)

@@ -1,0 +1,189 @@
+"""``keyframe``: find each demo's keyframes from its recorded low-dimensional state and list the
+training samples (input frame -> target keyframe).
+
+Samples follow the paper: each keyframe is the target of the frame of the previous keyframe (the
+first of frame 0), and with demo augmentation (Appendix F) every ``every_n``-th frame is also
+paired with the next keyframe after it. The oracle's waypoints stored with the demos are used only
+to *verify* the heuristic (one keyframe per waypoint, tool position within ``match_tolerance``),
+never to make samples.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from peract_data.demo_store import DemoReader
+from peract_data.errors import ArtifactError
+from peract_data.keyframes import KeyframeConfig, discover_keyframes
+from peract_data.storage import (atomic_artifact, create_array, make_manifest, open_group, read_manifest,
+                                 write_manifest)
+from stages.info import register_info
+
+KIND = "keyframes"
+SCHEMA_VERSION = 1
+STORE = "keyframes.zarr"
+KIND_KEYFRAME, KIND_AUGMENTED = 0, 1
+
+# Average keyframes per task in the paper's Table (tables/task_desc.tex), for comparison.
+PAPER_AVG_KEYFRAMES = {
+    "open_drawer": 3.0, "slide_block_to_color_target": 4.7, "sweep_to_dustpan_of_size": 4.6,
+    "meat_off_grill": 5.0, "turn_tap": 2.0, "put_item_in_drawer": 12.0, "close_jar": 6.0,
+    "reach_and_drag": 6.0, "stack_blocks": 14.6, "light_bulb_in": 7.0, "put_money_in_safe": 5.0,
+    "place_wine_at_rack_location": 5.0, "put_groceries_in_cupboard": 5.0, "place_shape_in_shape_sorter": 5.0,
+    "push_buttons": 3.8, "insert_onto_square_peg": 5.0, "stack_cups": 10.0, "place_cups": 11.5,
+}
+
+
+@dataclass(frozen=True)
+class KeyframeStageConfig:
+    velocity_threshold: float = 0.1
+    """Joint speed (rad/s) under which the arm counts as stopped (RLBench's ``stopping_delta``)."""
+    refractory_frames: int = 4
+    """Frames after a keyframe in which no stop is detected."""
+    every_n: int = 10
+    """Demo augmentation: every n-th frame is also paired with the next keyframe; 0 turns it off."""
+    match_tolerance: float = 0.01
+    """Metres: a keyframe matches its oracle waypoint when the tool positions are this close (1 voxel)."""
+
+    def validated(self) -> "KeyframeStageConfig":
+        if self.velocity_threshold <= 0:
+            raise ArtifactError(f"velocity threshold must be > 0, got {self.velocity_threshold}")
+        if self.refractory_frames < 0 or self.every_n < 0:
+            raise ArtifactError("refractory frames and every-n must be >= 0")
+        return self
+
+
+def episode_samples(keyframes: np.ndarray, num_frames: int, every_n: int) -> list[tuple[int, int, int]]:
+    """(input frame, target keyframe, kind) pairs of one episode."""
+    pairs = []
+    previous = 0
+    for k in keyframes:
+        pairs.append((previous, int(k), KIND_KEYFRAME))
+        previous = int(k)
+    if every_n > 0:
+        starts = {p[0] for p in pairs}
+        for i in range(0, num_frames, every_n):
+            nxt = keyframes[keyframes > i]
+            if len(nxt) and i not in starts:
+                pairs.append((i, int(nxt[0]), KIND_AUGMENTED))
+    return sorted(pairs)
+
+
+def waypoints_match(keyframes: np.ndarray, tool_positions: np.ndarray, waypoints: np.ndarray,
+                    tolerance: float) -> tuple[bool, float]:
+    """One keyframe per waypoint with the tool within ``tolerance``; returns (match, max error)."""
+    if len(keyframes) != len(waypoints):
+        return False, float("inf")
+    if not len(keyframes):
+        return True, 0.0
+    err = np.linalg.norm(tool_positions[keyframes] - waypoints[:, :3], axis=1)
+    return bool(np.all(err <= tolerance)), float(err.max())
+
+
+def extract_keyframes(demos: str | os.PathLike, out: str | os.PathLike,
+                      config: KeyframeStageConfig = KeyframeStageConfig(), *, overwrite: bool = False) -> dict:
+    """Run the keyframe heuristic on every episode of ``demos``; write a keyframes artifact."""
+    config = config.validated()
+    demos_manifest = read_manifest(demos, kind="demos")
+    reader = DemoReader(demos)
+    if reader.num_episodes == 0:
+        raise ArtifactError(f"{demos} holds no episodes; generate some demos first")
+    heuristic = KeyframeConfig(config.velocity_threshold, config.refractory_frames)
+    low = reader.low_dim(["joint_velocities", "gripper_open", "gripper_pose"])
+    ends = np.asarray(reader.meta["episode_ends"])
+    starts = np.concatenate([[0], ends[:-1]])
+    kf_frames, kf_ends, samples, matches, errors = [], [], [], [], []
+    per_task: dict[str, dict] = {}
+    for e in range(reader.num_episodes):
+        sl = slice(int(starts[e]), int(ends[e]))
+        kf = np.asarray(discover_keyframes(low["joint_velocities"][sl], low["gripper_open"][sl], heuristic), np.int64)
+        ok, err = waypoints_match(kf, low["gripper_pose"][sl, :3], reader.waypoint_array(e), config.match_tolerance)
+        kf_frames.extend(kf.tolist())
+        kf_ends.append(len(kf_frames))
+        matches.append(ok)
+        errors.append(err)
+        for frame, target, kind in episode_samples(kf, sl.stop - sl.start, config.every_n):
+            samples.append((e, frame, target, kind))
+        task = reader.tasks[int(reader.meta["task_index"][e])]
+        t = per_task.setdefault(task, {"episodes": 0, "keyframes": 0, "matched": 0, "samples": 0})
+        t["episodes"] += 1
+        t["keyframes"] += len(kf)
+        t["matched"] += int(ok)
+    sample_arr = np.asarray(samples, np.int64).reshape(-1, 4)
+    for task, t in per_task.items():
+        idx = [i for i in range(reader.num_episodes) if reader.tasks[int(reader.meta["task_index"][i])] == task]
+        t["samples"] = int(np.isin(sample_arr[:, 0], idx).sum())
+        t["avg_keyframes"] = round(t["keyframes"] / t["episodes"], 2)
+        t["match_rate"] = round(t["matched"] / t["episodes"], 4)
+        t["paper_avg_keyframes"] = PAPER_AVG_KEYFRAMES.get(task)
+    summary = {"episodes": reader.num_episodes, "keyframes": len(kf_frames), "samples": len(sample_arr),
+               "augmented_samples": int((sample_arr[:, 3] == KIND_AUGMENTED).sum()), "tasks": per_task}
+    manifest = make_manifest(KIND, asdict(config), schema_version=SCHEMA_VERSION,
+                             inputs={"demos": demos_manifest["content_id"]}, summary=summary)
+    with atomic_artifact(out, overwrite=overwrite) as tmp:
+        g = open_group(Path(tmp) / STORE, mode="w-")
+        columns = {
+            "keyframes/frame": np.asarray(kf_frames, np.int64), "keyframes/episode_ends": np.asarray(kf_ends, np.int64),
+            "episodes/match": np.asarray(matches, np.uint8), "episodes/max_error": np.asarray(errors, np.float64),
+            "samples/episode": sample_arr[:, 0], "samples/frame": sample_arr[:, 1],
+            "samples/target": sample_arr[:, 2], "samples/kind": sample_arr[:, 3].astype(np.uint8),
+        }
+        for name, arr in columns.items():
+            a = create_array(g, name, shape=arr.shape, dtype=arr.dtype, chunks=(max(1, min(len(arr), 65536)),))
+            if len(arr):
+                a[:] = arr
+        write_manifest(tmp, manifest)
+    return manifest
+
+
+class KeyframeSet:
+    """A keyframes artifact, read fully into memory (it is small)."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.manifest = read_manifest(path, kind=KIND)
+        self.content_id: str = self.manifest["content_id"]
+        self.demos_content_id: str = self.manifest["inputs"]["demos"]
+        g = open_group(self.path / STORE)
+        self.samples = {k: np.asarray(g[f"samples/{k}"][:]) for k in ("episode", "frame", "target", "kind")}
+        self._frames = np.asarray(g["keyframes/frame"][:])
+        self._ends = np.asarray(g["keyframes/episode_ends"][:])
+        self.match = np.asarray(g["episodes/match"][:]).astype(bool)
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self._ends)
+
+    def keyframes(self, episode: int) -> np.ndarray:
+        start = 0 if episode == 0 else int(self._ends[episode - 1])
+        return self._frames[start:int(self._ends[episode])]
+
+
+def open_keyframes(path: str | os.PathLike) -> KeyframeSet:
+    return KeyframeSet(path)
+
+
+def format_keyframe_summary(manifest: dict) -> str:
+    lines = [f"{'task':32s} {'episodes':>8s} {'match':>7s} {'kf/ep':>6s} {'paper':>6s} {'samples':>8s}"]
+    for task, t in manifest["summary"]["tasks"].items():
+        paper = t.get("paper_avg_keyframes")
+        lines.append(f"{task:32s} {t['episodes']:8d} {t['match_rate']:7.1%} {t['avg_keyframes']:6.1f} "
+                     f"{paper if paper is not None else '-':>6} {t['samples']:8d}")
+    return "\n".join(lines)
+
+
+def _keyframes_info(path: Path, manifest: dict, verify: bool) -> dict:
+    kf = KeyframeSet(path)
+    return {"episodes": kf.num_episodes, "samples": len(kf.samples["episode"]),
+            "matched_episodes": int(kf.match.sum()), "tasks": manifest["summary"]["tasks"]}
+
+
+def _keyframes_text(d: dict) -> list[str]:
+    return [f"episodes: {d['episodes']}  samples: {d['samples']}  keyframes match waypoints: "
+            f"{d['matched_episodes']}/{d['episodes']}", *format_keyframe_summary({"summary": d}).splitlines()]
+
+
+register_info(KIND, _keyframes_text)(_keyframes_info)

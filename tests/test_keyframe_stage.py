@@ -1,0 +1,78 @@
+"""The keyframe stage on real demos: agreement with the oracle, sample pairs, bad input."""
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from peract_cli.main import cli
+from peract_data.demo_store import DemoReader
+from peract_data.errors import ArtifactError
+from peract_data.storage import read_manifest
+from stages.keyframe import (KIND_AUGMENTED, KIND_KEYFRAME, KeyframeStageConfig, episode_samples,
+                             extract_keyframes, open_keyframes)
+
+
+@pytest.fixture(scope="module")
+def keyframes(small_demos, tmp_path_factory):
+    out = tmp_path_factory.mktemp("kf") / "kf"
+    extract_keyframes(small_demos, out)
+    return out
+
+
+def test_keyframes_match_oracle_waypoints(small_demos, keyframes):
+    kf = open_keyframes(keyframes)
+    demos = DemoReader(small_demos)
+    assert kf.demos_content_id == read_manifest(small_demos)["content_id"]
+    assert kf.match.all()
+    for e in range(demos.num_episodes):
+        frames = kf.keyframes(e)
+        pose = demos.episode_frames(e, ["gripper_pose"])["gripper_pose"]
+        wps = demos.waypoint_array(e)
+        assert len(frames) == len(wps)
+        assert np.all(np.linalg.norm(pose[frames, :3] - wps[:, :3], axis=1) <= 0.01)
+
+
+def test_samples_chain_keyframes_and_augment_every_n(small_demos, keyframes):
+    kf = open_keyframes(keyframes)
+    s = kf.samples
+    for e in range(kf.num_episodes):
+        frames = kf.keyframes(e)
+        mine = s["episode"] == e
+        key = mine & (s["kind"] == KIND_KEYFRAME)
+        assert s["target"][key].tolist() == frames.tolist()
+        assert s["frame"][key].tolist() == [0, *frames[:-1].tolist()]
+        aug = mine & (s["kind"] == KIND_AUGMENTED)
+        assert np.all(s["frame"][aug] % 10 == 0)
+        for f, t in zip(s["frame"][aug], s["target"][aug]):
+            assert t == frames[frames > f][0], "an augmented frame targets the next keyframe"
+
+
+def test_episode_samples_without_augmentation():
+    pairs = episode_samples(np.array([5, 12, 20]), 21, every_n=0)
+    assert pairs == [(0, 5, 0), (5, 12, 0), (12, 20, 0)]
+
+
+def test_manifest_records_thresholds_and_input(small_demos, keyframes):
+    m = read_manifest(keyframes, kind="keyframes")
+    assert m["config"]["velocity_threshold"] == 0.1 and m["config"]["refractory_frames"] == 4
+    assert m["inputs"]["demos"] == read_manifest(small_demos)["content_id"]
+    t = m["summary"]["tasks"]["slide_block_to_color_target"]
+    assert t["match_rate"] == 1.0 and t["paper_avg_keyframes"] == 4.7
+
+
+def test_a_stricter_threshold_breaks_agreement(small_demos, tmp_path):
+    # With an impossible stop threshold only gripper changes and the last frame remain.
+    m = extract_keyframes(small_demos, tmp_path / "kf", KeyframeStageConfig(velocity_threshold=1e-9))
+    assert m["summary"]["tasks"]["slide_block_to_color_target"]["match_rate"] < 1.0
+
+
+def test_bad_input_writes_nothing(small_demos, keyframes, tmp_path):
+    with pytest.raises(ArtifactError, match="expected 'demos'"):
+        extract_keyframes(keyframes, tmp_path / "x")
+    assert not (tmp_path / "x").exists()
+    with pytest.raises(ArtifactError):
+        extract_keyframes(small_demos, tmp_path / "y", KeyframeStageConfig(velocity_threshold=-1))
+    assert not (tmp_path / "y").exists()
+    r = CliRunner().invoke(cli, ["keyframe", str(small_demos), "--out", str(keyframes)])
+    assert r.exit_code != 0 and "already exists" in r.output and len(r.output.strip().splitlines()) == 1
+    r = CliRunner().invoke(cli, ["keyframe", str(tmp_path / "missing"), "--out", str(tmp_path / "z")])
+    assert r.exit_code != 0 and not (tmp_path / "z").exists()
