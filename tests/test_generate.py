@@ -191,27 +191,21 @@ def test_config_validation():
 
 # --- the real simulator ------------------------------------------------------------------------------
 
-def _have_real_recorder() -> bool:
-    try:
-        return importlib.util.find_spec("peract_data.sim.recorder") is not None
-    except ImportError:
-        return False
-
-
-@pytest.mark.skipif(not _have_real_recorder(), reason="peract_data.sim.recorder not importable")
-def test_real_recorder_generate_round_trip(tmp_path):
-    """generate with the real PyBullet recorder: one small episode, stored bit for bit.
-    (Lead: extend with more tasks / workers=2 / a resume check once the simulator is final.)"""
+def test_real_recorder_generate_with_workers(tmp_path):
+    """generate with the real PyBullet recorder and 2 spawn workers: every stored episode is the
+    one a direct record_demo call of its seed makes, bit for bit, and passed its success check."""
     from peract_data.sim.recorder import record_demo
-    from peract_data.tasks import TASKS
 
-    task = sorted(TASKS)[0]
-    m = generate_demos(GenerateConfig(tasks=(task,), episodes=1, split="train", image_size=SIZE), tmp_path / "real",
-                       progress=False)
+    tasks = ("slide_block_to_color_target", "push_buttons")
+    m = generate_demos(GenerateConfig(tasks=tasks, episodes=1, split="train", image_size=SIZE, workers=2),
+                       tmp_path / "real", progress=False)
     r = DemoReader(tmp_path / "real")
-    ep = r.episode(0)
-    ref = record_demo(task, ep.seed, SIZE)
-    assert m["summary"]["episodes"] == 1 and m["config"]["recorder"] == "peract_data.sim.recorder:record_demo"
-    assert ep.goal == ref.goal and ep.variation == ref.variation
-    for k, v in ref.frames.items():
-        assert ep.frames[k].tobytes() == np.asarray(v, ep.frames[k].dtype).tobytes(), k
+    assert m["summary"]["episodes"] == 2 and m["config"]["recorder"] == "peract_data.sim.recorder:record_demo"
+    assert m["config"]["sim"]["grasp_assist"] is False
+    for i in range(r.num_episodes):
+        ep = r.episode(i)
+        assert ep.task == tasks[i] and ep.success
+        ref = record_demo(ep.task, ep.seed, SIZE)
+        assert ep.goal == ref.goal and ep.variation == ref.variation
+        for k, v in ref.frames.items():
+            assert ep.frames[k].tobytes() == np.asarray(v, ep.frames[k].dtype).tobytes(), k

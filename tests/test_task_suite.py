@@ -1,0 +1,45 @@
+"""The task suite as a whole: the paper's names, variation counts and templates, and the CLI list."""
+import json
+import pytest
+from click.testing import CliRunner
+
+from peract_cli.main import cli
+from peract_data.tasks import TASKS
+
+# The paper's Table (tables/task_desc.tex): variations and template words for the tasks we have.
+PAPER = {
+    "open_drawer": (3, "open the"),
+    "slide_block_to_color_target": (4, "slide the block to"),
+    "meat_off_grill": (2, "off the grill"),
+    "turn_tap": (2, "tap"),
+    "put_item_in_drawer": (3, "put the item in the"),
+    "push_buttons": (50, "push the"),
+    "stack_blocks": (60, "stack"),
+}
+
+
+def test_first_seven_tasks_with_paper_variation_counts():
+    for name, (variations, _) in PAPER.items():
+        assert name in TASKS, f"missing task {name}"
+        assert TASKS[name].num_variations == variations
+
+
+@pytest.mark.parametrize("name", sorted(PAPER))
+def test_goals_fill_the_template(name):
+    task = TASKS[name]()
+    goals = {task.goal(v) for v in range(task.num_variations)}
+    assert len(goals) == task.num_variations, "every variation has its own instruction"
+    for g in goals:
+        assert PAPER[name][1] in g
+        assert "___" not in g
+    with pytest.raises(ValueError):
+        task.goal(task.num_variations)
+
+
+def test_peract_tasks_lists_every_task():
+    r = CliRunner().invoke(cli, ["tasks", "--json"])
+    assert r.exit_code == 0
+    rows = {row["name"]: row for row in json.loads(r.output[r.output.index("["):])}
+    assert set(rows) == set(TASKS)
+    for name, (variations, _) in PAPER.items():
+        assert rows[name]["variations"] == variations
