@@ -1,0 +1,649 @@
+"""The ``voxelize`` stage: turn (input frame -> target keyframe) samples into training shards.
+
+    voxelize_demos("runs/demos", "runs/keyframes", "runs/voxels", VoxelizeConfig(voxel_size=100))
+
+For every sample of a keyframes artifact (``stages.keyframe``) this stage
+
+* reads the input frame's cameras (every camera of the demos store: rgb, depth, K, T), back-projects
+  them into one world-frame point cloud and voxelizes it over ``SCENE_BOUNDS``
+  (``peract_data.sim.world``) straight into sparse voxels (``peract_data.voxels.sparse_from_points``:
+  flat index + quantised point-mean offset + RGB, 10 bytes per occupied voxel);
+* computes the proprioception of the input frame (below);
+* takes the target action from the **target** keyframe of the same episode: its ``gripper_pose``
+  (tool point, xyz + quaternion xyzw), ``gripper_open`` and ``ignore_collisions`` (the flag of the
+  motion that reached the keyframe; the reference PerAct takes it from the input frame, a known bug)
+  and discretises it (``peract_data.actions.discretize``: voxel index, 3 Euler bins, two flags);
+* with ``augment_copies = K`` also stores K SE(3)-augmented copies of the sample
+  (``peract_data.augmentation.augment_sample`` applied to the raw point cloud *and* the target
+  pose; deterministic from ``config.seed`` and the sample id).
+
+Proprioception (4 floats, PerAct's low-dim state)
+    ``[gripper_open, finger_0, finger_1, time]`` of the input frame: ``gripper_open`` 0/1, the
+    two finger joint positions in metres (0 ... 0.04), and
+    ``time = (1 - t / (episode_length - 1)) * 2 - 1`` with ``t`` the *keyframe step* of the sample:
+    the position of its target keyframe in the episode's keyframe list (0 for the first action,
+    1 for the second, ...), i.e. the number of actions the agent has already executed when it sees
+    the input frame. ``time`` is 1 at the first action and -1 at ``t = episode_length - 1``.
+    ``episode_length`` (default 25) is the evaluation's action budget, as in the reference
+    (RLBench ``episode_length``). At evaluation use :func:`proprio_vector` with the agent's own
+    action counter so training and evaluation agree.
+
+Output: ``<out>/shards.zarr`` (layout in docs/data-format.md, "The voxels artifact") and
+``<out>/manifest.json`` (kind ``voxels``; inputs ``{"demos": id, "keyframes": id}``). Samples are
+stored in canonical order - the keyframe artifact's sample order (episodes in demos order), each
+original sample followed by its augmented copies - whatever ``workers`` is.
+"""
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from peract_data.augmentation import AugmentConfig
+from peract_data.errors import ArtifactError
+from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.storage import (
+    atomic_artifact, check_output, code_version, create_array, make_manifest, open_group, read_manifest,
+    verify_store, write_manifest,
+)
+from stages.info import register_info
+
+__all__ = [
+    "KIND", "SCHEMA_VERSION", "STORE", "FORMAT", "VoxelizeConfig", "voxelize_demos", "proprio_vector",
+    "proprio_time", "SAMPLE_COLUMNS", "VOXEL_CHUNK", "VOXEL_SHARD_CHUNKS", "format_voxelize_summary",
+]
+
+KIND = "voxels"
+SCHEMA_VERSION = 1
+STORE = "shards.zarr"
+FORMAT = "peract-voxels"
+VOXEL_CHUNK = 65536
+"""Entries (occupied voxels) per inner chunk of the ``voxels/*`` arrays."""
+VOXEL_SHARD_CHUNKS = 16
+"""Inner chunks per shard file of the ``voxels/*`` arrays (1,048,576 voxels, ~10 MB raw)."""
+ROTATION_BINS = 72
+PROPRIO_FIELDS = ("gripper_open", "finger_0", "finger_1", "time")
+
+# name -> (dtype, per-sample shape)
+SAMPLE_COLUMNS: dict[str, tuple[str, tuple[int, ...]]] = {
+    "voxel_ends": ("int64", ()),          # exclusive end of the sample's rows in voxels/*
+    "task": ("int32", ()),                # index into attrs["tasks"]
+    "variation": ("int32", ()),
+    "lang_index": ("int32", ()),          # row of language/* (the episode's goal)
+    "episode": ("int64", ()),             # episode index in the demos store
+    "frame": ("int64", ()),               # input frame, episode-local
+    "target_frame": ("int64", ()),        # target keyframe, episode-local
+    "kind": ("uint8", ()),                # 0 keyframe pair, 1 demo augmentation
+    "copy": ("int32", ()),                # 0 original, 1..K augmented copies
+    "source": ("int64", ()),              # row of the keyframe artifact's samples/* it came from
+    "keyframe_step": ("int32", ()),       # t: position of the target in the episode's keyframe list
+    "proprio": ("float32", (4,)),         # gripper_open, finger_0, finger_1, time
+    "translation": ("int32", (3,)),       # target voxel (i, j, k)
+    "rotation": ("int32", (3,)),          # target Euler bins (roll, pitch, yaw)
+    "gripper_open": ("uint8", ()),        # target gripper state, 1 = open
+    "ignore_collisions": ("uint8", ()),   # target keyframe's flag, 1 = ignore collisions
+    "target_pose": ("float64", (7,)),     # continuous target: xyz (m) + quaternion xyzw (augmented for copies)
+    "augment_matrix": ("float64", (4, 4)),  # world-frame transform applied (identity for originals)
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class VoxelizeConfig:
+    voxel_size: int = 100
+    """V: voxels per axis over SCENE_BOUNDS (100 -> 1 cm, the paper's grid). Must be a multiple of
+    ``patch_size``."""
+    augment_copies: int = 0
+    """K: SE(3)-augmented copies stored per sample besides the original (0 = none; on-the-fly
+    augmentation at training time is the alternative, see peract_data.dataset)."""
+    shard_size: int = 512
+    """Samples per chunk of the per-sample columns ``samples/*`` (random access reads whole chunks)."""
+    workers: int = 1
+    """Worker processes (spawn start method), parallel over episodes. Does not change the data."""
+    language_encoder: str = "minilm"
+    """Language encoder for the goals (``peract_data.language.get_encoder``): minilm, hash, hash:DIM,
+    clip:PATH."""
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    """Translation / yaw ranges of the stored augmented copies (Appendix E defaults)."""
+    seed: int = 0
+    """Seed of the augmented copies: copy c of sample s draws from SeedSequence([seed, s, c])."""
+    patch_size: int = 5
+    """The model's patch size; only checked (``voxel_size % patch_size == 0``)."""
+    episode_length: int = 25
+    """Action budget used to normalise the proprio time: ``(1 - t / (episode_length - 1)) * 2 - 1``."""
+
+    def validated(self) -> "VoxelizeConfig":
+        """A normalised copy; ArtifactError (one line, naming the fix) for a bad value."""
+        v = _int(self.voxel_size, "voxel size")
+        p = _int(self.patch_size, "patch size")
+        if p < 1:
+            raise ArtifactError(f"--patch-size must be >= 1, got {p}")
+        if v < 1:
+            raise ArtifactError(f"--voxel-size must be >= 1, got {v}")
+        if v % p:
+            lo, hi = (v // p) * p, (v // p + 1) * p
+            sugg = f"{lo} or {hi}" if lo else f"{hi}"
+            raise ArtifactError(f"--voxel-size {v} is not a multiple of the model's patch size {p}; use {sugg}")
+        if v > 1290:  # flat int32 index
+            raise ArtifactError(f"--voxel-size {v} is too large (at most 1290 for int32 voxel indices)")
+        k = _int(self.augment_copies, "augment copies")
+        if k < 0:
+            raise ArtifactError(f"--augment-copies must be >= 0, got {k}")
+        s = _int(self.shard_size, "shard size")
+        if s < 1:
+            raise ArtifactError(f"--shard-size must be >= 1, got {s}")
+        w = _int(self.workers, "workers")
+        if w < 1:
+            raise ArtifactError(f"--workers must be >= 1, got {w}")
+        seed = _int(self.seed, "seed")
+        if seed < 0:
+            raise ArtifactError(f"--seed must be >= 0, got {seed}")
+        el = _int(self.episode_length, "episode length")
+        if el < 2:
+            raise ArtifactError(f"episode length must be >= 2, got {el}")
+        if not isinstance(self.language_encoder, str) or not self.language_encoder.strip():
+            raise ArtifactError("--language-encoder must be a name (minilm, hash, hash:DIM or clip:PATH)")
+        aug = self.augment
+        if isinstance(aug, Mapping):
+            try:
+                aug = AugmentConfig(**aug)
+            except (TypeError, ValueError) as e:
+                raise ArtifactError(f"invalid augmentation settings: {e}") from None
+        return VoxelizeConfig(voxel_size=v, augment_copies=k, shard_size=s, workers=w,
+                              language_encoder=self.language_encoder.strip(), augment=aug, seed=seed,
+                              patch_size=p, episode_length=el)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "VoxelizeConfig":
+        names = {f.name for f in fields(cls)}
+        kw = {k: v for k, v in d.items() if k in names}
+        if isinstance(kw.get("augment"), Mapping):
+            kw["augment"] = AugmentConfig(**kw["augment"])
+        return cls(**kw)
+
+
+def _int(v: Any, name: str) -> int:
+    if isinstance(v, bool) or not hasattr(v, "__index__"):
+        raise ArtifactError(f"{name} must be an integer, got {v!r}")
+    return int(v)
+
+
+# ---------------------------------------------------------------------------------------------
+# Proprioception
+# ---------------------------------------------------------------------------------------------
+
+def proprio_time(step, episode_length: int = 25):
+    """PerAct's normalised time of keyframe step ``t``: ``(1 - t / (episode_length - 1)) * 2 - 1``."""
+    return (1.0 - np.asarray(step, np.float64) / float(episode_length - 1)) * 2.0 - 1.0
+
+
+def proprio_vector(gripper_open, finger_positions, step, episode_length: int = 25) -> np.ndarray:
+    """(4,) float32 ``[gripper_open, finger_0, finger_1, time]`` - the layout stored by this stage.
+    ``step``: actions already executed in the episode (the keyframe step)."""
+    f = np.asarray(finger_positions, np.float64).reshape(2)
+    return np.array([float(gripper_open), f[0], f[1], float(proprio_time(step, episode_length))], np.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# One episode (in-process or in a spawn worker)
+# ---------------------------------------------------------------------------------------------
+
+_READERS: dict[str, Any] = {}
+
+
+def _reader(path: str, cid: str):
+    from peract_data.demo_store import DemoReader
+
+    key = f"{path}\0{cid}"
+    r = _READERS.get(key)
+    if r is None:
+        _READERS.clear()
+        r = _READERS[key] = DemoReader(path, verify=False)
+    return r
+
+
+def _frame_cloud(cams: Mapping[str, np.ndarray], j: int, cameras: Sequence[str]):
+    """World points (P, 3) float32 and RGB (P, 3) uint8 of row j of a read_frames result."""
+    import torch
+
+    from peract_data.voxels import points_from_cameras
+
+    depth = torch.from_numpy(np.stack([cams[f"{c}_depth"][j] for c in cameras]))[None]
+    K = torch.from_numpy(np.stack([cams[f"{c}_intrinsics"][j] for c in cameras]))[None]
+    T = torch.from_numpy(np.stack([cams[f"{c}_extrinsics"][j] for c in cameras]))[None]
+    pts = points_from_cameras(depth, K, T)[0]
+    rgb = torch.from_numpy(np.ascontiguousarray(np.stack([cams[f"{c}_rgb"][j] for c in cameras]).reshape(-1, 3)))
+    return pts, rgb
+
+
+def _voxelize_episode(job: Mapping[str, Any]) -> dict:
+    """Voxelize every sample (and its augmented copies) of one episode; returns numpy arrays."""
+    from peract_data.actions import ActionSpace, discretize
+    from peract_data.augmentation import augment_sample
+    from peract_data.voxels import sparse_from_points
+
+    cfg = VoxelizeConfig.from_dict(job["config"])
+    reader = _reader(job["demos"], job["demos_id"])
+    e = int(job["episode"])
+    bounds = tuple(job["bounds"])
+    V = cfg.voxel_size
+    space = ActionSpace(bounds=bounds, voxel_size=V, rotation_bins=ROTATION_BINS)
+    lo, hi = np.asarray(bounds[:3]), np.asarray(bounds[3:])
+    source = np.asarray(job["source"], np.int64)
+    frames = np.asarray(job["frame"], np.int64)
+    targets = np.asarray(job["target"], np.int64)
+    kinds = np.asarray(job["kind"], np.uint8)
+    keyframes = np.asarray(job["keyframes"], np.int64)
+    cameras = list(reader.cameras)
+
+    low = reader.episode_frames(e, names=["gripper_open", "finger_positions", "gripper_pose", "ignore_collisions"])
+    n_frames = len(low["gripper_open"])
+    if len(frames) and (frames.min() < 0 or max(frames.max(), targets.max()) >= n_frames):
+        raise ArtifactError(f"keyframes refer to frame {int(max(frames.max(), targets.max()))} of episode {e}, "
+                            f"which has {n_frames} frames: rerun peract keyframe on these demos")
+    start = int(reader.episode_starts[e])
+    unique = np.unique(frames)
+    names = [f"{c}_{n}" for c in cameras for n in ("rgb", "depth", "intrinsics", "extrinsics")]
+    cams = reader.read_frames(start + unique, names=names)
+    row_of = {int(f): j for j, f in enumerate(unique)}
+
+    clouds: dict[int, tuple] = {}
+    original: dict[int, Any] = {}
+    n_out = len(frames) * (1 + cfg.augment_copies)
+    cols = {name: np.zeros((n_out,) + shape, dtype) for name, (dtype, shape) in SAMPLE_COLUMNS.items()
+            if name not in ("voxel_ends", "task", "variation", "lang_index", "episode")}
+    parts_index, parts_xyz, parts_rgb, counts = [], [], [], []
+    tries = gave_up = clipped = 0
+    r = 0
+    for s in range(len(frames)):
+        f, tgt = int(frames[s]), int(targets[s])
+        if f not in clouds:
+            clouds[f] = _frame_cloud(cams, row_of[f], cameras)
+            original[f] = sparse_from_points(clouds[f][0], clouds[f][1], bounds, V)
+        step = int(np.searchsorted(keyframes, tgt))  # keyframes before the target = actions already taken
+        proprio = proprio_vector(low["gripper_open"][f], low["finger_positions"][f], step, cfg.episode_length)
+        pose = np.asarray(low["gripper_pose"][tgt], np.float64)
+        g_open = int(low["gripper_open"][tgt])
+        collide = int(low["ignore_collisions"][tgt])
+        if not (np.all(pose[:3] >= lo) and np.all(pose[:3] <= hi)):
+            clipped += 1
+        for c in range(1 + cfg.augment_copies):
+            if c == 0:
+                sv, p, q, M = original[f], pose[:3], pose[3:], np.eye(4)
+            else:
+                rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, int(source[s]), c]))
+                pts, p, q, info = augment_sample(clouds[f][0], pose[:3], pose[3:], rng, cfg.augment, bounds)
+                tries += info.tries
+                gave_up += int(info.gave_up)
+                M = info.matrix
+                sv = sparse_from_points(pts, clouds[f][1], bounds, V)
+            a = discretize(p, q, g_open, collide, space)
+            cols["frame"][r], cols["target_frame"][r], cols["kind"][r] = f, tgt, kinds[s]
+            cols["copy"][r], cols["source"][r], cols["keyframe_step"][r] = c, source[s], step
+            cols["proprio"][r] = proprio
+            cols["translation"][r] = a.translation
+            cols["rotation"][r] = a.rotation
+            cols["gripper_open"][r] = a.gripper_open
+            cols["ignore_collisions"][r] = a.ignore_collisions
+            cols["target_pose"][r] = np.concatenate([p, q])
+            cols["augment_matrix"][r] = M
+            parts_index.append(sv.indices)
+            parts_xyz.append(sv.xyz)
+            parts_rgb.append(sv.rgb)
+            counts.append(len(sv))
+            r += 1
+    cat = (lambda parts, shape, dt: np.concatenate(parts) if parts else np.zeros(shape, dt))
+    return {
+        "episode": e,
+        "columns": cols,
+        "counts": np.asarray(counts, np.int64),
+        "index": cat(parts_index, (0,), np.int32),
+        "xyz": cat(parts_xyz, (0, 3), np.uint8),
+        "rgb": cat(parts_rgb, (0, 3), np.uint8),
+        "tries": tries, "gave_up": gave_up, "clipped": clipped,
+    }
+
+
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _worker_main(job: dict) -> dict:
+    return _voxelize_episode(job)
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing the ragged voxel arrays (whole shards at a time)
+# ---------------------------------------------------------------------------------------------
+
+class _RaggedWriter:
+    """Append rows to a sharded 1-D-major zarr array; every write but the last covers whole shards
+    (no read-modify-write of shard files)."""
+
+    def __init__(self, group, name: str, dtype, row_shape: tuple[int, ...], chunk: int, shard_chunks: int):
+        self.group, self.name, self.dtype, self.row_shape = group, name, np.dtype(dtype), tuple(row_shape)
+        self.chunk = int(chunk)
+        self.shard = int(chunk) * int(shard_chunks)
+        self.array = None
+        self.flushed = 0
+        self.buf: list[np.ndarray] = []
+        self.buf_len = 0
+
+    def _create(self, length: int):
+        return create_array(self.group, self.name, shape=(length,) + self.row_shape, dtype=self.dtype,
+                            chunks=(self.chunk,) + self.row_shape, shards=(self.shard,) + self.row_shape)
+
+    def append(self, rows: np.ndarray) -> None:
+        if len(rows):
+            self.buf.append(np.ascontiguousarray(rows, self.dtype))
+            self.buf_len += len(rows)
+        if self.buf_len >= self.shard:
+            self._flush(final=False)
+
+    def _flush(self, final: bool) -> None:
+        n = self.buf_len if final else (self.buf_len // self.shard) * self.shard
+        if n <= 0 and not (final and self.array is None):
+            return
+        end = self.flushed + n
+        if self.array is None:
+            self.array = self._create(end)
+        else:
+            self.array.resize((end,) + self.row_shape)
+        if n:
+            block = np.concatenate(self.buf) if len(self.buf) > 1 else self.buf[0]
+            self.array[self.flushed:end] = block[:n]
+            rest = block[n:]
+            self.buf = [rest] if len(rest) else []
+            self.buf_len = len(rest)
+        self.flushed = end
+
+    def close(self) -> int:
+        self._flush(final=True)
+        return self.flushed
+
+
+# ---------------------------------------------------------------------------------------------
+# The stage
+# ---------------------------------------------------------------------------------------------
+
+def _encoder(name: str):
+    from peract_data.language import LanguageEncoderUnavailable, get_encoder
+
+    try:
+        return get_encoder(name)
+    except LanguageEncoderUnavailable as e:
+        raise ArtifactError(f"language encoder {name!r} is unavailable: {str(e).splitlines()[0]}") from None
+    except ValueError as e:
+        raise ArtifactError(str(e).splitlines()[0]) from None
+
+
+def _jobs(demos_path: str, demos_id: str, kf, reader, config: VoxelizeConfig) -> list[dict]:
+    samples = kf.samples
+    ep = np.asarray(samples["episode"], np.int64)
+    if len(ep) and (ep.min() < 0 or ep.max() >= reader.num_episodes):
+        raise ArtifactError(f"the keyframes refer to episode {int(ep.max())} but the demos hold "
+                            f"{reader.num_episodes}: rerun peract keyframe on {demos_path}")
+    order = np.argsort(ep, kind="stable")  # keyframe artifacts list samples by episode already
+    jobs = []
+    cfg = config.to_dict()
+    bounds = list(SCENE_BOUNDS)
+    for e in np.unique(ep):
+        rows = order[ep[order] == e]
+        jobs.append({
+            "demos": demos_path, "demos_id": demos_id, "episode": int(e), "config": cfg, "bounds": bounds,
+            "source": rows.tolist(), "frame": samples["frame"][rows].tolist(),
+            "target": samples["target"][rows].tolist(), "kind": samples["kind"][rows].tolist(),
+            "keyframes": np.asarray(kf.keyframes(int(e)), np.int64).tolist(),
+        })
+    return jobs
+
+
+def _results(jobs: list[dict], config: VoxelizeConfig, progress: bool) -> Iterable[dict]:
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc="voxelize", unit="episode", disable=not progress, file=sys.stderr,
+               dynamic_ncols=True)
+    try:
+        if config.workers == 1 or len(jobs) <= 1:
+            for j in jobs:
+                yield _voxelize_episode(j)
+                bar.update()
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")  # fork after PyBullet/Blosc/torch initialisation can deadlock
+            pool = ctx.Pool(processes=min(config.workers, len(jobs)), initializer=_worker_init)
+            try:
+                for res in pool.imap(_worker_main, jobs, chunksize=1):  # ordered: canonical output
+                    yield res
+                    bar.update()
+                pool.close()
+            except BaseException:
+                pool.terminate()
+                raise
+            finally:
+                pool.join()
+    finally:
+        bar.close()
+
+
+def _disk_bytes(path: Path) -> int:
+    total = 0
+    for root, _, files in os.walk(path):
+        for f in files:
+            try:
+                total += os.path.getsize(os.path.join(root, f))
+            except OSError:
+                pass
+    return total
+
+
+def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: str | os.PathLike,
+                   config: VoxelizeConfig = VoxelizeConfig(), *, overwrite: bool = False,
+                   progress: bool = False) -> dict:
+    """Voxelize every sample of ``keyframes`` (extracted from ``demos``) into a voxels artifact at
+    ``out``; returns its manifest. Every check happens before anything is written."""
+    from peract_data.demo_store import DemoReader
+    from stages.keyframe import open_keyframes
+
+    config = config.validated()
+    demos_manifest = read_manifest(demos, kind="demos")
+    kf_manifest = read_manifest(keyframes, kind="keyframes")
+    reader = DemoReader(demos)
+    if reader.num_episodes == 0:
+        raise ArtifactError(f"{demos} holds no episodes; generate some demos first")
+    if kf_manifest["inputs"].get("demos") != demos_manifest["content_id"]:
+        raise ArtifactError(f"keyframes {keyframes} were extracted from other demos: rerun peract keyframe on "
+                            f"{demos} (the keyframes come from demos {kf_manifest['inputs'].get('demos')}, "
+                            f"{demos} is {demos_manifest['content_id']})")
+    kf = open_keyframes(keyframes)
+    if kf.demos_content_id != demos_manifest["content_id"]:  # pragma: no cover - same field as above
+        raise ArtifactError(f"keyframes {keyframes} were extracted from other demos: rerun peract keyframe on {demos}")
+    if len(kf.samples["episode"]) == 0:
+        raise ArtifactError(f"keyframes {keyframes} list no samples; rerun peract keyframe on {demos}")
+    out_path = check_output(out, overwrite=overwrite)
+    demos_path = str(Path(os.path.abspath(os.fspath(demos))))
+    jobs = _jobs(demos_path, demos_manifest["content_id"], kf, reader, config)
+    encoder = _encoder(config.language_encoder)
+
+    from peract_data.language import encode_unique
+
+    goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals), encoder)
+    V = config.voxel_size
+    resolved = config.to_dict()
+    resolved.update({"scene_bounds": list(SCENE_BOUNDS), "cameras": list(reader.cameras),
+                     "rotation_bins": ROTATION_BINS, "language_dim": int(encoder.dim),
+                     "proprio": list(PROPRIO_FIELDS)})
+    identity = {k: v for k, v in resolved.items() if k != "workers"}
+    version = code_version()
+    inputs = {"demos": demos_manifest["content_id"], "keyframes": kf_manifest["content_id"]}
+    task_index = np.asarray(reader.meta["task_index"], np.int32)
+    variation = np.asarray(reader.meta["variation"], np.int32)
+
+    with atomic_artifact(out_path, overwrite=overwrite) as tmp:
+        store = Path(tmp) / STORE
+        g = open_group(store, "w-")
+        vg = g.create_group("voxels")
+        writers = {
+            "index": _RaggedWriter(vg, "index", np.int32, (), VOXEL_CHUNK, VOXEL_SHARD_CHUNKS),
+            "xyz": _RaggedWriter(vg, "xyz", np.uint8, (3,), VOXEL_CHUNK, VOXEL_SHARD_CHUNKS),
+            "rgb": _RaggedWriter(vg, "rgb", np.uint8, (3,), VOXEL_CHUNK, VOXEL_SHARD_CHUNKS),
+        }
+        cols: dict[str, list[np.ndarray]] = {name: [] for name in SAMPLE_COLUMNS}
+        tries = gave_up = clipped = 0
+        total = 0
+        for res in _results(jobs, config, progress):
+            e = int(res["episode"])
+            n = len(res["counts"])
+            for name, arr in res["columns"].items():
+                cols[name].append(arr)
+            cols["voxel_ends"].append(total + np.cumsum(res["counts"]))
+            total += int(res["counts"].sum())
+            cols["task"].append(np.full(n, task_index[e], np.int32))
+            cols["variation"].append(np.full(n, variation[e], np.int32))
+            cols["lang_index"].append(np.full(n, goal_index[e], np.int32))
+            cols["episode"].append(np.full(n, e, np.int64))
+            for name in ("index", "xyz", "rgb"):
+                writers[name].append(res[name])
+            tries += res["tries"]
+            gave_up += res["gave_up"]
+            clipped += res["clipped"]
+        n_vox = {name: w.close() for name, w in writers.items()}
+        assert len(set(n_vox.values())) == 1 and n_vox["index"] == total
+        columns = {name: (np.concatenate(parts).astype(SAMPLE_COLUMNS[name][0], copy=False) if parts else
+                          np.zeros((0,) + SAMPLE_COLUMNS[name][1], SAMPLE_COLUMNS[name][0]))
+                   for name, parts in cols.items()}
+        S = len(columns["voxel_ends"])
+        sg = g.create_group("samples")
+        for name, arr in columns.items():
+            a = create_array(sg, name, shape=arr.shape, dtype=arr.dtype,
+                             chunks=(max(1, min(config.shard_size, S)),) + arr.shape[1:])
+            if S:
+                a[...] = arr
+        lg = g.create_group("language")
+        G = len(goals)
+        for name, arr in (("tokens", tokens.astype(np.float32)), ("mask", mask.astype(bool)),
+                          ("pooled", pooled.astype(np.float32))):
+            a = create_array(lg, name, shape=arr.shape, dtype=arr.dtype, chunks=(max(G, 1),) + arr.shape[1:])
+            if G:
+                a[...] = arr
+        counts = np.diff(np.concatenate([[0], columns["voxel_ends"]]))
+        g.update_attributes({
+            "format": FORMAT, "schema_version": SCHEMA_VERSION, "voxel_size": V,
+            "scene_bounds": list(SCENE_BOUNDS), "tasks": list(reader.tasks), "cameras": list(reader.cameras),
+            "goals": list(goals), "language_encoder": encoder.name, "language_dim": int(encoder.dim),
+            "max_tokens": int(encoder.max_tokens), "rotation_bins": ROTATION_BINS,
+            "proprio": list(PROPRIO_FIELDS), "episode_length": config.episode_length,
+            "num_samples": S, "num_voxels": total, "voxel_chunk": VOXEL_CHUNK,
+            "voxel_shard": VOXEL_CHUNK * VOXEL_SHARD_CHUNKS, "shard_size": config.shard_size,
+            "augment_copies": config.augment_copies,
+        })
+        verify_store(store)
+        summary = _summary(columns, counts, reader, config, _disk_bytes(store), tries, gave_up, clipped)
+        manifest = make_manifest(KIND, resolved, schema_version=SCHEMA_VERSION, inputs=inputs,
+                                 summary=summary, identity=identity, version=version)
+        write_manifest(tmp, manifest)
+    return manifest
+
+
+def _summary(columns: dict, counts: np.ndarray, reader, config: VoxelizeConfig, store_bytes: int,
+             tries: int, gave_up: int, clipped: int) -> dict:
+    V = config.voxel_size
+    S = len(counts)
+    per_task: dict[str, dict] = {}
+    for t_i, task in enumerate(reader.tasks):
+        sel = columns["task"] == t_i
+        orig = sel & (columns["copy"] == 0)
+        per_task[task] = {
+            "samples": int(sel.sum()),
+            "keyframe_pairs": int((orig & (columns["kind"] == 0)).sum()),
+            "demo_augmented": int((orig & (columns["kind"] == 1)).sum()),
+            "augmented_copies": int((sel & (columns["copy"] > 0)).sum()),
+            "episodes": int(len(np.unique(columns["episode"][sel]))),
+        }
+    occ = counts / float(V ** 3) if S else np.zeros(0)
+    n_copies = int((columns["copy"] > 0).sum())
+    return {
+        "samples": S,
+        "original_samples": S - n_copies,
+        "voxels": int(counts.sum()),
+        "voxel_size": V,
+        "bytes_per_sample": round(store_bytes / S, 1) if S else 0,
+        "sparse_bytes_per_sample": round(10.0 * counts.sum() / S, 1) if S else 0,
+        "dense_bytes_per_sample": 4 * 10 * V ** 3,
+        "store_bytes": store_bytes,
+        "occupancy": {"mean": round(float(occ.mean()), 6) if S else 0.0,
+                      "min": round(float(occ.min()), 6) if S else 0.0,
+                      "max": round(float(occ.max()), 6) if S else 0.0,
+                      "voxels_per_sample": round(float(counts.mean()), 1) if S else 0.0},
+        "augmentation": {"copies": config.augment_copies, "augmented_samples": n_copies, "draws": int(tries),
+                         "mean_draws": round(tries / n_copies, 3) if n_copies else 0.0, "gave_up": int(gave_up)},
+        "targets_outside_bounds": int(clipped),
+        "tasks": per_task,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Reporting and `peract info`
+# ---------------------------------------------------------------------------------------------
+
+def format_voxelize_summary(manifest: dict, out: str | os.PathLike | None = None) -> str:
+    s = manifest["summary"]
+    head = f"wrote {s['samples']} samples" + (f" to {out}" if out is not None else "")
+    lines = [f"{head} (voxels {s['voxel_size']}^3, content id {manifest['content_id']})",
+             f"bytes/sample on disk: {s['bytes_per_sample']:.0f} (dense float32 grid: {s['dense_bytes_per_sample']})  "
+             f"occupancy: {100 * s['occupancy']['mean']:.2f} %  ({s['occupancy']['voxels_per_sample']:.0f} voxels/sample)"]
+    a = s["augmentation"]
+    if a["copies"]:
+        lines.append(f"augmented copies: {a['augmented_samples']}  draws: {a['draws']}  gave up: {a['gave_up']}")
+    width = max([4] + [len(t) for t in s["tasks"]])
+    lines.append(f"{'task':<{width}}  {'samples':>7}  {'pairs':>5}  {'demo-aug':>8}  {'copies':>6}")
+    for t, d in s["tasks"].items():
+        lines.append(f"{t:<{width}}  {d['samples']:>7}  {d['keyframe_pairs']:>5}  {d['demo_augmented']:>8}  "
+                     f"{d['augmented_copies']:>6}")
+    return "\n".join(lines)
+
+
+def _voxels_info(path: Path, manifest: dict, verify: bool) -> dict:
+    store = path / STORE
+    verify_store(store, deep=verify)
+    g = open_group(store, "r")
+    attrs = dict(g.attrs)
+    s = manifest["summary"]
+    return {
+        "samples": s["samples"], "voxel_size": attrs.get("voxel_size"), "tasks": s["tasks"],
+        "goals": attrs.get("goals", []), "language_encoder": attrs.get("language_encoder"),
+        "language_dim": attrs.get("language_dim"), "scene_bounds": attrs.get("scene_bounds"),
+        "bytes_per_sample": s["bytes_per_sample"], "dense_bytes_per_sample": s["dense_bytes_per_sample"],
+        "occupancy": s["occupancy"], "augmentation": s["augmentation"],
+        "verified": "all chunks decoded, checksums ok" if verify else "chunk files present",
+    }
+
+
+def _voxels_text(d: dict) -> list[str]:
+    lines = [f"samples: {d['samples']}  voxels: {d['voxel_size']}^3  language: {d['language_encoder']} "
+             f"({d['language_dim']}-d, {len(d['goals'])} goals)",
+             f"bytes/sample: {d['bytes_per_sample']:.0f} on disk vs {d['dense_bytes_per_sample']} dense  "
+             f"occupancy: {100 * d['occupancy']['mean']:.2f} %",
+             f"check: {d['verified']}"]
+    width = max([4] + [len(t) for t in d["tasks"]])
+    lines.append(f"{'task':<{width}}  {'samples':>7}  {'pairs':>5}  {'demo-aug':>8}  {'copies':>6}")
+    for t, td in d["tasks"].items():
+        lines.append(f"{t:<{width}}  {td['samples']:>7}  {td['keyframe_pairs']:>5}  {td['demo_augmented']:>8}  "
+                     f"{td['augmented_copies']:>6}")
+    return lines
+
+
+register_info(KIND, _voxels_text)(_voxels_info)
