@@ -125,6 +125,38 @@ def keyframe(demos, out, velocity_threshold, refractory_frames, every_n, overwri
     click.echo(format_keyframe_summary(manifest))
 
 
+@cli.command("train")
+@click.argument("shards", type=click.Path())
+@click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Run folder.")
+@click.option("--preset", default="cpu", show_default=True, help="Model preset: smoke, cpu, paper, reference.")
+@click.option("--iterations", type=int, default=2000, show_default=True, help="Total optimiser steps.")
+@click.option("--batch-size", type=int, default=4, show_default=True, help="Samples per step (per process).")
+@click.option("--lr", type=float, default=5e-4, show_default=True, help="LAMB learning rate.")
+@click.option("--checkpoint-every", type=int, default=500, show_default=True, help="Steps between checkpoints.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--augment/--no-augment", default=True, show_default=True, help="On-the-fly SE(3) augmentation.")
+@click.option("--no-language", is_flag=True, help="Zero the language features (the w/o-language ablation).")
+@click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU.")
+@click.option("--threads", type=int, default=0, help="torch threads (0 = torch's default).")
+@click.option("--resume", is_flag=True, help="Continue from RUN/checkpoints/last, bit for bit.")
+@click.option("--overwrite", is_flag=True, help="Discard the run's checkpoints and metrics and start over.")
+@click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
+def train_command(shards, out, preset, iterations, batch_size, lr, checkpoint_every, seed, augment, no_language,
+                  bf16, threads, resume, overwrite, progress) -> None:
+    """Train the PerAct agent on a voxels artifact (DDP: launch with torchrun)."""
+    from stages.train import TrainConfig, train  # noqa: PLC0415
+
+    try:
+        row = train(shards, out, TrainConfig(preset=preset, iterations=iterations, batch_size=batch_size, lr=lr,
+                                             checkpoint_every=checkpoint_every, seed=seed, augment=augment,
+                                             no_language=no_language, bf16=bf16, threads=threads),
+                    resume=resume, overwrite=overwrite, progress=progress)
+    except ArtifactError as e:
+        raise _fail(e) from None
+    if row:
+        click.echo(f"step {row['step']}: loss {row['loss']:.4f}, translation within 1 voxel {row['acc_trans_1vox']:.2f}")
+
+
 @cli.command()
 @click.option("--preset", default="default", show_default=True, help="A preset in stages/presets/.")
 @click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Folder for all artifacts.")
@@ -139,6 +171,76 @@ def pipeline(preset, out, progress) -> None:
         raise _fail(e) from None
     for stage, seconds in timings.items():
         click.echo(f"{stage:12s} {seconds:8.1f} s")
+
+
+@cli.command()
+@click.argument("demos", type=click.Path())
+@click.argument("keyframes", type=click.Path())
+@click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Output artifact folder.")
+@click.option("--voxel-size", "voxel_size", type=int, default=100, show_default=True,
+              help="Voxels per axis over the scene bounds (a multiple of --patch-size).")
+@click.option("--augment-copies", "augment_copies", type=int, default=0, show_default=True,
+              help="SE(3)-augmented copies stored per sample.")
+@click.option("--shard-size", "shard_size", type=int, default=512, show_default=True,
+              help="Samples per chunk of the per-sample columns.")
+@click.option("--workers", type=int, default=1, show_default=True, help="Worker processes (spawn), over episodes.")
+@click.option("--language-encoder", "language_encoder", default="minilm", show_default=True,
+              help="minilm, hash, hash:DIM or clip:PATH.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the augmented copies.")
+@click.option("--patch-size", "patch_size", type=int, default=5, show_default=True,
+              help="The model's patch size (checked against --voxel-size).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing --out (only once the new one is complete).")
+@click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
+def voxelize(demos, keyframes, out, voxel_size, augment_copies, shard_size, workers, language_encoder, seed,
+             patch_size, overwrite, progress) -> None:
+    """Voxelize the keyframe samples of DEMOS (KEYFRAMES from `peract keyframe`) into training shards."""
+    from stages.voxelize import VoxelizeConfig, format_voxelize_summary, voxelize_demos  # noqa: PLC0415
+
+    try:
+        config = VoxelizeConfig(voxel_size=voxel_size, augment_copies=augment_copies, shard_size=shard_size,
+                                workers=workers, language_encoder=language_encoder, seed=seed,
+                                patch_size=patch_size)
+        manifest = voxelize_demos(demos, keyframes, out, config, overwrite=overwrite, progress=progress)
+    except ArtifactError as e:
+        raise _fail(e) from None
+    click.echo(format_voxelize_summary(manifest, out))
+
+
+@cli.command()
+@click.argument("artifact", metavar="DEMOS|SHARDS", type=click.Path())
+@click.option("--episode", type=int, default=0, show_default=True,
+              help="Demos: episode to show (counted among --task's episodes when given).")
+@click.option("--task", default=None, help="Demos: pick the episode among this task's episodes.")
+@click.option("--keyframes", type=click.Path(), default=None,
+              help="Demos: their keyframes artifact (`peract keyframe`), to mark keyframes and the next target.")
+@click.option("--sample", type=int, default=None, help="Shards (`peract voxelize` output): sample to show [0].")
+@click.option("--augmented", is_flag=True, help="Shards: apply the training-time SE(3) augmentation first.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Shards: seed of --augmented.")
+@click.option("--save", type=click.Path(dir_okay=False), default=None,
+              help="Write the recording to this .rrd file (default without --spawn/--connect: "
+                   "<demos>-<task>-ep<i>.rrd or <shards>-sample<i>.rrd in the current folder).")
+@click.option("--spawn", is_flag=True, help="Start a Rerun viewer and stream to it (needs a display).")
+@click.option("--connect", metavar="ADDR", default=None,
+              help="Stream to a running Rerun viewer: host:port or rerun+http://host:port/proxy.")
+@click.option("--images/--no-images", default=True, show_default=True,
+              help="Demos: log the camera images (most of the file).")
+@click.option("--points/--no-points", default=True, show_default=True, help="Demos: log the fused point cloud.")
+@click.option("--point-stride", "point_stride", type=int, default=1, show_default=True,
+              help="Demos: keep every n-th pixel per image axis in the point cloud.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing .rrd file.")
+def view(artifact, episode, task, keyframes, sample, augmented, seed, save, spawn, connect, images, points,
+         point_stride, overwrite) -> None:
+    """Show a demo episode (cameras, fused point cloud, gripper, trajectory, keyframes) or a training
+    sample (voxels, target) in Rerun; by default writes an .rrd file to open with `rerun FILE`."""
+    from stages.view import ViewConfig, format_view_summary, view_artifact  # noqa: PLC0415
+
+    try:
+        config = ViewConfig(episode=episode, task=task, images=images, points=points, point_stride=point_stride)
+        summary = view_artifact(artifact, sample=sample, augmented=augmented, seed=seed, keyframes=keyframes,
+                                config=config, save=save, spawn=spawn, connect=connect, overwrite=overwrite)
+    except ArtifactError as e:
+        raise _fail(e) from None
+    click.echo(format_view_summary(summary))
 
 
 def main() -> None:  # pragma: no cover

@@ -16,9 +16,11 @@ import pybullet as p
 import pybullet_data
 
 # The 1 m^3 workspace box in the world (= robot base) frame: x, y, z min then x, y, z max, metres.
-# It covers the table top in front of the robot from 5 cm below its surface; the voxel grid of
-# later stages covers exactly this box (100^3 voxels of 1 cm at the paper's resolution).
-SCENE_BOUNDS = (-0.05, -0.5, -0.05, 0.95, 0.5, 0.95)
+# It covers the table top in front of the robot from 15 cm below its surface (so that the ±12.5 cm
+# z augmentation keeps the table in the grid; RLBench's bounds also leave ~15 cm), up to 85 cm
+# above it. The voxel grid of later stages covers exactly this box (100^3 voxels of 1 cm at the
+# paper's resolution).
+SCENE_BOUNDS = (-0.05, -0.5, -0.15, 0.95, 0.5, 0.85)
 
 ARM_JOINTS = tuple(range(7))
 FINGER_JOINTS = (9, 10)

@@ -1,0 +1,174 @@
+"""PerAct's behaviour-cloning loss and its metrics (pure functions).
+
+The loss is the paper's sum of cross-entropies (§3.4):
+
+    L = w_trans * CE(Q_trans over all N^3 voxels, target voxel)
+      + w_rot   * sum over the 3 Euler axes of CE(Q_rot[axis] over rotation_bins, target bin)
+      + w_grip  * CE(Q_grip, gripper open)      + w_collide * CE(Q_collide, ignore collisions)
+
+with all weights 1 by default (the reference). Each cross-entropy is averaged over the batch.
+With uniform logits the loss is ``log(N^3) + 3 log(bins) + log(2) + log(2)``.
+
+Conventions
+-----------
+``outputs`` is the dict returned by :class:`peract_model.perceiver.PerceiverActor`:
+``trans`` (B, 1, N, N, N) or (B, N, N, N), ``rot`` (B, 3, bins), ``grip`` (B, 2), ``collide`` (B, 2).
+
+``targets`` is a dict of int tensors:
+
+* ``trans_index`` (B, 3): voxel (i, j, k) with i along x — the grid convention of
+  ``peract_data.voxels`` (``grid[:, i, j, k]``, flat index ``(i * N + j) * N + k``); or
+  ``trans_flat`` (B,): that flat index. One of the two is required.
+* ``rot_bins`` (B, 3): Euler bins (roll, pitch, yaw) as ``peract_data.actions``.
+* ``grip`` (B,): 1 = open (``DiscreteAction.gripper_open``).
+* ``collide`` (B,): 1 = ignore collisions (``DiscreteAction.ignore_collisions``), taken from the
+  *target* keyframe.
+
+Logits are cast to float32 before the softmax (safe under bf16 autocast).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    trans: float = 1.0
+    rot: float = 1.0
+    grip: float = 1.0
+    collide: float = 1.0
+
+
+# ----------------------------------------------------------------------------------------------
+# Index helpers
+# ----------------------------------------------------------------------------------------------
+
+def flat_voxel_index(index: torch.Tensor, voxel_size: int) -> torch.Tensor:
+    """(..., 3) voxel indices (i, j, k) -> (...) flat C-order index ``(i * N + j) * N + k``."""
+    index = index.long()
+    return (index[..., 0] * voxel_size + index[..., 1]) * voxel_size + index[..., 2]
+
+
+def unflatten_voxel_index(flat: torch.Tensor, voxel_size: int) -> torch.Tensor:
+    """Inverse of :func:`flat_voxel_index`: (...) -> (..., 3)."""
+    flat = flat.long()
+    n = voxel_size
+    return torch.stack([flat // (n * n), (flat // n) % n, flat % n], dim=-1)
+
+
+def _trans_logits(trans: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """(B, 1, N, N, N) or (B, N, N, N) -> ((B, N^3) float32, N)."""
+    if trans.dim() == 5:
+        if trans.shape[1] != 1:
+            raise ValueError(f"translation Q must have one channel, got {tuple(trans.shape)}")
+        trans = trans[:, 0]
+    if trans.dim() != 4 or not (trans.shape[1] == trans.shape[2] == trans.shape[3]):
+        raise ValueError(f"translation Q must be (B, 1, N, N, N) or (B, N, N, N), got {tuple(trans.shape)}")
+    n = trans.shape[-1]
+    return trans.reshape(trans.shape[0], -1).float(), n
+
+
+def _target_flat(targets: dict, n: int) -> torch.Tensor:
+    if "trans_flat" in targets:
+        return targets["trans_flat"].long().reshape(-1)
+    if "trans_index" in targets:
+        idx = targets["trans_index"].long()
+        if idx.shape[-1] != 3:
+            raise ValueError(f"trans_index must be (B, 3), got {tuple(idx.shape)}")
+        if (idx < 0).any() or (idx >= n).any():
+            raise ValueError(f"trans_index out of range [0, {n})")
+        return flat_voxel_index(idx, n)
+    raise KeyError("targets need 'trans_index' (B, 3) or 'trans_flat' (B,)")
+
+
+# ----------------------------------------------------------------------------------------------
+# Losses
+# ----------------------------------------------------------------------------------------------
+
+def translation_loss(trans: torch.Tensor, target_flat: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy over all N^3 voxels, mean over the batch."""
+    logits, _ = _trans_logits(trans)
+    return F.cross_entropy(logits, target_flat.long())
+
+
+def rotation_loss(rot: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
+    """Sum over the 3 axes of the per-axis cross-entropy (each a mean over the batch)."""
+    rot = rot.float()
+    b, axes, nb = rot.shape
+    # mean over (batch, axis) times the number of axes = sum over axes of the batch means
+    return F.cross_entropy(rot.reshape(b * axes, nb), bins.long().reshape(b * axes)) * axes
+
+
+def peract_loss(outputs: dict, targets: dict, weights: LossWeights = LossWeights(),
+                with_metrics: bool = True) -> dict[str, torch.Tensor]:
+    """Total loss, per-head losses and (with ``with_metrics``) detached accuracies.
+
+    Returns ``loss`` (the weighted total, with grad), ``loss_trans``, ``loss_rot``, ``loss_grip``,
+    ``loss_collide`` (with grad, unweighted) and the metrics of :func:`metrics`.
+    """
+    logits, n = _trans_logits(outputs["trans"])
+    tflat = _target_flat(targets, n)
+    l_trans = F.cross_entropy(logits, tflat)
+    l_rot = rotation_loss(outputs["rot"], targets["rot_bins"])
+    l_grip = F.cross_entropy(outputs["grip"].float(), targets["grip"].long().reshape(-1))
+    l_coll = F.cross_entropy(outputs["collide"].float(), targets["collide"].long().reshape(-1))
+    total = weights.trans * l_trans + weights.rot * l_rot + weights.grip * l_grip + weights.collide * l_coll
+    out = {"loss": total, "loss_trans": l_trans, "loss_rot": l_rot, "loss_grip": l_grip,
+           "loss_collide": l_coll}
+    if with_metrics:
+        out.update(metrics(outputs, targets))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Metrics
+# ----------------------------------------------------------------------------------------------
+
+@torch.no_grad()
+def metrics(outputs: dict, targets: dict) -> dict[str, torch.Tensor]:
+    """Accuracies (0-dim float tensors, means over the batch):
+
+    ``acc_trans`` exact voxel; ``acc_trans_1vox`` within one voxel in each axis (Chebyshev
+    distance <= 1); ``trans_err_vox`` mean Euclidean distance in voxels of the argmax;
+    ``acc_rot_{x,y,z}`` exact bin per axis; ``acc_rot_{x,y,z}_1bin`` within one bin, cyclic
+    (bin 0 and bin bins-1 are neighbours); ``acc_rot`` all three axes exact; ``acc_grip``,
+    ``acc_collide``.
+    """
+    logits, n = _trans_logits(outputs["trans"])
+    tflat = _target_flat(targets, n)
+    pred = unflatten_voxel_index(logits.argmax(dim=1), n)
+    tgt = unflatten_voxel_index(tflat, n)
+    diff = (pred - tgt).abs()
+    out = {
+        "acc_trans": (diff.amax(dim=-1) == 0).float().mean(),
+        "acc_trans_1vox": (diff.amax(dim=-1) <= 1).float().mean(),
+        "trans_err_vox": diff.float().norm(dim=-1).mean(),
+    }
+    rot = outputs["rot"]
+    nb = rot.shape[-1]
+    rbins = targets["rot_bins"].long().reshape(-1, 3)
+    rpred = rot.argmax(dim=-1)
+    d = (rpred - rbins).abs() % nb
+    d = torch.minimum(d, nb - d)
+    for a, name in enumerate("xyz"):
+        out[f"acc_rot_{name}"] = (d[:, a] == 0).float().mean()
+        out[f"acc_rot_{name}_1bin"] = (d[:, a] <= 1).float().mean()
+    out["acc_rot"] = (d.amax(dim=-1) == 0).float().mean()
+    out["acc_grip"] = (outputs["grip"].argmax(-1) == targets["grip"].long().reshape(-1)).float().mean()
+    out["acc_collide"] = (outputs["collide"].argmax(-1) == targets["collide"].long().reshape(-1)).float().mean()
+    return out
+
+
+def uniform_loss_value(voxel_size: int, rotation_bins: int = 72, grip_classes: int = 2,
+                       collide_classes: int = 2) -> float:
+    """The loss of uniform logits: log(N^3) + 3 log(bins) + log(grip) + log(collide)."""
+    import math
+    return (3 * math.log(voxel_size) + 3 * math.log(rotation_bins) + math.log(grip_classes)
+            + math.log(collide_classes))
+
+
+__all__ = ["LossWeights", "peract_loss", "metrics", "translation_loss", "rotation_loss",
+           "flat_voxel_index", "unflatten_voxel_index", "uniform_loss_value"]

@@ -1,0 +1,478 @@
+"""PerAct's Perceiver-Actor network (Shridhar et al. 2022, §3.3 and Appendix B).
+
+Data flow (``C = voxel_channels`` = 64, ``P = patch_size`` = 5, ``G = voxel_size / P``, ``D = 2C``)::
+
+    voxels (B, 10, N, N, N) --1x1x1 conv + ReLU--> d0 (B, C, N, N, N) ------------------ skip --+
+        --conv kernel = stride = P + ReLU--> (B, C, G, G, G) -> G^3 tokens of C               |
+    proprio (B, 4) --linear + ReLU--> (B, C), tiled over the G^3 patch tokens, concatenated    |
+        -> voxel tokens (B, G^3, D) + learned voxel positional embedding                       |
+    language (B, L, lang_dim) --linear--> (B, L, D) + learned language positional embedding    |
+    input sequence = [language ; voxel]  (B, L + G^3, D), language padding masked out          |
+                                                                                               |
+    PerceiverIO                                                                                |
+        latents (num_latents, latent_dim) --cross-attn + MLP (keys: input sequence)-->         |
+        num_layers x [self-attn + MLP] on the latents                                          |
+        voxel tokens --cross-attn + MLP (keys: latents)--> (B, G^3, D) = patch features        |
+                                                                                               |
+    decoder                                                                                    |
+        patch features (B, D, G, G, G) --conv (decoder_patch_kernel) + ReLU--> (B, C, G, G, G) |
+        --trilinear upsampling x P--> (B, C, N, N, N)                                          |
+        --conv (decoder_kernel, full resolution) + ReLU--> u0 (B, C, N, N, N)                  |
+        concat [d0, u0] (B, 2C, N, N, N) <---------------------------------------------------+
+        --conv (fuse_kernel) + ReLU--> u (B, C, N, N, N)  = per-voxel features
+
+    heads
+        translation: conv (trans_kernel) u -> Q_trans (B, 1, N, N, N)
+        global: max-pool of u over the grid (C)  [+ max-pool of the patch features (D) when
+                head_pool = "voxel+patch"]  -> (optional MLP of head_hidden, ReLU) ->
+                independent linear layers: rotation (3 x rotation_bins), gripper (2), collide (2)
+
+Every block of the transformer is pre-LayerNorm with a residual connection; the MLPs are GEGLU
+(as in the reference, which follows lucidrains' perceiver-pytorch). Attention is
+``torch.nn.functional.scaled_dot_product_attention`` with a boolean mask (True = attend).
+
+Deviations from the reference implementation (peract ``perceiver_lang_io.py``), all deliberate:
+
+* Learned positional embeddings for both the voxel tokens and the language tokens (the reference
+  added them to the voxel grid only, a bug its author notes in the code).
+* Language padding is masked out of the encoder cross-attention (the reference passes no mask,
+  so the zero-padded CLIP positions take part in attention).
+* The output cross-attention queries only the voxel tokens (the reference queries language and
+  voxel tokens and then crops the language part away: same result, less compute) and has a
+  residual connection plus an MLP like every other block (the reference's has neither).
+* Global heads: the paper's text max-pools the decoded voxel features and applies three
+  independent linear layers. The reference concatenates spatial-softmax keypoints and max-pools of
+  three feature maps and runs a 2-layer MLP. Here: max-pool of the decoded voxel features, plus by
+  default (``head_pool="voxel+patch"``) the max-pool of the Perceiver's patch output features,
+  one hidden layer (``head_hidden``, 0 = none) and three independent linear layers.
+* Convolutions use zero padding (the reference uses replicate padding, an extra copy of every
+  full-resolution tensor on CPU).
+* The decoder's full-resolution convolution kernel is configurable (``decoder_kernel``): the
+  reference uses a kernel-5 conv after the upsampling and kernel-3 convs for the fusion and the
+  translation head; at 100^3 those two dense full-resolution convs are ~87 % of its compute. The
+  paper's text says 1x1x1 for the fusion and the translation head. See ``presets.py``.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+HEAD_POOLS = ("voxel", "voxel+patch")
+
+
+@dataclass(frozen=True)
+class PerceiverConfig:
+    """Architecture of :class:`PerceiverActor`. Defaults are the paper's (``presets.MODEL_PRESETS``)."""
+
+    voxel_size: int = 100
+    """N: voxels per side of the input grid (N^3 translation classes). Must divide by ``patch_size``."""
+    in_channels: int = 10
+    """Channels of the voxel grid (mean xyz, mean RGB, occupancy, normalised index)."""
+    proprio_dim: int = 4
+    """Proprioception: gripper open, two finger positions, normalised timestep."""
+    patch_size: int = 5
+    """Kernel and stride of the patchify conv; (N / patch_size)^3 voxel tokens."""
+    voxel_channels: int = 64
+    """C: channels of the 1x1x1 voxel encoding, of the patch features, of the proprio features and
+    of the decoded per-voxel features. Input tokens have 2C channels (patch + proprio)."""
+    num_latents: int = 2048
+    """Number of learned Perceiver latents."""
+    latent_dim: int = 512
+    """Width of each latent."""
+    num_layers: int = 6
+    """Self-attention layers on the latents."""
+    num_heads: int = 8
+    """Heads of the latent self-attention."""
+    head_dim: int = 64
+    """Width of each self-attention head (inner width num_heads * head_dim)."""
+    cross_heads: int = 1
+    """Heads of the input and output cross-attentions (reference: 1)."""
+    cross_head_dim: int = 64
+    """Width of each cross-attention head (reference: 64)."""
+    ff_mult: int = 4
+    """Hidden width of the GEGLU MLPs = ff_mult * block width."""
+    lang_dim: int = 512
+    """Width of the language token features: 512 CLIP, 384 MiniLM, 64 the test hash encoder."""
+    lang_tokens: int = 77
+    """Maximum number of language tokens (size of the language positional embedding)."""
+    rotation_bins: int = 72
+    """Bins per Euler axis (72 = 5 degrees)."""
+    grip_classes: int = 2
+    collide_classes: int = 2
+    dropout: float = 0.1
+    """Attention-probability dropout of the encoder cross-attention and of the latent
+    self-attention (paper / reference 0.1). The output cross-attention has none (reference 0)."""
+    decoder_patch_kernel: int = 5
+    """Kernel of the conv on the patch grid before upsampling, 2C -> C (reference 5)."""
+    decoder_kernel: int = 5
+    """Kernel of the conv at full resolution after upsampling, C -> C: 5 as the reference,
+    3 cheaper, 1 the light decoder, 0 none (the upsampled features go to the fusion conv)."""
+    fuse_kernel: int = 1
+    """Kernel of the conv fusing [skip, decoded] 2C -> C at full resolution (paper text 1,
+    reference 3)."""
+    trans_kernel: int = 1
+    """Kernel of the translation head C -> 1 (paper text 1, reference 3)."""
+    head_pool: str = "voxel+patch"
+    """Features max-pooled for the rotation / gripper / collide heads: "voxel" (the decoded
+    per-voxel features, C, as in the paper's text) or "voxel+patch" (plus the Perceiver's patch
+    output features, C + 2C, closer to the reference)."""
+    head_hidden: int = 256
+    """Hidden layer (ReLU) between the pooled features and the three linear heads; 0 = none
+    (the paper's text)."""
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def grid_size(self) -> int:
+        """Patches per side, N / patch_size."""
+        return self.voxel_size // self.patch_size
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid_size ** 3
+
+    @property
+    def token_dim(self) -> int:
+        """Width of the input tokens (patch features + proprio features)."""
+        return 2 * self.voxel_channels
+
+    def validate(self) -> "PerceiverConfig":
+        """Raise ValueError with a clear message if the configuration cannot be built."""
+        def positive(name):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"PerceiverConfig.{name} must be a positive int, got {v!r}")
+
+        for name in ("voxel_size", "in_channels", "patch_size", "voxel_channels", "num_latents",
+                     "latent_dim", "num_heads", "head_dim", "cross_heads", "cross_head_dim",
+                     "ff_mult", "lang_dim", "lang_tokens", "rotation_bins", "grip_classes",
+                     "collide_classes", "decoder_patch_kernel", "fuse_kernel", "trans_kernel"):
+            positive(name)
+        for name in ("num_layers", "proprio_dim", "decoder_kernel", "head_hidden"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"PerceiverConfig.{name} must be a non-negative int, got {v!r}")
+        if self.voxel_size % self.patch_size != 0:
+            raise ValueError(
+                f"PerceiverConfig.voxel_size ({self.voxel_size}) must be divisible by patch_size "
+                f"({self.patch_size}); e.g. voxel_size "
+                f"{max(self.patch_size, self.voxel_size // self.patch_size * self.patch_size)} or "
+                f"{(self.voxel_size // self.patch_size + 1) * self.patch_size}")
+        for name in ("decoder_patch_kernel", "decoder_kernel", "fuse_kernel", "trans_kernel"):
+            k = getattr(self, name)
+            if k > 0 and k % 2 == 0:
+                raise ValueError(f"PerceiverConfig.{name} must be odd (same padding), got {k}")
+        if not (0.0 <= float(self.dropout) < 1.0):
+            raise ValueError(f"PerceiverConfig.dropout must be in [0, 1), got {self.dropout!r}")
+        if self.head_pool not in HEAD_POOLS:
+            raise ValueError(f"PerceiverConfig.head_pool must be one of {HEAD_POOLS}, got {self.head_pool!r}")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "PerceiverConfig":
+        """Inverse of :meth:`to_dict`; unknown keys raise ValueError (catches stale configs)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown PerceiverConfig fields: {unknown}")
+        return cls(**dict(d)).validate()
+
+    def replace(self, **changes) -> "PerceiverConfig":
+        return dataclasses.replace(self, **changes).validate()
+
+
+# ----------------------------------------------------------------------------------------------
+# Transformer blocks
+# ----------------------------------------------------------------------------------------------
+
+class GEGLU(nn.Module):
+    def forward(self, x):
+        x, gates = x.chunk(2, dim=-1)
+        return x * F.gelu(gates)
+
+
+class FeedForward(nn.Module):
+    """Pre-LayerNorm GEGLU MLP (residual added by the caller)."""
+
+    def __init__(self, dim: int, mult: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim)
+        self.net = nn.Sequential(nn.Linear(dim, dim * mult * 2), GEGLU(), nn.Linear(dim * mult, dim))
+
+    def forward(self, x):
+        return self.net(self.norm(x))
+
+
+class Attention(nn.Module):
+    """Multi-head (cross-)attention with pre-LayerNorm on queries and context.
+
+    ``mask``: (B, L_context) bool, True = the context token takes part.
+    """
+
+    def __init__(self, query_dim: int, context_dim: int | None, heads: int, head_dim: int,
+                 dropout: float = 0.0):
+        super().__init__()
+        self.self_attention = context_dim is None
+        context_dim = query_dim if context_dim is None else context_dim
+        inner = heads * head_dim
+        self.heads, self.head_dim, self.dropout = heads, head_dim, float(dropout)
+        self.norm = nn.LayerNorm(query_dim)
+        self.norm_context = None if self.self_attention else nn.LayerNorm(context_dim)
+        self.to_q = nn.Linear(query_dim, inner, bias=False)
+        self.to_kv = nn.Linear(context_dim, 2 * inner, bias=False)
+        self.to_out = nn.Linear(inner, query_dim)
+
+    def forward(self, x, context=None, mask=None):
+        x = self.norm(x)
+        context = x if self.self_attention else self.norm_context(context)
+        b, lq, _ = x.shape
+        lk = context.shape[1]
+        h, d = self.heads, self.head_dim
+        q = self.to_q(x).view(b, lq, h, d).transpose(1, 2)
+        k, v = self.to_kv(context).view(b, lk, 2, h, d).permute(2, 0, 3, 1, 4).unbind(0)
+        attn_mask = None if mask is None else mask[:, None, None, :]
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0)
+        return self.to_out(out.transpose(1, 2).reshape(b, lq, h * d))
+
+
+class Block(nn.Module):
+    """x = x + attn(x, context); x = x + mlp(x)."""
+
+    def __init__(self, dim: int, context_dim: int | None, heads: int, head_dim: int, ff_mult: int,
+                 dropout: float):
+        super().__init__()
+        self.attn = Attention(dim, context_dim, heads, head_dim, dropout)
+        self.ff = FeedForward(dim, ff_mult)
+
+    def forward(self, x, context=None, mask=None):
+        x = x + self.attn(x, context, mask)
+        return x + self.ff(x)
+
+
+def _conv(cin: int, cout: int, k: int, stride: int = 1, padding: int | None = None) -> nn.Conv3d:
+    return nn.Conv3d(cin, cout, k, stride=stride, padding=k // 2 if padding is None else padding)
+
+
+# ----------------------------------------------------------------------------------------------
+# The network
+# ----------------------------------------------------------------------------------------------
+
+class PerceiverActor(nn.Module):
+    """PerAct's Q-network. ``forward`` returns a dict of raw logits (Q-values):
+
+    ``trans`` (B, 1, N, N, N), ``rot`` (B, 3, rotation_bins), ``grip`` (B, grip_classes),
+    ``collide`` (B, collide_classes).
+
+    Grid convention (``peract_data.voxels``): ``voxels[b, :, i, j, k]`` is voxel (i, j, k) with i
+    along x; the flat translation index is ``(i * N + j) * N + k``.
+    """
+
+    def __init__(self, cfg: PerceiverConfig):
+        super().__init__()
+        cfg.validate()
+        self.cfg = cfg
+        c, d, g = cfg.voxel_channels, cfg.token_dim, cfg.grid_size
+
+        # preprocessing
+        self.voxel_encoder = _conv(cfg.in_channels, c, 1)
+        self.patchify = _conv(c, c, cfg.patch_size, stride=cfg.patch_size, padding=0)
+        self.proprio_encoder = nn.Linear(cfg.proprio_dim, c) if cfg.proprio_dim > 0 else None
+        if self.proprio_encoder is None:
+            # keep the token width at 2C: learned constant instead of proprio features
+            self.proprio_const = nn.Parameter(torch.zeros(c))
+        self.lang_proj = nn.Linear(cfg.lang_dim, d)
+        self.voxel_pos = nn.Parameter(torch.empty(g ** 3, d))
+        self.lang_pos = nn.Parameter(torch.empty(cfg.lang_tokens, d))
+
+        # PerceiverIO
+        self.latents = nn.Parameter(torch.empty(cfg.num_latents, cfg.latent_dim))
+        self.encoder_cross = Block(cfg.latent_dim, d, cfg.cross_heads, cfg.cross_head_dim,
+                                   cfg.ff_mult, cfg.dropout)
+        self.layers = nn.ModuleList([
+            Block(cfg.latent_dim, None, cfg.num_heads, cfg.head_dim, cfg.ff_mult, cfg.dropout)
+            for _ in range(cfg.num_layers)])
+        self.decoder_cross = Block(d, cfg.latent_dim, cfg.cross_heads, cfg.cross_head_dim,
+                                   cfg.ff_mult, 0.0)
+
+        # decoder
+        self.up_conv = _conv(d, c, cfg.decoder_patch_kernel)
+        self.full_conv = _conv(c, c, cfg.decoder_kernel) if cfg.decoder_kernel > 0 else None
+        self.fuse = _conv(2 * c, c, cfg.fuse_kernel)
+        self.trans_head = _conv(c, 1, cfg.trans_kernel)
+
+        # global heads
+        pool_dim = c + (d if cfg.head_pool == "voxel+patch" else 0)
+        if cfg.head_hidden > 0:
+            self.head_mlp = nn.Sequential(nn.Linear(pool_dim, cfg.head_hidden), nn.ReLU())
+            head_in = cfg.head_hidden
+        else:
+            self.head_mlp = nn.Identity()
+            head_in = pool_dim
+        self.rot_head = nn.Linear(head_in, 3 * cfg.rotation_bins)
+        self.grip_head = nn.Linear(head_in, cfg.grip_classes)
+        self.collide_head = nn.Linear(head_in, cfg.collide_classes)
+
+        self.reset_parameters()
+
+    # ------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def reset_parameters(self):
+        if self.latents.is_meta:
+            return
+        for m in self.modules():
+            if isinstance(m, nn.Conv3d):
+                nn.init.kaiming_uniform_(m.weight, nonlinearity="relu")
+                nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.Linear):
+                nn.init.trunc_normal_(m.weight, std=0.02)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+        # conv / linear layers followed by no ReLU: linear-gain init
+        nn.init.xavier_uniform_(self.trans_head.weight)
+        for p in (self.voxel_pos, self.lang_pos, self.latents):
+            nn.init.trunc_normal_(p, std=0.02)
+        if self.proprio_encoder is not None:
+            nn.init.kaiming_uniform_(self.proprio_encoder.weight, nonlinearity="relu")
+
+    # ------------------------------------------------------------------------------------------
+    def forward(self, voxels: torch.Tensor, proprio: torch.Tensor, lang_tokens: torch.Tensor,
+                lang_mask: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """``voxels`` (B, in_channels, N, N, N), ``proprio`` (B, proprio_dim), ``lang_tokens``
+        (B, L, lang_dim) with L <= lang_tokens, ``lang_mask`` (B, L) bool, True = valid token
+        (None = all valid). Returns the dict of logits described in the class docstring."""
+        cfg = self.cfg
+        n, g, c = cfg.voxel_size, cfg.grid_size, cfg.voxel_channels
+        if voxels.dim() != 5 or voxels.shape[1] != cfg.in_channels or tuple(voxels.shape[2:]) != (n, n, n):
+            raise ValueError(f"voxels must be (B, {cfg.in_channels}, {n}, {n}, {n}), got {tuple(voxels.shape)}")
+        b = voxels.shape[0]
+        if lang_tokens.dim() != 3 or lang_tokens.shape[0] != b or lang_tokens.shape[2] != cfg.lang_dim \
+                or lang_tokens.shape[1] > cfg.lang_tokens:
+            raise ValueError(f"lang_tokens must be (B={b}, L<={cfg.lang_tokens}, {cfg.lang_dim}), "
+                             f"got {tuple(lang_tokens.shape)}")
+        n_lang = lang_tokens.shape[1]
+        if lang_mask is not None:
+            if tuple(lang_mask.shape) != (b, n_lang):
+                raise ValueError(f"lang_mask must be ({b}, {n_lang}), got {tuple(lang_mask.shape)}")
+            lang_mask = lang_mask.to(device=voxels.device, dtype=torch.bool)
+        channels_last = voxels.dim() == 5 and not voxels.is_contiguous() and \
+            voxels.is_contiguous(memory_format=torch.channels_last_3d)
+        fmt = torch.channels_last_3d if channels_last else torch.contiguous_format
+
+        # --- preprocessing -----------------------------------------------------------------
+        d0 = F.relu(self.voxel_encoder(voxels))                        # (B, C, N, N, N)
+        patches = F.relu(self.patchify(d0))                            # (B, C, G, G, G)
+        vox_tok = patches.flatten(2).transpose(1, 2)                   # (B, G^3, C)
+        if self.proprio_encoder is not None:
+            prop = F.relu(self.proprio_encoder(proprio.to(vox_tok.dtype)))  # (B, C)
+        else:
+            prop = self.proprio_const.expand(b, c)
+        prop = prop.to(vox_tok.dtype)
+        vox_tok = torch.cat([vox_tok, prop[:, None, :].expand(b, g ** 3, c)], dim=-1)  # (B, G^3, 2C)
+        vox_tok = vox_tok + self.voxel_pos
+        lang = self.lang_proj(lang_tokens) + self.lang_pos[:n_lang]      # (B, L, 2C)
+        seq = torch.cat([lang.to(vox_tok.dtype), vox_tok], dim=1)       # (B, L + G^3, 2C)
+        mask = None
+        if lang_mask is not None:
+            mask = torch.cat([lang_mask, lang_mask.new_ones(b, g ** 3)], dim=1)
+
+        # --- PerceiverIO ---------------------------------------------------------------------
+        x = self.latents.expand(b, -1, -1)
+        x = self.encoder_cross(x, seq, mask)
+        for layer in self.layers:
+            x = layer(x)
+        out_tok = self.decoder_cross(vox_tok, x)                        # (B, G^3, 2C)
+
+        # --- decoder -------------------------------------------------------------------------
+        pf = out_tok.view(b, g, g, g, -1).permute(0, 4, 1, 2, 3).contiguous(memory_format=fmt)
+        u = F.relu(self.up_conv(pf))                                   # (B, C, G, G, G)
+        u = F.interpolate(u, scale_factor=cfg.patch_size, mode="trilinear", align_corners=False)
+        if self.full_conv is not None:
+            u = F.relu(self.full_conv(u))                              # (B, C, N, N, N)
+        u = F.relu(self.fuse(torch.cat([d0, u.to(d0.dtype)], dim=1)))  # (B, C, N, N, N)
+
+        # --- heads ---------------------------------------------------------------------------
+        trans = self.trans_head(u)                                     # (B, 1, N, N, N)
+        pooled = u.amax(dim=(2, 3, 4))
+        if cfg.head_pool == "voxel+patch":
+            pooled = torch.cat([pooled, out_tok.amax(dim=1).to(pooled.dtype)], dim=-1)
+        hidden = self.head_mlp(pooled)
+        return {
+            "trans": trans,
+            "rot": self.rot_head(hidden).view(b, 3, cfg.rotation_bins),
+            "grip": self.grip_head(hidden),
+            "collide": self.collide_head(hidden),
+        }
+
+
+# ----------------------------------------------------------------------------------------------
+# Size and cost without allocating
+# ----------------------------------------------------------------------------------------------
+
+def count_parameters(cfg: PerceiverConfig) -> int:
+    """Exact number of trainable parameters, built on the meta device (nothing is allocated)."""
+    with torch.device("meta"):
+        model = PerceiverActor(cfg)
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def estimate_macs(cfg: PerceiverConfig, lang_len: int | None = None) -> dict[str, int]:
+    """Multiply-accumulates of one forward pass for one sample, by component (by hand, exact for
+    convs / linears / attention matmuls; elementwise ops, norms, softmax and upsampling are left
+    out). Backward costs about twice the forward for every component, so the split carries over.
+
+    Keys: ``voxel_encoder``, ``patchify``, ``perceiver`` (all attention + MLPs), ``decoder_patch``
+    (conv on the patch grid), ``decoder_full_res`` (the dense full-resolution convs: post-upsampling
+    conv + fusion conv + translation head), ``heads``, ``total``.
+    """
+    cfg.validate()
+    c, d, n3, p3 = cfg.voxel_channels, cfg.token_dim, cfg.voxel_size ** 3, cfg.num_patches
+    lang = cfg.lang_tokens if lang_len is None else lang_len
+    nl, dl = cfg.num_latents, cfg.latent_dim
+
+    def attn(lq, lk, qd, kd, heads, hd):
+        inner = heads * hd
+        return lq * qd * inner + lk * kd * 2 * inner + 2 * lq * lk * inner + lq * inner * qd
+
+    def ff(l, dim):
+        return l * dim * dim * cfg.ff_mult * 2 + l * dim * cfg.ff_mult * dim
+
+    perceiver = (attn(nl, lang + p3, dl, d, cfg.cross_heads, cfg.cross_head_dim) + ff(nl, dl)
+                 + cfg.num_layers * (attn(nl, nl, dl, dl, cfg.num_heads, cfg.head_dim) + ff(nl, dl))
+                 + attn(p3, nl, d, dl, cfg.cross_heads, cfg.cross_head_dim) + ff(p3, d)
+                 + lang * cfg.lang_dim * d)
+    full = (n3 * c * c * cfg.decoder_kernel ** 3 if cfg.decoder_kernel else 0) \
+        + n3 * 2 * c * c * cfg.fuse_kernel ** 3 + n3 * c * cfg.trans_kernel ** 3
+    pool = c + (d if cfg.head_pool == "voxel+patch" else 0)
+    hid = cfg.head_hidden or pool
+    heads = (pool * cfg.head_hidden if cfg.head_hidden else 0) + \
+        hid * (3 * cfg.rotation_bins + cfg.grip_classes + cfg.collide_classes)
+    out = {
+        "voxel_encoder": n3 * cfg.in_channels * c,
+        "patchify": p3 * c * c * cfg.patch_size ** 3,
+        "perceiver": perceiver,
+        "decoder_patch": p3 * d * c * cfg.decoder_patch_kernel ** 3,
+        "decoder_full_res": full,
+        "heads": heads,
+    }
+    out["total"] = sum(out.values())
+    return out
+
+
+def flop_split_text(cfg: PerceiverConfig) -> str:
+    """One line per component: GMAC per sample forward and share of the total."""
+    m = estimate_macs(cfg)
+    tot = m["total"]
+    return "\n".join(f"{k:>17s} {v / 1e9:9.2f} GMAC {100 * v / tot:6.2f} %" for k, v in m.items())
+
+
+__all__ = ["PerceiverConfig", "PerceiverActor", "count_parameters", "estimate_macs",
+           "flop_split_text", "HEAD_POOLS"]
+

@@ -1,0 +1,73 @@
+"""Named model configurations (data only). Pick one with :func:`get_preset`.
+
+Parameter counts are exact (``count_parameters``, built on the meta device); times are one train
+step (forward + backward + LAMB) on this project's 2-core CPU with 2 threads, tcmalloc, bf16
+autocast and channels_last_3d, from ``bench/train_step.py`` (see its docstring for the full table).
+
+``paper``  — Appendix B: 100^3 grid, 5^3 patches (20^3 = 8000 voxel tokens + 77 CLIP tokens of
+    512-d), 2048 latents x 512, 6 self-attention layers (8 heads x 64), 1-head cross-attentions,
+    GEGLU MLPs x4, dropout 0.1. Decoder as the reference for the upsampling (kernel-5 conv on the
+    patch grid, trilinear x5, kernel-5 conv at full resolution) and as the paper's text for the
+    fusion and translation head (1x1x1). **33,036,829 parameters** (paper / reference ~33.2 M).
+    ~623 GMAC per sample forward, 83 % of it in the dense 100^3 convs.
+``reference`` — ``paper`` with the reference's kernel-3 fusion conv and translation head:
+    33,159,837 parameters (with the default global heads), ~838 GMAC per sample forward, 87.7 % in
+    the dense 100^3 convs (the field notes' 836 GMAC / 87 %).
+``cpu``    — the default on a 2-core CPU: 40^3 grid (8^3 = 512 voxel tokens), 256 latents x 256,
+    4 layers (8 heads x 32), MiniLM language features (384-d), light decoder (kernel-3 conv on the
+    patch grid, kernel-1 conv at full resolution). See the value below for the measured step time.
+``smoke``  — tiny, for tests: 20^3 grid, 32 latents x 64, 1 layer, 64-d language features.
+"""
+from __future__ import annotations
+
+from peract_model.perceiver import PerceiverConfig
+
+MODEL_PRESETS: dict[str, PerceiverConfig] = {
+    "paper": PerceiverConfig(
+        voxel_size=100, patch_size=5, voxel_channels=64,
+        num_latents=2048, latent_dim=512, num_layers=6, num_heads=8, head_dim=64,
+        cross_heads=1, cross_head_dim=64, ff_mult=4,
+        lang_dim=512, lang_tokens=77, rotation_bins=72, dropout=0.1,
+        decoder_patch_kernel=5, decoder_kernel=5, fuse_kernel=1, trans_kernel=1,
+        head_pool="voxel+patch", head_hidden=256,
+    ),
+    "reference": PerceiverConfig(
+        voxel_size=100, patch_size=5, voxel_channels=64,
+        num_latents=2048, latent_dim=512, num_layers=6, num_heads=8, head_dim=64,
+        cross_heads=1, cross_head_dim=64, ff_mult=4,
+        lang_dim=512, lang_tokens=77, rotation_bins=72, dropout=0.1,
+        decoder_patch_kernel=5, decoder_kernel=5, fuse_kernel=3, trans_kernel=3,
+        head_pool="voxel+patch", head_hidden=256,
+    ),
+    "cpu": PerceiverConfig(
+        voxel_size=40, patch_size=5, voxel_channels=64,
+        num_latents=256, latent_dim=256, num_layers=4, num_heads=8, head_dim=32,
+        cross_heads=1, cross_head_dim=64, ff_mult=4,
+        lang_dim=384, lang_tokens=77, rotation_bins=72, dropout=0.1,
+        decoder_patch_kernel=3, decoder_kernel=1, fuse_kernel=1, trans_kernel=1,
+        head_pool="voxel+patch", head_hidden=256,
+    ),
+    "smoke": PerceiverConfig(
+        voxel_size=20, patch_size=5, voxel_channels=16,
+        num_latents=32, latent_dim=64, num_layers=1, num_heads=2, head_dim=32,
+        cross_heads=1, cross_head_dim=32, ff_mult=2,
+        lang_dim=64, lang_tokens=77, rotation_bins=72, dropout=0.1,
+        decoder_patch_kernel=3, decoder_kernel=1, fuse_kernel=1, trans_kernel=1,
+        head_pool="voxel+patch", head_hidden=64,
+    ),
+}
+
+DEFAULT_PRESET = "cpu"
+
+
+def get_preset(name: str = DEFAULT_PRESET, **overrides) -> PerceiverConfig:
+    """The named preset, with ``overrides`` applied (validated). Unknown names raise KeyError
+    listing the known ones."""
+    try:
+        cfg = MODEL_PRESETS[name]
+    except KeyError:
+        raise KeyError(f"unknown model preset {name!r}; known: {sorted(MODEL_PRESETS)}") from None
+    return cfg.replace(**overrides) if overrides else cfg.validate()
+
+
+__all__ = ["MODEL_PRESETS", "DEFAULT_PRESET", "get_preset"]

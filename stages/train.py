@@ -1,0 +1,260 @@
+"""``train``: fit the PerAct agent on a voxels artifact (nanoGPT-style loop, one file).
+
+- Batches are task-uniform (the paper's: draw a task, then a sample of it), optionally with
+  on-the-fly SE(3) augmentation; LAMB (pytorch-optimizer) with the reference's lr 5e-4 and weight
+  decay 1e-6, no schedule.
+- Every random draw of step ``s`` on rank ``r`` comes from generators seeded with
+  ``(seed, r, s)``: the batch, the augmentation and dropout. A resumed run therefore continues
+  bit for bit without saving any RNG state, and DDP ranks draw different batches.
+- Checkpoints every ``checkpoint_every`` steps (see ``peract_model.checkpoint``), metrics per
+  step in ``RUN/metrics.jsonl``, a loss curve ``RUN/loss.png`` at the end. A non-finite loss stops
+  the run with an error; the last good checkpoint stays.
+- DDP: launch with ``torchrun --nproc-per-node N -m peract_cli.main train ...``; gloo on CPU,
+  nccl on GPU; only rank 0 writes.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from peract_data.errors import ArtifactError
+from peract_model.checkpoint import (CONTRACT_FIELDS, check_contract, load_optimizer_state, load_weights,
+                                     read_checkpoint_meta, resolve_checkpoint, save_checkpoint)
+
+RUN_CONFIG = "train_config.json"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    preset: str = "cpu"
+    """Model preset (``peract_model.presets``); its voxel size must equal the shards'."""
+    iterations: int = 2000
+    """Optimiser steps in total (a resumed run continues up to this)."""
+    batch_size: int = 4
+    """Samples per step and per rank."""
+    lr: float = 5e-4
+    """LAMB learning rate (the reference's)."""
+    weight_decay: float = 1e-6
+    checkpoint_every: int = 500
+    """Steps between checkpoints; the last step is always checkpointed."""
+    seed: int = 0
+    augment: bool = True
+    """On-the-fly SE(3) augmentation (±0.125 m, ±45° yaw in 5° steps)."""
+    no_language: bool = False
+    """Train with the language features zeroed and masked out (the paper's "w/o Lang" ablation)."""
+    bf16: bool = False
+    """bfloat16 autocast on CPU (1.4-1.6x faster here; logits within ~0.6 %)."""
+    threads: int = 0
+    """torch threads (0 = leave torch's default)."""
+
+    def validated(self) -> "TrainConfig":
+        for name in ("iterations", "batch_size", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ArtifactError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0:
+            raise ArtifactError(f"--lr must be > 0, got {self.lr}")
+        return self
+
+
+def data_contract(shards) -> dict:
+    a = shards.attrs
+    return {"voxel_size": int(a["voxel_size"]), "scene_bounds": [float(b) for b in a["scene_bounds"]],
+            "rotation_bins": int(a.get("rotation_bins", 72)), "cameras": list(a.get("cameras", [])),
+            "language_encoder": a["language_encoder"], "language_dim": int(a["language_dim"]),
+            "tasks": list(a["tasks"])}
+
+
+def _step_seed(seed: int, rank: int, step: int, stream: int) -> int:
+    return int(np.random.SeedSequence([seed, rank, step, stream]).generate_state(1, np.uint64)[0] % (2**63))
+
+
+def _dist_env() -> tuple[int, int]:
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainConfig = TrainConfig(), *,
+          resume: bool = False, overwrite: bool = False, progress: bool = True) -> dict:
+    """Train into ``run``; returns the final metrics row."""
+    from pytorch_optimizer import Lamb
+
+    from peract_data.augmentation import AugmentConfig
+    from peract_data.dataset import TaskUniformSampler, VoxelShards, loss_targets
+    from peract_model.losses import peract_loss
+    from peract_model.perceiver import PerceiverActor, PerceiverConfig
+    from peract_model.presets import MODEL_PRESETS, get_preset
+
+    config = config.validated()
+    if config.preset not in MODEL_PRESETS:
+        raise ArtifactError(f"unknown model preset {config.preset!r}; known: {', '.join(sorted(MODEL_PRESETS))}")
+    rank, world = _dist_env()
+    run = Path(run)
+    shards = VoxelShards(shards_path)
+    contract = data_contract(shards)
+    model_cfg = get_preset(config.preset)
+    if model_cfg.voxel_size != contract["voxel_size"]:
+        raise ArtifactError(f"preset {config.preset!r} expects {model_cfg.voxel_size}^3 voxels but the shards have "
+                            f"{contract['voxel_size']}^3; voxelize with --voxel-size {model_cfg.voxel_size}")
+    model_cfg = model_cfg.replace(lang_dim=contract["language_dim"])
+
+    ckpt_dir = run / "checkpoints"
+    start_step = 0
+    if resume:
+        last = resolve_checkpoint(run)
+        meta = read_checkpoint_meta(last)
+        check_contract(meta["data_contract"], contract, f"shards {shards_path}")
+        saved = {k: v for k, v in meta["train_config"].items() if k != "iterations"}
+        now = {k: v for k, v in asdict(config).items() if k != "iterations"}
+        if saved != now:
+            diff = sorted(k for k in now if saved.get(k) != now[k])
+            raise ArtifactError(f"--resume with a different config ({', '.join(diff)}); use the original options")
+        start_step = int(meta["step"])
+    elif rank == 0:
+        if ckpt_dir.exists() and any(ckpt_dir.iterdir()) and not overwrite:
+            raise ArtifactError(f"{run} already holds checkpoints; pass --resume to continue or --overwrite to start over")
+        if overwrite and run.exists():
+            for name in ("checkpoints", "metrics.jsonl", "loss.png"):
+                p = run / name
+                if p.is_dir():
+                    import shutil
+                    shutil.rmtree(p)
+                elif p.exists():
+                    p.unlink()
+        run.mkdir(parents=True, exist_ok=True)
+
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    ddp = world > 1
+    if ddp:
+        import torch.distributed as dist
+
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+
+    torch.manual_seed(config.seed)
+    model = PerceiverActor(model_cfg).to(device)
+    optimizer = Lamb(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    if resume:
+        model.load_state_dict(load_weights(last, device))
+        optimizer.load_state_dict(load_optimizer_state(last))
+    net = model
+    if ddp:
+        from torch.nn.parallel import DistributedDataParallel
+
+        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    sampler = TaskUniformSampler(shards.task_ids, config.batch_size, seed=config.seed)
+    augment = AugmentConfig() if config.augment else None
+    meta_base = {"model_config": model_cfg.to_dict(), "data_contract": contract, "train_config": asdict(config),
+                 "shards": {"path": str(shards_path), "content_id": shards.content_id}, "world_size": world}
+    if rank == 0:
+        (run / RUN_CONFIG).write_text(json.dumps(meta_base, indent=2, sort_keys=True))
+
+    metrics_file = open(run / "metrics.jsonl", "a") if rank == 0 else None
+    bar = None
+    if progress and rank == 0:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.iterations, initial=start_step, desc="train", unit="step")
+    row: dict = {}
+    model.train()
+    try:
+        for step in range(start_step, config.iterations):
+            t0 = time.perf_counter()
+            sampler.rng = np.random.default_rng(_step_seed(config.seed, rank, step, 0))
+            idx = next(sampler)
+            batch = shards.batch(idx, augment=augment, rng=np.random.default_rng(_step_seed(config.seed, rank, step, 1)))
+            lang, mask = batch["lang_tokens"], batch["lang_mask"]
+            if config.no_language:
+                lang, mask = torch.zeros_like(lang), torch.zeros_like(mask)
+                mask[:, 0] = True  # one neutral token so attention has something to attend to
+            t1 = time.perf_counter()
+            torch.manual_seed(_step_seed(config.seed, rank, step, 2))
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.bf16 and device.type == "cpu"):
+                out = net(batch["voxels"].to(device), batch["proprio"].to(device), lang.to(device), mask.to(device))
+            losses = peract_loss(out, {k: v.to(device) for k, v in loss_targets(batch).items()})
+            loss = losses["loss"]
+            if not torch.isfinite(loss):
+                raise ArtifactError(f"loss became {loss.item()} at step {step}; training stopped, the last good "
+                                    f"checkpoint is {ckpt_dir / 'last'}")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            t2 = time.perf_counter()
+            row = {"step": step + 1, **{k: float(v.detach()) for k, v in losses.items()}, "lr": config.lr,
+                   "step_time": t2 - t1, "data_time": t1 - t0}
+            if rank == 0:
+                metrics_file.write(json.dumps(row) + "\n")
+                metrics_file.flush()
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{row['loss']:.3f}", acc1=f"{row.get('acc_trans_1vox', 0):.2f}")
+                done = step + 1
+                if done % config.checkpoint_every == 0 or done == config.iterations:
+                    save_checkpoint(run, done, model, optimizer, {**meta_base, "metrics": row})
+        if ddp and row:
+            row["replica_max_diff"] = _replica_max_diff(model)
+            row["last_indices"] = [int(i) for i in idx]
+    finally:
+        if bar is not None:
+            bar.close()
+        if metrics_file is not None:
+            metrics_file.close()
+        if ddp:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+    if rank == 0:
+        plot_loss_curve(run / "metrics.jsonl", run / "loss.png")
+    return row
+
+
+def _replica_max_diff(model: torch.nn.Module) -> float:
+    """Largest difference of any parameter between DDP replicas (0.0 when they agree)."""
+    import torch.distributed as dist
+
+    flat = torch.cat([p.detach().reshape(-1).float().cpu() for p in model.parameters()])
+    gathered = [torch.empty_like(flat) for _ in range(dist.get_world_size())]
+    dist.all_gather(gathered, flat)
+    return float(max((g - flat).abs().max() for g in gathered))
+
+
+def read_metrics(path: str | os.PathLike) -> list[dict]:
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def plot_loss_curve(metrics_path: Path, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_metrics(metrics_path)
+    if not rows:
+        return
+    steps = [r["step"] for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    for key in ("loss", "loss_trans", "loss_rot", "loss_grip", "loss_collide"):
+        ax[0].plot(steps, [r[key] for r in rows], label=key, lw=1)
+    ax[0].set_xlabel("step")
+    ax[0].set_yscale("log")
+    ax[0].legend(fontsize=7)
+    for key in ("acc_trans_1vox", "acc_rot", "acc_grip", "acc_collide"):
+        if key in rows[0]:
+            ax[1].plot(steps, [r[key] for r in rows], label=key, lw=1)
+    ax[1].set_xlabel("step")
+    ax[1].set_ylim(0, 1)
+    ax[1].legend(fontsize=7)
+    fig.tight_layout()
+    tmp = png.with_name(f".{png.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, png)
+
+
+__all__ = ["TrainConfig", "train", "data_contract", "read_metrics", "CONTRACT_FIELDS"]

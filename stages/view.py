@@ -1,0 +1,369 @@
+"""``view``: a Rerun recording of one demo episode or one training sample (an ``.rrd`` file, a
+spawned viewer, a running viewer, or several of them). ``view_artifact`` picks by manifest kind:
+``demos`` -> :func:`view_demos`, ``voxels`` (``peract voxelize``) -> :func:`view_sample`.
+
+Demos. On the ``frame`` timeline (``frame`` = index of the frame within the episode, 0 … T-1), every
+recorded frame logs (entity paths in ``peract_data.visualize``):
+
+* ``world/cameras/<name>``: ``Transform3D`` (camera-to-world, OpenCV axes) + ``Pinhole`` (K);
+  logged again only when the pose changes (the wrist camera: every frame). ``.../rgb``: ``Image``;
+  ``.../depth``: ``DepthImage`` in metres (far-plane pixels = 0, i.e. nothing seen).
+* ``world/points``: the four cameras' ``depth_to_points`` fused, coloured by RGB, inside
+  ``SCENE_BOUNDS``.
+* ``world/gripper``: tool-point pose (``Transform3D`` + ``TransformAxes3D``);
+  ``world/trajectory``: ``LineStrips3D`` of the tool positions up to this frame.
+* ``robot/joints/<i>`` (i = 0…6) and ``robot/gripper_open``: ``Scalars``.
+* with keyframes: ``events`` ``TextLog`` at each keyframe, ``world/keyframes/next``: the pose of the
+  next keyframe (the action a PerAct sample of this frame would be trained to predict).
+
+Static: ``world`` (z up), ``world/scene_bounds`` (wire box), ``goal`` (``TextDocument``),
+``world/waypoints`` (the oracle's waypoints from ``meta/waypoints``), ``world/keyframes`` (keyframe
+tool positions, with ``--keyframes``).
+
+Voxels (one sample, on the ``sample`` timeline at the sample's index): ``world/voxels`` (occupied
+voxels, ``Boxes3D`` coloured by their mean RGB), ``world/target/voxel`` (target voxel, wire box),
+``world/target/pose`` (continuous target pose), ``world/target/discrete`` (the pose decoded from the
+discrete action: voxel centre + rotation-bin centres); static ``world``, ``world/scene_bounds``,
+``goal`` (task, goal, ids, target, proprio). ``augmented``: the training-time SE(3) augmentation
+of ``VoxelShards.batch`` applied first.
+
+The ``.rrd`` is written to a temporary sibling and renamed when complete; nothing is written when an
+input is wrong. An existing file is refused unless ``overwrite``.
+"""
+from __future__ import annotations
+
+import os
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from peract_data.demo_store import DemoReader
+from peract_data.errors import ArtifactError
+
+RERUN_PIN = "rerun-sdk==0.41.*"
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    episode: int = 0
+    """Episode index: in the whole store, or among ``task``'s episodes when ``task`` is given."""
+    task: str | None = None
+    images: bool = True
+    """Log the RGB and depth images of every camera (most of the file's size)."""
+    points: bool = True
+    """Log the fused point cloud."""
+    point_stride: int = 1
+    """Keep every n-th pixel per image axis in the point cloud (n² fewer points)."""
+    point_radius: float = 0.004
+    """Metres."""
+
+    def validated(self) -> "ViewConfig":
+        if self.point_stride < 1:
+            raise ArtifactError(f"point stride must be >= 1, got {self.point_stride}")
+        if self.point_radius <= 0:
+            raise ArtifactError(f"point radius must be > 0, got {self.point_radius}")
+        return self
+
+
+def _require_rerun():
+    try:
+        import rerun  # noqa: F401, PLC0415
+    except ImportError:
+        raise ArtifactError(f"the viewer needs the Rerun SDK: pip install '{RERUN_PIN}'") from None
+    from peract_data import visualize  # noqa: PLC0415
+
+    return visualize
+
+
+def resolve_episode(reader: DemoReader, episode: int, task: str | None) -> int:
+    """Global episode index of ``episode`` (counted within ``task`` when given); ArtifactError if
+    the task is unknown or the index is out of range."""
+    if task is not None:
+        if task not in reader.tasks:
+            raise ArtifactError(f"task {task!r} is not in {reader.path}; it holds {', '.join(reader.tasks)}")
+        ids = [i for i, t in enumerate(reader.episode_tasks) if t == task]
+        where = f"task {task!r} has {len(ids)} episode(s) in {reader.path}"
+    else:
+        ids = list(range(reader.num_episodes))
+        where = f"{reader.path} holds {len(ids)} episode(s)"
+    if not ids:
+        raise ArtifactError(f"{where}; nothing to view")
+    if not 0 <= episode < len(ids):
+        raise ArtifactError(f"episode {episode} out of range: {where} (0 … {len(ids) - 1})")
+    return ids[episode]
+
+
+def default_rrd_path(demos: str | os.PathLike, reader: DemoReader, episode: int) -> Path:
+    """``<artifact name>-<task>-ep<i>.rrd`` in the current directory (i = global episode index)."""
+    name = Path(demos).resolve()
+    if name.name.endswith(".zarr"):
+        name = name.parent
+    task = reader.episode_meta(episode)["task"]
+    return Path(f"{name.name}-{task}-ep{episode}.rrd")
+
+
+def _check_rrd_out(save: str | os.PathLike, overwrite: bool) -> Path:
+    out = Path(save)
+    if out.suffix != ".rrd":
+        raise ArtifactError(f"{out}: the recording file must end in .rrd")
+    if out.is_dir():
+        raise ArtifactError(f"{out} is a folder; give a file name ending in .rrd")
+    if out.exists() and not overwrite:
+        raise ArtifactError(f"{out} already exists; pass --overwrite to replace it")
+    if not out.parent.exists():
+        raise ArtifactError(f"{out.parent} does not exist; create it first")
+    return out
+
+
+def _open_keyframes(keyframes: str | os.PathLike, reader: DemoReader):
+    from stages.keyframe import open_keyframes  # noqa: PLC0415
+
+    kf = open_keyframes(keyframes)
+    demos_id = reader.manifest["content_id"] if reader.manifest else None
+    if demos_id is not None and kf.demos_content_id != demos_id:
+        raise ArtifactError(f"{keyframes} was extracted from other demos (content id {kf.demos_content_id}, "
+                            f"these are {demos_id}); run `peract keyframe` on these demos")
+    if kf.num_episodes != reader.num_episodes:
+        raise ArtifactError(f"{keyframes} has {kf.num_episodes} episodes, the demos {reader.num_episodes}; "
+                            "run `peract keyframe` on these demos")
+    return kf
+
+
+def view_demos(demos: str | os.PathLike, *, save: str | os.PathLike | None = None, spawn: bool = False,
+               connect: str | None = None, keyframes: str | os.PathLike | None = None,
+               config: ViewConfig = ViewConfig(), overwrite: bool = False) -> dict:
+    """Log one episode of a demos artifact to Rerun: to ``save`` (an .rrd path), a spawned viewer
+    (``spawn``) and/or a running one (``connect``: ``host:port`` or a ``rerun+http://…/proxy`` URL).
+    With none of the three, writes :func:`default_rrd_path`. Returns a summary dict."""
+    config = config.validated()
+    reader = DemoReader(demos)
+    episode = resolve_episode(reader, config.episode, config.task)
+    kf = _open_keyframes(keyframes, reader) if keyframes is not None else None
+    if save is None and not spawn and not connect:
+        save = default_rrd_path(demos, reader, episode)
+    out = _check_rrd_out(save, overwrite) if save is not None else None
+    viz = _require_rerun()
+
+    meta = reader.episode_meta(episode)
+    return _record(viz, lambda rec: _log_episode(rec, viz, reader, episode, meta, kf, config), out, spawn, connect)
+
+
+def _record(viz, log, out: Path | None, spawn: bool, connect: str | None) -> dict:
+    """Run ``log(rec)`` on a new recording sent to the sinks; the .rrd is written to a temporary
+    sibling and renamed onto ``out`` only when complete. Rerun errors (an unreachable viewer, a
+    viewer that cannot start) become one-line ArtifactErrors; nothing is left behind on failure."""
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}") if out is not None else None
+    rec = viz.new_recording("peract")
+    try:
+        try:
+            viz.attach_sinks(rec, save=tmp, spawn=spawn, connect=connect)
+            summary = log(rec)
+            rec.flush()
+        except (RuntimeError, OSError) as e:
+            where = (f"the Rerun viewer at {viz.grpc_url(connect)}" if connect else
+                     "the spawned Rerun viewer" if spawn else str(out))
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise ArtifactError(f"could not send the recording to {where} ({msg}); "
+                                "start a viewer (`rerun`) first, or drop --spawn/--connect to write an .rrd file") from None
+        rec.disconnect()  # closes the file sink (writes the footer)
+        if out is not None:
+            os.replace(tmp, out)
+    except BaseException:
+        rec.disconnect()
+        if tmp is not None and tmp.exists():
+            tmp.unlink()
+        raise
+    summary.update(save=str(out) if out is not None else None,
+                   bytes=out.stat().st_size if out is not None else None, spawn=spawn, connect=connect)
+    return summary
+
+
+def _log_episode(rec, viz, reader: DemoReader, episode: int, meta: dict, kf, config: ViewConfig) -> dict:
+    import rerun as rr  # noqa: PLC0415
+
+    from peract_data.sim.cameras import DEFAULT_CAMERAS  # noqa: PLC0415
+    from peract_data.sim.world import SCENE_BOUNDS  # noqa: PLC0415
+
+    far = {s.name: s.far for s in DEFAULT_CAMERAS}
+    cams = reader.cameras
+    names = ["joint_positions", "gripper_open", "gripper_pose"]
+    for c in cams:
+        names += [f"{c}_intrinsics", f"{c}_extrinsics"]
+        if config.images or config.points:
+            names += [f"{c}_rgb", f"{c}_depth"]
+    fr = reader.episode_frames(episode, names)
+    n = len(fr["gripper_pose"])
+    size = reader.image_size
+    pose = fr["gripper_pose"]
+    waypoints = reader.waypoint_array(episode)
+    kf_frames = np.asarray(kf.keyframes(episode), np.int64) if kf is not None else None
+
+    rec.send_recording_name(f"{meta['task']} episode {episode}")
+    viz.log_world(rec, SCENE_BOUNDS)
+    rec.log(viz.GOAL, rr.TextDocument(
+        f"# {meta['goal']}\n\ntask `{meta['task']}`, variation {meta['variation']}, episode {episode} "
+        f"(index {meta['episode_index']} within its task), seed {meta['seed']}, {n} frames",
+        media_type=rr.MediaType.MARKDOWN), static=True)
+    if len(waypoints):
+        labels = [f"wp{j} {'open' if w[7] > 0.5 else 'close'}{' line' if w[8] > 0.5 else ''}"
+                  for j, w in enumerate(waypoints)]
+        viz.log_markers(rec, viz.WAYPOINTS, waypoints[:, :3], labels, color=(0, 200, 255), radius=0.006)
+    if kf_frames is not None and len(kf_frames):
+        viz.log_markers(rec, viz.KEYFRAMES, pose[kf_frames, :3],
+                        [f"kf{j} (frame {f})" for j, f in enumerate(kf_frames)], color=(255, 0, 255), radius=0.009)
+
+    points_per_frame = []
+    for i in range(n):
+        rec.set_time("frame", sequence=i)
+        if i == 0:
+            rec.log(viz.EVENTS, rr.TextLog(f"goal: {meta['goal']}", level="INFO"))
+        for c in cams:
+            K, T = fr[f"{c}_intrinsics"][i], fr[f"{c}_extrinsics"][i]
+            moved = i == 0 or not (np.array_equal(K, fr[f"{c}_intrinsics"][i - 1])
+                                   and np.array_equal(T, fr[f"{c}_extrinsics"][i - 1]))
+            viz.log_camera(rec, f"{viz.CAMERAS}/{c}", K, T, (size, size),
+                           rgb=fr[f"{c}_rgb"][i] if config.images else None,
+                           depth=fr[f"{c}_depth"][i] if config.images else None, far=far.get(c), pose=moved)
+        if config.points:
+            pts, cols = viz.fused_points([fr[f"{c}_depth"][i] for c in cams], [fr[f"{c}_intrinsics"][i] for c in cams],
+                                         [fr[f"{c}_extrinsics"][i] for c in cams], [fr[f"{c}_rgb"][i] for c in cams],
+                                         SCENE_BOUNDS, config.point_stride)
+            viz.log_points(rec, viz.POINTS, pts, cols, config.point_radius)
+            points_per_frame.append(len(pts))
+        viz.log_pose(rec, viz.GRIPPER, pose[i])
+        viz.log_trajectory(rec, viz.TRAJECTORY, pose[:i + 1, :3])
+        viz.log_scalars(rec, viz.JOINTS, fr["joint_positions"][i])
+        rec.log(viz.GRIPPER_OPEN, rr.Scalars(float(fr["gripper_open"][i])))
+        if kf_frames is not None:
+            hit = np.flatnonzero(kf_frames == i)
+            if len(hit):
+                rec.log(viz.EVENTS, rr.TextLog(f"keyframe kf{int(hit[0])} ({int(hit[0]) + 1} of {len(kf_frames)}) at frame {i}",
+                                               level="INFO"))
+            nxt = kf_frames[kf_frames > i]
+            if len(nxt):
+                viz.log_pose(rec, viz.NEXT_KEYFRAME, pose[nxt[0]], axis_length=0.08)
+            elif i == 0 or i in kf_frames:  # no keyframe left: clear once
+                rec.log(viz.NEXT_KEYFRAME, rr.Clear(recursive=False))
+    return {"episode": episode, "task": meta["task"], "goal": meta["goal"], "frames": n,
+            "cameras": list(cams), "image_size": size, "waypoints": int(len(waypoints)),
+            "keyframes": kf_frames.tolist() if kf_frames is not None else None,
+            "points_per_frame": int(np.mean(points_per_frame)) if points_per_frame else 0}
+
+
+# ---------------------------------------------------------------------------------------------
+# One training sample of a voxels artifact (stages.voxelize)
+# ---------------------------------------------------------------------------------------------
+
+def artifact_kind(path: str | os.PathLike) -> str:
+    """The manifest kind of ``path`` (``demos`` for a bare demos.zarr store); ArtifactError if
+    ``path`` is missing or not an artifact."""
+    from peract_data.storage import read_manifest  # noqa: PLC0415
+
+    p = Path(path)
+    if p.name.endswith(".zarr") and (p / "zarr.json").exists():
+        return "demos"
+    return read_manifest(p)["kind"]
+
+
+def view_sample(shards: str | os.PathLike, sample: int = 0, *, augmented: bool = False, seed: int = 0,
+                save: str | os.PathLike | None = None, spawn: bool = False, connect: str | None = None,
+                overwrite: bool = False) -> dict:
+    """Log one sample of a voxels artifact: its occupied voxels (``Boxes3D`` coloured by RGB), the
+    target voxel, the target gripper pose and the pose decoded from the discrete action, on the
+    ``sample`` timeline. ``augmented``: apply the training-time SE(3) augmentation first
+    (``VoxelShards.batch(augment=AugmentConfig(), rng=default_rng(seed))``), to check that points and
+    target move together. Sinks as in :func:`view_demos` (default file: ``<name>-sample<i>.rrd``)."""
+    from peract_data.dataset import VoxelShards  # noqa: PLC0415
+
+    ds = VoxelShards(shards)
+    n = len(ds)
+    if not n:
+        raise ArtifactError(f"{shards} holds no samples; nothing to view")
+    if not 0 <= sample < n:
+        raise ArtifactError(f"sample {sample} out of range: {shards} holds {n} samples (0 … {n - 1})")
+    if save is None and not spawn and not connect:
+        save = Path(f"{Path(shards).resolve().name}-sample{sample}{'-aug' if augmented else ''}.rrd")
+    out = _check_rrd_out(save, overwrite) if save is not None else None
+    viz = _require_rerun()
+
+    return _record(viz, lambda rec: _log_sample(rec, viz, ds, sample, augmented, seed), out, spawn, connect)
+
+
+def _log_sample(rec, viz, ds, sample: int, augmented: bool, seed: int) -> dict:
+    import rerun as rr  # noqa: PLC0415
+
+    from peract_data.actions import ActionSpace, DiscreteAction, continuous  # noqa: PLC0415
+    from peract_data.augmentation import AugmentConfig  # noqa: PLC0415
+    from peract_data.voxels import CH_OCC, CH_RGB  # noqa: PLC0415
+
+    if augmented:
+        b = ds.batch([sample], augment=AugmentConfig(), rng=np.random.default_rng(seed))
+    else:
+        b = ds.batch([sample])
+    V, bounds = ds.voxel_size, ds.bounds
+    grid = b["voxels"][0].numpy()
+    occ = np.argwhere(grid[CH_OCC] > 0.5)
+    rgb = np.clip(np.round((grid[CH_RGB][:, occ[:, 0], occ[:, 1], occ[:, 2]].T + 1.0) * 127.5), 0, 255).astype(np.uint8)
+    t = b["translation"][0].numpy()
+    r = b["rotation"][0].numpy()
+    pose = b["target_pose"][0].numpy()
+    g_open, ignore = int(b["gripper_open"][0]), int(b["ignore_collisions"][0])
+    space = ActionSpace(bounds=tuple(bounds), voxel_size=V, rotation_bins=int(ds.attrs.get("rotation_bins", 72)))
+    d_pos, d_quat = continuous(DiscreteAction(tuple(int(x) for x in t), tuple(int(x) for x in r), g_open, ignore), space)
+    ids = {k: int(b[k][0]) for k in ("task", "variation", "episode", "frame", "target_frame", "kind", "copy")}
+    task, goal = ds.tasks[ids["task"]], ds.goals[int(b["lang_index"][0])]
+
+    rec.send_recording_name(f"{task} sample {sample}{' augmented' if augmented else ''}")
+    viz.log_world(rec, bounds)
+    proprio = ", ".join(f"{x:.3f}" for x in b["proprio"][0].tolist())
+    rec.log(viz.GOAL, rr.TextDocument(
+        f"# {goal}\n\nsample {sample} of `{ds.path.name}`{' (augmented on the fly, seed ' + str(seed) + ')' if augmented else ''}: "
+        f"task `{task}`, variation {ids['variation']}, episode {ids['episode']}, frame {ids['frame']} -> "
+        f"keyframe {ids['target_frame']} ({'demo augmentation' if ids['kind'] else 'keyframe pair'}, copy {ids['copy']})\n\n"
+        f"target: voxel {t.tolist()}, rotation bins {r.tolist()}, gripper {'open' if g_open else 'closed'}, "
+        f"{'ignore collisions' if ignore else 'avoid collisions'}; proprio [{proprio}]; "
+        f"{len(occ)} occupied voxels of {V}^3",
+        media_type=rr.MediaType.MARKDOWN), static=True)
+    rec.set_time("sample", sequence=sample)
+    viz.log_voxels(rec, viz.VOXELS, occ, rgb, V, bounds)
+    viz.log_voxel_box(rec, f"{viz.TARGET}/voxel", t, V, bounds, color=(255, 0, 0), label=f"target {t.tolist()}")
+    viz.log_pose(rec, f"{viz.TARGET}/pose", pose, axis_length=0.1)
+    viz.log_pose(rec, f"{viz.TARGET}/discrete", np.concatenate([d_pos, d_quat]), axis_length=0.06)
+    return {**ids, "sample": sample, "task": task, "goal": goal, "augmented": augmented, "voxel_size": V,
+            "occupied": int(len(occ)), "translation": t.tolist(), "rotation": r.tolist(),
+            "target_pose": pose.tolist()}
+
+
+def view_artifact(path: str | os.PathLike, *, sample: int | None = None, augmented: bool = False, seed: int = 0,
+                  keyframes: str | os.PathLike | None = None, config: ViewConfig = ViewConfig(), **sinks) -> dict:
+    """``peract view``: a demos artifact -> :func:`view_demos`, a voxels artifact -> :func:`view_sample`."""
+    kind = artifact_kind(path)
+    if kind == "demos":
+        if sample is not None or augmented:
+            raise ArtifactError(f"{path} is a demos artifact: --sample/--augmented apply to a voxels artifact "
+                                "(`peract voxelize`); use --episode")
+        return view_demos(path, keyframes=keyframes, config=config, **sinks)
+    if kind == "voxels":
+        if keyframes is not None or config.episode != 0 or config.task is not None:
+            raise ArtifactError(f"{path} is a voxels artifact: --episode/--task/--keyframes apply to demos; use --sample")
+        return view_sample(path, 0 if sample is None else sample, augmented=augmented, seed=seed, **sinks)
+    raise ArtifactError(f"{path} is a {kind!r} artifact; `peract view` shows demos and voxels artifacts")
+
+
+def format_view_summary(summary: dict) -> str:
+    if "sample" in summary:
+        lines = [f"sample {summary['sample']} ({summary['task']}: {summary['goal']!r}, episode {summary['episode']} "
+                 f"frame {summary['frame']} -> keyframe {summary['target_frame']}"
+                 f"{', augmented' if summary['augmented'] else ''}): {summary['occupied']} occupied voxels of "
+                 f"{summary['voxel_size']}^3, target voxel {summary['translation']}"]
+    else:
+        lines = [f"episode {summary['episode']} ({summary['task']}: {summary['goal']!r}), {summary['frames']} frames"]
+    if summary.get("save"):
+        lines.append(f"wrote {summary['save']} ({summary['bytes'] / 1e6:.1f} MB); open it with: rerun {summary['save']}")
+    if summary.get("spawn"):
+        lines.append("streamed to a spawned Rerun viewer")
+    if summary.get("connect"):
+        lines.append(f"streamed to the Rerun viewer at {summary['connect']}")
+    return "\n".join(lines)

@@ -1,0 +1,223 @@
+"""PerceiverActor: shapes, language masking and positions, gradients, config validation, size."""
+import dataclasses
+
+import pytest
+import torch
+
+from peract_model import (MODEL_PRESETS, PerActAgent, PerceiverActor, PerceiverConfig, count_parameters,
+                          estimate_macs, get_preset, peract_loss)
+
+torch.set_num_threads(1)
+
+SMOKE = MODEL_PRESETS["smoke"]
+
+
+def _batch(cfg, b=2, n_valid=(5, 9), seed=0, lang_len=None):
+    g = torch.Generator().manual_seed(seed)
+    n = cfg.voxel_size
+    L = cfg.lang_tokens if lang_len is None else lang_len
+    voxels = torch.randn(b, cfg.in_channels, n, n, n, generator=g)
+    proprio = torch.rand(b, cfg.proprio_dim, generator=g)
+    lang = torch.randn(b, L, cfg.lang_dim, generator=g)
+    mask = torch.zeros(b, L, dtype=torch.bool)
+    for i in range(b):
+        mask[i, : n_valid[i % len(n_valid)]] = True
+    return voxels, proprio, lang, mask
+
+
+def _targets(cfg, b=2, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return {
+        "trans_index": torch.randint(0, cfg.voxel_size, (b, 3), generator=g),
+        "rot_bins": torch.randint(0, cfg.rotation_bins, (b, 3), generator=g),
+        "grip": torch.randint(0, 2, (b,), generator=g),
+        "collide": torch.randint(0, 2, (b,), generator=g),
+    }
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return PerceiverActor(SMOKE).eval()
+
+
+def _flat(out):
+    return torch.cat([v.reshape(v.shape[0], -1) for v in out.values()], dim=1)
+
+
+def test_output_shapes(model):
+    cfg = SMOKE
+    n = cfg.voxel_size
+    for b, lang_len in ((1, 77), (3, 20)):
+        out = model(*_batch(cfg, b=b, lang_len=lang_len))
+        assert out["trans"].shape == (b, 1, n, n, n)
+        assert out["rot"].shape == (b, 3, cfg.rotation_bins)
+        assert out["grip"].shape == (b, 2)
+        assert out["collide"].shape == (b, 2)
+        assert all(torch.isfinite(v).all() for v in out.values())
+
+
+def test_rejects_bad_inputs(model):
+    v, p, l, m = _batch(SMOKE)
+    with pytest.raises(ValueError, match="voxels"):
+        model(v[:, :, :-1], p, l, m)
+    with pytest.raises(ValueError, match="lang_tokens"):
+        model(v, p, l[..., :-1], m)
+    with pytest.raises(ValueError, match="lang_mask"):
+        model(v, p, l, m[:, :-1])
+
+
+def test_language_padding_is_masked(model):
+    v, p, l, m = _batch(SMOKE)
+    with torch.no_grad():
+        ref = _flat(model(v, p, l, m))
+        l2 = l.clone()
+        l2[~m] = 100.0 * torch.randn(int((~m).sum()), l.shape[-1])   # garbage at padded positions
+        same = _flat(model(v, p, l2, m))
+        l3 = l.clone()
+        l3[0, 2] += 1.0                                                # change one valid token
+        diff = _flat(model(v, p, l3, m))
+        unmasked = _flat(model(v, p, l2, None))                        # no mask: padding leaks in
+    torch.testing.assert_close(same, ref, atol=1e-5, rtol=1e-5)
+    assert (diff[0] - ref[0]).abs().max() > 1e-4
+    torch.testing.assert_close(diff[1], ref[1])                        # other sample unaffected
+    assert (unmasked - ref).abs().max() > 1e-4
+
+
+def test_language_has_positional_embeddings(model):
+    cfg = SMOKE
+    assert tuple(model.lang_pos.shape) == (cfg.lang_tokens, cfg.token_dim)
+    assert tuple(model.voxel_pos.shape) == (cfg.num_patches, cfg.token_dim)
+    assert model.lang_pos.requires_grad and model.lang_pos.abs().sum() > 0
+    v, p, l, m = _batch(cfg)
+    perm = l.clone()
+    perm[:, [0, 1]] = l[:, [1, 0]]                                     # swap two valid tokens
+    with torch.no_grad():
+        ref = _flat(model(v, p, l, m))
+        swapped = _flat(model(v, p, perm, m))
+        # without language positions the model is a bag of words: swapping changes nothing
+        saved = model.lang_pos.detach().clone()
+        model.lang_pos.zero_()
+        try:
+            bag_ref, bag_swapped = _flat(model(v, p, l, m)), _flat(model(v, p, perm, m))
+        finally:
+            model.lang_pos.copy_(saved)
+    assert (swapped - ref).abs().max() > 1e-5
+    torch.testing.assert_close(bag_swapped, bag_ref, atol=1e-5, rtol=1e-5)
+
+
+def test_gradient_reaches_every_parameter():
+    torch.manual_seed(0)
+    m = PerceiverActor(SMOKE).train()
+    v, p, l, mask = _batch(SMOKE)
+    peract_loss(m(v, p, l, mask), _targets(SMOKE))["loss"].backward()
+    missing = [n for n, q in m.named_parameters() if q.grad is None]
+    zero = [n for n, q in m.named_parameters() if q.grad is not None and q.grad.abs().sum() == 0]
+    assert not missing, f"parameters without grad: {missing}"
+    assert not zero, f"parameters with all-zero grad: {zero}"
+
+
+@pytest.mark.parametrize("changes", [
+    dict(head_pool="voxel", head_hidden=0, decoder_kernel=0),
+    dict(decoder_kernel=3, fuse_kernel=3, trans_kernel=3, num_layers=0, proprio_dim=0),
+])
+def test_variants_run_and_use_all_parameters(changes):
+    cfg = SMOKE.replace(**changes)
+    torch.manual_seed(0)
+    m = PerceiverActor(cfg)
+    v, p, l, mask = _batch(cfg)
+    peract_loss(m(v, p, l, mask), _targets(cfg))["loss"].backward()
+    assert all(q.grad is not None for q in m.parameters())
+
+
+def test_channels_last_matches(model):
+    v, p, l, m = _batch(SMOKE)
+    with torch.no_grad():
+        ref = model(v, p, l, m)
+        cl_model = PerceiverActor(SMOKE).eval()
+        cl_model.load_state_dict(model.state_dict())
+        cl_model = cl_model.to(memory_format=torch.channels_last_3d)
+        out = cl_model(v.to(memory_format=torch.channels_last_3d), p, l, m)
+    for k in ref:
+        torch.testing.assert_close(out[k], ref[k], atol=1e-4, rtol=1e-4)
+
+
+def test_bf16_autocast_runs(model):
+    v, p, l, m = _batch(SMOKE)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(v, p, l, m)
+    assert all(torch.isfinite(x.float()).all() for x in out.values())
+
+
+def test_validate_rejects_bad_configs():
+    with pytest.raises(ValueError, match="divisible by patch_size"):
+        PerceiverConfig(voxel_size=42, patch_size=5).validate()
+    with pytest.raises(ValueError, match="divisible by patch_size"):
+        PerceiverActor(dataclasses.replace(SMOKE, voxel_size=22))
+    with pytest.raises(ValueError, match="odd"):
+        SMOKE.replace(decoder_kernel=2)
+    with pytest.raises(ValueError, match="head_pool"):
+        SMOKE.replace(head_pool="mean")
+    with pytest.raises(ValueError, match="dropout"):
+        SMOKE.replace(dropout=1.0)
+    with pytest.raises(ValueError, match="num_latents"):
+        SMOKE.replace(num_latents=0)
+    for name, cfg in MODEL_PRESETS.items():
+        cfg.validate()
+        assert cfg.voxel_size % cfg.patch_size == 0, name
+
+
+def test_config_roundtrip_and_presets():
+    cfg = get_preset("cpu", num_layers=2)
+    assert cfg.num_layers == 2 and get_preset("cpu").num_layers == 4
+    assert PerceiverConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="unknown"):
+        PerceiverConfig.from_dict({**cfg.to_dict(), "bogus": 1})
+    with pytest.raises(KeyError, match="known"):
+        get_preset("nope")
+
+
+def test_paper_parameter_count_on_meta():
+    cfg = MODEL_PRESETS["paper"]
+    with torch.device("meta"):
+        m = PerceiverActor(cfg)
+    assert all(p.is_meta for p in m.parameters())
+    n = count_parameters(cfg)
+    assert n == sum(p.numel() for p in m.parameters())
+    assert abs(n - 33.2e6) / 33.2e6 < 0.15, n
+    assert n == 33_036_829   # exact: update the presets docstring if the architecture changes
+    macs = estimate_macs(MODEL_PRESETS["reference"])
+    assert 0.8e12 < macs["total"] < 0.9e12                             # reference: ~836 GMAC
+    assert 0.85 < macs["decoder_full_res"] / macs["total"] < 0.9       # ~87 % in the 100^3 convs
+
+
+def test_agent_act(model):
+    cfg = SMOKE
+    agent = PerActAgent(model)
+    v, p, l, m = _batch(cfg, b=3, n_valid=(4,))
+    model.train()
+    res = agent.act(v, p, l, m)
+    assert model.training                                              # mode restored
+    model.eval()
+    n = cfg.voxel_size
+    assert res["trans_index"].shape == (3, 3) and res["trans_index"].dtype == torch.long
+    assert res["rot_bins"].shape == (3, 3) and res["grip"].shape == (3,) and res["collide"].shape == (3,)
+    assert res["q_trans"].shape == (3, n, n, n) and res["rot_logits"].shape == (3, 3, cfg.rotation_bins)
+    for i in range(3):
+        t = res["trans_index"][i]
+        assert res["q_trans"][i, t[0], t[1], t[2]] == res["q_trans"][i].max()
+    torch.testing.assert_close(res["rot_bins"], res["rot_logits"].argmax(-1))
+
+
+def test_agent_act_continuous(model):
+    actions = pytest.importorskip("peract_data.actions")
+    agent = PerActAgent(model)
+    v, p, l, m = _batch(SMOKE)
+    res = agent.act_continuous(v, p, l, m)
+    space = agent.action_space()
+    for i, a in enumerate(res["discrete"]):
+        pos, quat = actions.continuous(a, space)
+        assert (pos == res["position"][i]).all() and (quat == res["quaternion"][i]).all()
+    assert res["position"].shape == (2, 3) and res["quaternion"].shape == (2, 4)
+    with pytest.raises(ValueError, match="does not match"):
+        agent.act_continuous(v, p, l, m, space=actions.ActionSpace(voxel_size=100))

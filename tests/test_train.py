@@ -1,0 +1,139 @@
+"""Training: checkpoints, exact resume, contract checks, NaN stop, DDP replicas."""
+import hashlib
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from click.testing import CliRunner
+from safetensors.torch import load_file
+
+from peract_cli.main import cli
+from peract_data.errors import ArtifactError
+from peract_model.checkpoint import check_contract, load_model, read_checkpoint_meta
+from stages.keyframe import extract_keyframes
+from stages.train import TrainConfig, read_metrics, train
+from stages.voxelize import VoxelizeConfig, voxelize_demos
+
+SMOKE = dict(preset="smoke", batch_size=2, checkpoint_every=4)
+
+
+@pytest.fixture(scope="module")
+def shards(small_demos, tmp_path_factory):
+    d = tmp_path_factory.mktemp("train")
+    extract_keyframes(small_demos, d / "kf")
+    voxelize_demos(small_demos, d / "kf", d / "vox", VoxelizeConfig(voxel_size=20, language_encoder="hash"))
+    return d / "vox"
+
+
+def _weights_digest(path):
+    w = load_file(str(path / "model.safetensors"))
+    h = hashlib.sha256()
+    for k in sorted(w):
+        h.update(k.encode())
+        h.update(w[k].numpy().tobytes())
+    return h.hexdigest()
+
+
+def test_resume_continues_bit_for_bit(shards, tmp_path):
+    torch.set_num_threads(1)
+    train(shards, tmp_path / "straight", TrainConfig(iterations=8, **SMOKE), progress=False)
+    train(shards, tmp_path / "resumed", TrainConfig(iterations=4, **SMOKE), progress=False)
+    train(shards, tmp_path / "resumed", TrainConfig(iterations=8, **SMOKE), resume=True, progress=False)
+    a = tmp_path / "straight/checkpoints/step-0000008"
+    b = tmp_path / "resumed/checkpoints/step-0000008"
+    assert _weights_digest(a) == _weights_digest(b)
+    ma = [r["loss"] for r in read_metrics(tmp_path / "straight/metrics.jsonl")]
+    mb = [r["loss"] for r in read_metrics(tmp_path / "resumed/metrics.jsonl")]
+    assert ma == mb and len(ma) == 8
+    # A different seed really trains differently (the check above could not pass by accident).
+    train(shards, tmp_path / "other", TrainConfig(iterations=8, seed=1, **SMOKE), progress=False)
+    assert _weights_digest(tmp_path / "other/checkpoints/step-0000008") != _weights_digest(a)
+
+
+def test_checkpoint_layout_and_contract(shards, tmp_path):
+    train(shards, tmp_path / "run", TrainConfig(iterations=5, **SMOKE), progress=False)
+    ckpts = tmp_path / "run/checkpoints"
+    assert sorted(p.name for p in ckpts.iterdir()) == ["last", "step-0000004", "step-0000005"]
+    assert os.readlink(ckpts / "last") == "step-0000005"
+    meta = read_checkpoint_meta(tmp_path / "run")
+    contract = meta["data_contract"]
+    assert contract["voxel_size"] == 20 and contract["rotation_bins"] == 72
+    assert contract["tasks"] == ["slide_block_to_color_target"] and contract["language_encoder"].startswith("hash")
+    assert len(contract["cameras"]) == 4
+    model, _ = load_model(tmp_path / "run")
+    assert model.cfg.voxel_size == 20
+    assert (tmp_path / "run/loss.png").stat().st_size > 1000
+    rows = read_metrics(tmp_path / "run/metrics.jsonl")
+    assert {"loss_trans", "loss_rot", "loss_grip", "loss_collide", "acc_trans_1vox", "step_time", "data_time"} <= set(rows[0])
+
+
+def test_contract_mismatch_names_the_fields():
+    base = {"voxel_size": 100, "scene_bounds": [0, 0, 0, 1, 1, 1], "cameras": ["front"], "tasks": ["a", "b"],
+            "language_encoder": "minilm", "language_dim": 384, "rotation_bins": 72}
+    check_contract(base, {**base, "tasks": ["a"]}, "eval")  # a subset of the trained tasks is fine
+    with pytest.raises(ArtifactError, match="voxel_size.*language_encoder|language_encoder.*voxel_size") as e:
+        check_contract(base, {**base, "voxel_size": 50, "language_encoder": "clip"}, "shards")
+    assert "tasks" not in str(e.value)
+    with pytest.raises(ArtifactError, match=r"tasks \['c'\] not trained"):
+        check_contract(base, {**base, "tasks": ["a", "c"]}, "eval")
+
+
+def test_bad_input_is_refused(shards, tmp_path):
+    with pytest.raises(ArtifactError, match="expects 40\\^3 voxels"):
+        train(shards, tmp_path / "x", TrainConfig(preset="cpu", iterations=1), progress=False)
+    assert not (tmp_path / "x" / "checkpoints").exists()
+    train(shards, tmp_path / "run", TrainConfig(iterations=2, **SMOKE), progress=False)
+    with pytest.raises(ArtifactError, match="already holds checkpoints"):
+        train(shards, tmp_path / "run", TrainConfig(iterations=2, **SMOKE), progress=False)
+    with pytest.raises(ArtifactError, match="different config"):
+        train(shards, tmp_path / "run", TrainConfig(iterations=4, **{**SMOKE, "lr": 1e-3}), resume=True, progress=False)
+    r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "y"), "--preset", "nope"])
+    assert r.exit_code != 0 and "unknown model preset" in r.output and len(r.output.strip().splitlines()) == 1
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(shards, tmp_path, monkeypatch):
+    import peract_model.losses as losses
+
+    real = losses.peract_loss
+    calls = {"n": 0}
+
+    def poisoned(out, targets, *a, **k):
+        res = real(out, targets, *a, **k)
+        calls["n"] += 1
+        if calls["n"] == 6:
+            res["loss"] = res["loss"] * float("nan")
+        return res
+
+    monkeypatch.setattr(losses, "peract_loss", poisoned)
+    with pytest.raises(ArtifactError, match="loss became nan at step 5"):
+        train(shards, tmp_path / "run", TrainConfig(iterations=10, **SMOKE), progress=False)
+    assert os.readlink(tmp_path / "run/checkpoints/last") == "step-0000004"
+    assert read_checkpoint_meta(tmp_path / "run")["step"] == 4
+
+
+_DDP_SCRIPT = """
+import json, os, sys, torch
+from stages.train import TrainConfig, train
+torch.set_num_threads(1)
+row = train(sys.argv[1], sys.argv[2], TrainConfig(preset="smoke", iterations=3, batch_size=2, checkpoint_every=3),
+            progress=False)
+open(os.path.join(sys.argv[2], "rank" + os.environ["RANK"] + ".json"), "w").write(json.dumps(row))
+"""
+
+
+def test_ddp_two_cpu_processes_keep_replicas_equal(shards, tmp_path):
+    run = tmp_path / "ddp"
+    run.mkdir()
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
+                    "--no-python", sys.executable, "-c", _DDP_SCRIPT, str(shards), str(run)],
+                   check=True, env=env, capture_output=True, timeout=240)
+    rows = [json.loads((run / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert rows[0]["replica_max_diff"] == 0.0 and rows[1]["replica_max_diff"] == 0.0
+    assert rows[0]["last_indices"] != rows[1]["last_indices"] or rows[0]["loss"] != rows[1]["loss"], \
+        "the ranks should have trained on different batches"
+    meta = json.loads((run / "checkpoints/last/checkpoint.json").read_text())
+    assert meta["world_size"] == 2 and meta["step"] == 3

@@ -1,0 +1,310 @@
+"""`peract view`: a Rerun recording of a real demo, read back with the installed SDK; the logged
+camera transform + pinhole reproduce `depth_to_points`; bad input writes nothing; voxel helpers."""
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+rr = pytest.importorskip("rerun")
+
+from peract_cli.main import cli  # noqa: E402
+from peract_data import visualize as viz  # noqa: E402
+from peract_data.demo_store import DemoReader  # noqa: E402
+from peract_data.sim.cameras import depth_to_points  # noqa: E402
+from peract_data.voxels import flat_index, voxel_center, voxel_sizes  # noqa: E402
+from stages.keyframe import extract_keyframes, open_keyframes  # noqa: E402
+from stages.view import ViewConfig, view_demos, view_sample  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _no_home_writes(tmp_path, monkeypatch):
+    """Keep anything Rerun might write (analytics, caches) out of the home folder."""
+    for var in ("XDG_CONFIG_HOME", "XDG_DATA_HOME", "XDG_CACHE_HOME", "XDG_STATE_HOME"):
+        monkeypatch.setenv(var, str(tmp_path / "xdg"))
+
+
+@pytest.fixture(scope="module")
+def keyframes(small_demos, tmp_path_factory):
+    out = tmp_path_factory.mktemp("view_kf") / "kf"
+    extract_keyframes(small_demos, out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def recording(small_demos, keyframes, tmp_path_factory):
+    """Episode 1 with keyframes, through the CLI."""
+    out = tmp_path_factory.mktemp("view") / "ep1.rrd"
+    res = CliRunner().invoke(cli, ["view", str(small_demos), "--episode", "1", "--keyframes", str(keyframes),
+                                   "--save", str(out)])
+    assert res.exit_code == 0, res.output
+    assert f"rerun {out}" in res.output
+    return out
+
+
+def _rows(path, entity):
+    """(frames, {component: [values per row]}) of every temporal row logged at ``entity``."""
+    from rerun.chunk import RrdReader
+
+    frames, cols = [], {}
+    for chunk in RrdReader(str(path)).stream().to_chunks():
+        if chunk.entity_path.lstrip("/") != entity or chunk.is_static:
+            continue
+        rb = chunk.to_record_batch()
+        n = rb.num_rows
+        frames += rb.column("frame").to_pylist()
+        for name in rb.schema.names:
+            if ":" in name:
+                col = cols.setdefault(name, [None] * (len(frames) - n))
+                col += rb.column(name).to_pylist()
+        for col in cols.values():
+            col += [None] * (len(frames) - len(col))
+    return np.asarray(frames), cols
+
+
+def _latest(path, entity, component, frame):
+    """The value of ``component`` at ``entity`` in effect at ``frame`` (latest-at)."""
+    frames, cols = _rows(path, entity)
+    best = None
+    for f, v in zip(frames, cols[component]):
+        if v is not None and f <= frame and (best is None or f >= best[0]):
+            best = (f, v)
+    assert best is not None, f"{entity}:{component} not logged by frame {frame}"
+    return np.asarray(best[1][0], np.float64)
+
+
+def test_recording_has_every_entity_on_every_frame(small_demos, keyframes, recording):
+    reader = DemoReader(small_demos)
+    n = reader.episode_meta(1)["num_frames"]
+    idx = viz.rrd_index(recording)
+    per_frame = [viz.GRIPPER, viz.TRAJECTORY, viz.POINTS, viz.GRIPPER_OPEN, viz.NEXT_KEYFRAME,
+                 *[f"{viz.JOINTS}/{i}" for i in range(7)],
+                 *[f"{viz.CAMERAS}/{c}/{k}" for c in reader.cameras for k in ("rgb", "depth")],
+                 f"{viz.CAMERAS}/wrist"]
+    for entity in per_frame:
+        assert idx[entity]["frames"] == list(range(n)), entity
+    for c in reader.cameras:  # fixed cameras: pose logged once, at frame 0
+        assert idx[f"{viz.CAMERAS}/{c}"]["frames"][0] == 0
+        assert "Pinhole:image_from_camera" in idx[f"{viz.CAMERAS}/{c}"]["components"]
+        assert "Transform3D:mat3x3" in idx[f"{viz.CAMERAS}/{c}"]["components"]
+    for entity in (viz.WORLD, viz.SCENE_BOX, viz.GOAL, viz.WAYPOINTS, viz.KEYFRAMES):
+        assert idx[entity]["static"], entity
+    assert "Scalars:scalars" in idx[f"{viz.JOINTS}/0"]["components"]
+    assert "TextDocument:text" in idx[viz.GOAL]["components"]
+    # the timeline spans exactly the episode's frames
+    assert sorted(set().union(*(e["frames"] for e in idx.values()))) == list(range(n))
+    # one TextLog for the goal plus one per keyframe
+    kf = open_keyframes(keyframes).keyframes(1)
+    frames, cols = _rows(recording, viz.EVENTS)
+    texts = [t[0] for t in cols["TextLog:text"]]
+    assert sorted(frames.tolist()) == sorted([0, *kf.tolist()])
+    assert texts[0].startswith("goal: ") and reader.episode_meta(1)["goal"] in texts[0]
+    # logged values equal the stored ones
+    pose = reader.episode_frames(1, ["gripper_pose"])["gripper_pose"]
+    j = n // 2
+    assert np.allclose(_latest(recording, viz.GRIPPER, "Transform3D:translation", j), pose[j, :3], atol=1e-6)
+    assert np.allclose(_latest(recording, viz.GRIPPER, "Transform3D:quaternion", j), pose[j, 3:], atol=1e-6)
+    wps = reader.waypoint_array(1)
+    from rerun.chunk import RrdReader
+    static = {c.entity_path.lstrip("/"): c.to_record_batch() for c in RrdReader(str(recording)).stream().to_chunks()
+              if c.is_static}
+    assert np.allclose(np.asarray(static[viz.WAYPOINTS].column("Points3D:positions").to_pylist()[0]), wps[:, :3], atol=1e-6)
+    assert np.allclose(np.asarray(static[viz.KEYFRAMES].column("Points3D:positions").to_pylist()[0]), pose[kf, :3], atol=1e-6)
+
+
+def test_logged_pinhole_and_transform_reproduce_depth_to_points(small_demos, recording):
+    """A world point from depth_to_points at pixel (v, u), taken through the *logged* camera
+    transform (parent-from-child, mat3x3 stored column-major) and pinhole (RDF), lands on (u, v)."""
+    reader = DemoReader(small_demos)
+    n = reader.episode_meta(1)["num_frames"]
+    for cam, frame in [("front", 0), ("left_shoulder", n - 1), ("wrist", n // 2), ("wrist", n - 1)]:
+        entity = f"{viz.CAMERAS}/{cam}"
+        R = _latest(recording, entity, "Transform3D:mat3x3", frame).reshape(3, 3).T  # column-major
+        t = _latest(recording, entity, "Transform3D:translation", frame)
+        K = _latest(recording, entity, "Pinhole:image_from_camera", frame).reshape(3, 3).T
+        res = _latest(recording, entity, "Pinhole:resolution", frame)
+        f = reader.episode_frames(1, [f"{cam}_depth", f"{cam}_intrinsics", f"{cam}_extrinsics"], frame, frame + 1)
+        depth = f[f"{cam}_depth"][0]
+        pts = depth_to_points(depth, f[f"{cam}_intrinsics"][0], f[f"{cam}_extrinsics"][0])
+        h, w = depth.shape
+        assert tuple(res) == (w, h)
+        v, u = np.divmod(np.arange(h * w), w)
+        p_cam = (pts - t) @ R  # R^T (p - t) for each row
+        uvw = p_cam @ K.T
+        uv = uvw[:, :2] / uvw[:, 2:3]
+        assert np.all(p_cam[:, 2] > 0)  # in front of the camera (+z forward, RDF)
+        err = np.abs(uv - np.stack([u, v], 1))
+        assert err.max() < 1e-3, (cam, frame, err.max())
+
+
+def test_task_selection_and_options(small_demos, tmp_path):
+    out = tmp_path / "t.rrd"
+    s = view_demos(small_demos, save=out, config=ViewConfig(task="slide_block_to_color_target", episode=1,
+                                                            images=False, points=False))
+    assert s["episode"] == 1 and s["save"] == str(out) and s["bytes"] == out.stat().st_size
+    idx = viz.rrd_index(out)
+    assert viz.POINTS not in idx and f"{viz.CAMERAS}/front/rgb" not in idx
+    assert f"{viz.CAMERAS}/front" in idx and viz.KEYFRAMES not in idx  # poses stay, no keyframes given
+    n = DemoReader(small_demos).episode_meta(1)["num_frames"]
+    assert idx[viz.GRIPPER]["frames"] == list(range(n))
+
+
+def test_default_output_path(small_demos, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(cli, ["view", str(small_demos), "--no-images", "--point-stride", "4"])
+    assert res.exit_code == 0, res.output
+    expected = f"{small_demos.name}-slide_block_to_color_target-ep0.rrd"
+    assert (tmp_path / expected).is_file()
+    assert f"rerun {expected}" in res.output
+    res = CliRunner().invoke(cli, ["view", str(small_demos), "--no-images"])  # exists: refused
+    assert res.exit_code != 0 and "--overwrite" in res.output
+
+
+@pytest.mark.parametrize("args, message", [
+    (["{missing}"], "does not exist"),
+    (["{kf}"], "'keyframes' artifact"),
+    (["{demos}", "--sample", "0"], "--sample"),
+    (["{demos}", "--episode", "2"], "out of range"),
+    (["{demos}", "--episode", "-1"], "out of range"),
+    (["{demos}", "--task", "stack_blocks"], "not in"),
+    (["{demos}", "--task", "no_such_task"], "not in"),
+    (["{demos}", "--keyframes", "{demos}"], "expected 'keyframes'"),
+    (["{demos}", "--keyframes", "{missing}"], "no artifact"),
+    (["{demos}", "--point-stride", "0"], "point stride"),
+    (["{demos}", "--save", "{out_dir}/x.txt"], ".rrd"),
+    (["{demos}", "--save", "{out_dir}/nodir/x.rrd"], "does not exist"),
+])
+def test_bad_input_one_line_error_and_no_file(small_demos, keyframes, tmp_path, monkeypatch, args, message):
+    monkeypatch.chdir(tmp_path)
+    fill = {"demos": str(small_demos), "missing": str(tmp_path / "missing"), "out_dir": str(tmp_path),
+            "kf": str(keyframes)}
+    argv = ["view", *[a.format(**fill) for a in args]]
+    if "--save" not in argv:
+        argv += ["--save", str(tmp_path / "out.rrd")]
+    res = CliRunner().invoke(cli, argv)
+    assert res.exit_code != 0
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("Error: ") and message in lines[0], res.output
+    assert not list(tmp_path.rglob("*.rrd*")), "nothing may be written"
+
+
+def test_keyframes_of_other_demos_refused(small_demos, keyframes, tmp_path):
+    import json
+    import shutil
+
+    other = tmp_path / "kf"
+    shutil.copytree(keyframes, other)
+    m = json.loads((other / "manifest.json").read_text())
+    m["inputs"]["demos"] = "0" * 16
+    (other / "manifest.json").write_text(json.dumps(m))
+    res = CliRunner().invoke(cli, ["view", str(small_demos), "--keyframes", str(other), "--save", str(tmp_path / "o.rrd")])
+    assert res.exit_code != 0 and "other demos" in res.output
+    assert not (tmp_path / "o.rrd").exists()
+
+
+def test_log_voxels_synthetic_grid(tmp_path):
+    bounds, V = (-0.05, -0.5, -0.05, 0.95, 0.5, 0.95), 20
+    rng = np.random.default_rng(0)
+    idx = np.unique(rng.integers(0, V, (300, 3)), axis=0)
+    colors = rng.integers(0, 256, (len(idx), 3)).astype(np.uint8)
+    rec = viz.new_recording("test")
+    path = tmp_path / "vox.rrd"
+    viz.attach_sinks(rec, save=path)
+    rec.set_time("frame", sequence=0)
+    assert viz.log_voxels(rec, viz.VOXELS, idx, colors, V, bounds) == len(idx)
+    rec.set_time("frame", sequence=1)
+    viz.log_voxels(rec, viz.VOXELS, flat_index(idx, V), colors, V, bounds)  # flat indices: same boxes
+    viz.log_voxel_box(rec, f"{viz.VOXELS}/target", idx[0], V, bounds, label="target")
+    with pytest.raises(ValueError):
+        viz.log_voxels(rec, viz.VOXELS, np.array([[0, 0, V]]), None, V, bounds)
+    rec.disconnect()
+    frames, cols = _rows(path, viz.VOXELS)
+    assert frames.tolist() == [0, 1]
+    for r in range(2):
+        centers = np.asarray(cols["Boxes3D:centers"][r])
+        assert np.allclose(centers, voxel_center(idx, bounds, V), atol=1e-6)
+        assert np.allclose(np.asarray(cols["Boxes3D:half_sizes"][r]), voxel_sizes(bounds, V)[None] / 2, atol=1e-7)
+    packed = np.asarray(cols["Boxes3D:colors"][0], np.uint32)  # RGBA packed as 0xRRGGBBAA
+    assert np.array_equal(np.stack([packed >> 24, (packed >> 16) & 255, (packed >> 8) & 255], 1), colors)
+    _, tcols = _rows(path, f"{viz.VOXELS}/target")
+    assert np.allclose(tcols["Boxes3D:centers"][0][0], voxel_center(idx[0], bounds, V), atol=1e-6)
+
+
+def test_value_colors_and_grpc_url():
+    c = viz.value_colors(np.array([0.0, 0.5, 1.0]))
+    assert c.dtype == np.uint8 and c.shape == (3, 3)
+    assert tuple(c[0]) == (68, 1, 84) and tuple(c[-1]) == (253, 231, 37)
+    assert viz.value_colors(np.ones(4)).shape == (4, 3)
+    assert viz.grpc_url("10.0.0.2:9877") == "rerun+http://10.0.0.2:9877/proxy"
+    assert viz.grpc_url("myhost") == "rerun+http://myhost:9876/proxy"
+    assert viz.grpc_url("rerun+http://h:1/proxy") == "rerun+http://h:1/proxy"
+
+
+@pytest.fixture(scope="module")
+def shards(small_demos, keyframes, tmp_path_factory):
+    from stages.voxelize import VoxelizeConfig, voxelize_demos
+
+    out = tmp_path_factory.mktemp("view_vox") / "vox"
+    voxelize_demos(small_demos, keyframes, out, VoxelizeConfig(voxel_size=50, augment_copies=1, language_encoder="hash"),
+                   progress=False)
+    return out
+
+
+def test_view_sample_voxels_and_target(shards, tmp_path):
+    from peract_data.dataset import VoxelShards
+    from peract_data.voxels import point_to_voxel_index, unflatten_index
+
+    ds = VoxelShards(shards)
+    i = 2
+    out = tmp_path / "s.rrd"
+    res = CliRunner().invoke(cli, ["view", str(shards), "--sample", str(i), "--save", str(out)])
+    assert res.exit_code == 0, res.output
+    assert f"rerun {out}" in res.output
+    idx = viz.rrd_index(out, timeline="sample")
+    for entity in (viz.VOXELS, f"{viz.TARGET}/voxel", f"{viz.TARGET}/pose", f"{viz.TARGET}/discrete"):
+        assert idx[entity]["frames"] == [i], entity
+    assert idx[viz.GOAL]["static"]
+    sp = ds.sparse([i])[0]
+    V, bounds = ds.voxel_size, ds.bounds
+    cols = {}
+    from rerun.chunk import RrdReader
+    for c in RrdReader(str(out)).stream().to_chunks():
+        if not c.is_static:
+            rb = c.to_record_batch()
+            for name in rb.schema.names:
+                if ":" in name:
+                    cols[(c.entity_path.lstrip("/"), name)] = rb.column(name).to_pylist()[0]
+    centers = np.asarray(cols[(viz.VOXELS, "Boxes3D:centers")])
+    expect = voxel_center(unflatten_index(np.sort(sp.indices), V), bounds, V)
+    assert len(centers) == len(sp.indices) and np.allclose(centers, expect, atol=1e-6)
+    packed = np.asarray(cols[(viz.VOXELS, "Boxes3D:colors")], np.uint32)
+    rgb = np.stack([packed >> 24, (packed >> 16) & 255, (packed >> 8) & 255], 1)
+    assert np.array_equal(rgb, sp.rgb[np.argsort(sp.indices)])
+    t = ds.columns["translation"][i]
+    assert np.allclose(cols[(f"{viz.TARGET}/voxel", "Boxes3D:centers")][0], voxel_center(t, bounds, V), atol=1e-6)
+    pose = ds.columns["target_pose"][i]
+    assert np.allclose(cols[(f"{viz.TARGET}/pose", "Transform3D:translation")][0], pose[:3], atol=1e-6)
+    assert np.allclose(cols[(f"{viz.TARGET}/discrete", "Transform3D:translation")][0], voxel_center(t, bounds, V), atol=1e-6)
+    assert np.array_equal(point_to_voxel_index(pose[:3], bounds, V), t)
+
+    aug = view_sample(shards, i, augmented=True, seed=3, save=tmp_path / "a.rrd")
+    assert aug["occupied"] > 0 and aug["target_pose"] != pose.tolist()
+    assert np.array_equal(point_to_voxel_index(np.asarray(aug["target_pose"][:3]), bounds, V), aug["translation"])
+
+
+def test_view_sample_bad_input(shards, tmp_path):
+    for args, message in [(["--sample", "10000"], "out of range"), (["--episode", "1"], "--sample"),
+                          (["--sample", "-1"], "out of range")]:
+        res = CliRunner().invoke(cli, ["view", str(shards), *args, "--save", str(tmp_path / "x.rrd")])
+        assert res.exit_code != 0 and res.output.startswith("Error: ") and message in res.output, res.output
+        assert len(res.output.strip().splitlines()) == 1
+    assert not list(tmp_path.rglob("*.rrd*"))
+
+
+def test_unreachable_viewer_is_a_one_line_error(small_demos, tmp_path, monkeypatch):
+    def fail(rec, **kw):
+        raise RuntimeError("gRPC has been unable to connect for 6s, uri: rerun+http://127.0.0.1:1/proxy\nmore")
+    monkeypatch.setattr(viz, "attach_sinks", fail)
+    res = CliRunner().invoke(cli, ["view", str(small_demos), "--connect", "127.0.0.1:1", "--save", str(tmp_path / "c.rrd")])
+    assert res.exit_code != 0
+    assert res.output.startswith("Error: could not send the recording to the Rerun viewer at rerun+http://127.0.0.1:1/proxy")
+    assert len(res.output.strip().splitlines()) == 1
+    assert not list(tmp_path.rglob("*.rrd*"))
