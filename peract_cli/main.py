@@ -3,6 +3,7 @@ lives in the stage functions, whose ArtifactErrors become one-line ``Error: ...`
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 import click
@@ -157,6 +158,48 @@ def train_command(shards, out, preset, iterations, batch_size, lr, checkpoint_ev
         click.echo(f"step {row['step']}: loss {row['loss']:.4f}, translation within 1 voxel {row['acc_trans_1vox']:.2f}")
 
 
+@cli.command("eval")
+@click.option("--run", "run_dir", type=click.Path(), default=None,
+              help="Validate every checkpoint of this run and mark the best as RUN/best.")
+@click.option("--checkpoint", type=click.Path(), default=None, help="Evaluate one checkpoint (e.g. RUN/best).")
+@click.option("--split", type=click.Choice(["val", "test"]), default="val", show_default=True)
+@click.option("--episodes", type=int, default=25, show_default=True, help="Episodes per task.")
+@click.option("--tasks", default="", help="Comma-separated tasks (default: the checkpoint's).")
+@click.option("--max-steps", type=int, default=25, show_default=True, help="Actions per episode.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Base seed inside the split's range.")
+@click.option("--workers", type=int, default=1, show_default=True)
+@click.option("--shard", default="0/1", show_default=True, help="i/n: episode indices with index % n == i.")
+@click.option("--no-language", is_flag=True, help="Neutral goal features (the w/o-language ablation).")
+@click.option("--out", type=click.Path(), default=None, help="With --checkpoint: results folder (default RUN/eval/SPLIT).")
+@click.option("--progress/--no-progress", default=True)
+def eval_command(run_dir, checkpoint, split, episodes, tasks, max_steps, seed, workers, shard, no_language, out,
+                 progress) -> None:
+    """Closed-loop evaluation: --run validates all checkpoints, --checkpoint tests one."""
+    from stages.evaluate import EvalConfig, results_table, run_dir_of, evaluate_test_split, validate_run  # noqa: PLC0415
+    from stages.generate import parse_shard  # noqa: PLC0415
+
+    try:
+        if (run_dir is None) == (checkpoint is None):
+            raise ArtifactError("pass exactly one of --run RUN (validate every checkpoint) or --checkpoint CKPT")
+        config = EvalConfig(split=split, episodes=episodes, tasks=tuple(t for t in tasks.split(",") if t),
+                            max_steps=max_steps, seed=seed, no_language=no_language, workers=workers,
+                            shard=parse_shard(shard))
+        if run_dir is not None:
+            scores = validate_run(run_dir, config, progress=progress)
+            for name, score in scores.items():
+                click.echo(f"{name}  {score:6.1f} %")
+            click.echo(f"best: {max(scores, key=lambda n: (scores[n], n))} -> {os.path.join(run_dir, 'best')}")
+        else:
+            suffix = "-nolang" if no_language else ""
+            out = out or os.path.join(run_dir_of(checkpoint), "eval", split + suffix)
+            res = evaluate_test_split(checkpoint, config, out, progress=progress,
+                                  name="PerAct w/o Lang" if no_language else "PerAct (peract)")
+            click.echo(results_table(res, "PerAct w/o Lang" if no_language else "PerAct (peract)"))
+            click.echo(f"wrote {os.path.join(out, 'results.json')} and results.md")
+    except ArtifactError as e:
+        raise _fail(e) from None
+
+
 @cli.command()
 @click.option("--preset", default="default", show_default=True, help="A preset in stages/presets/.")
 @click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Folder for all artifacts.")
@@ -165,12 +208,15 @@ def pipeline(preset, out, progress) -> None:
     """Run the whole chain from a preset; finished stages are skipped on a rerun."""
     from stages.pipeline import load_preset, run_pipeline  # noqa: PLC0415
 
+    from stages.evaluate import results_table  # noqa: PLC0415
+
     try:
-        timings = run_pipeline(load_preset(preset), out, progress=progress)
+        report = run_pipeline(load_preset(preset), out, progress=progress)
     except ArtifactError as e:
         raise _fail(e) from None
-    for stage, seconds in timings.items():
-        click.echo(f"{stage:12s} {seconds:8.1f} s")
+    click.echo(f"\ntest success (%), best checkpoint ({os.path.join(out, 'run', 'best')}):")
+    click.echo(results_table(report["test"]) + results_table(report["test_no_language"], "PerAct w/o Lang").split("\n", 2)[2])
+    click.echo("stage times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in report["timings"].items()))
 
 
 @cli.command()

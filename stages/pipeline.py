@@ -1,10 +1,16 @@
-"""The whole chain from a preset: each stage writes its artifact under ``out/`` and is skipped when
-that artifact already exists with the same content id, so an interrupted run resumes.
+"""The whole chain from a preset (``stages/presets/<name>.json``):
 
-Stages so far: generate (train demos), keyframe. voxelize, train and eval join as they land.
+    generate (train demos) -> keyframe -> voxelize -> train -> eval val (every checkpoint, best)
+      -> eval test (best) -> eval test without language (the ablation, same seeds)
+
+Every stage writes under ``out/`` and is skipped when its output is already there for the same
+inputs and settings, so rerunning after an interruption resumes: generate and train resume
+mid-way, validation skips checkpoints already evaluated, and the other stages leave a marker
+``out/.done/<stage>.json`` holding the content key of what they made.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import time
@@ -12,14 +18,14 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from peract_data.errors import ArtifactError
-from peract_data.storage import code_version, content_id, read_manifest
+from peract_data.storage import canonical_json, read_manifest, write_json_atomic
 
 PRESET_DIR = Path(__file__).parent / "presets"
 
 
 @dataclass(frozen=True)
 class PipelinePreset:
-    """A pipeline preset (``stages/presets/<name>.json``)."""
+    """A pipeline preset. Every field is documented; the JSON files set them."""
 
     tasks: tuple[str, ...]
     """Task names of the suite."""
@@ -28,9 +34,24 @@ class PipelinePreset:
     seed: int = 0
     """Base seed inside each split's range."""
     workers: int = 2
-    """Worker processes for generation."""
+    """Worker processes for generation and evaluation."""
     image_size: int = 128
     """Camera image side, pixels."""
+    model_preset: str = "cpu"
+    """``peract_model.presets`` name; its voxel size sets the voxelize stage's."""
+    language_encoder: str = "minilm"
+    """Goal encoder (``peract_data.language.get_encoder``)."""
+    iterations: int = 1500
+    batch_size: int = 4
+    checkpoint_every: int = 500
+    bf16: bool = True
+    """bfloat16 autocast in training (CPU)."""
+    val_episodes: int = 5
+    """Validation episodes per task for each checkpoint."""
+    test_episodes: int = 10
+    """Test episodes per task for the best checkpoint (and for the w/o-language ablation)."""
+    max_steps: int = 25
+    """Actions per evaluation episode."""
     description: str = ""
 
 
@@ -51,31 +72,98 @@ def load_preset(name: str) -> PipelinePreset:
     return PipelinePreset(**data)
 
 
+def _key(*parts) -> str:
+    return hashlib.sha256(canonical_json(list(parts)).encode()).hexdigest()[:16]
+
+
+def _done(out: Path, stage: str, key: str) -> bool:
+    marker = out / ".done" / f"{stage}.json"
+    return marker.exists() and json.loads(marker.read_text()).get("key") == key
+
+
+def _mark(out: Path, stage: str, key: str) -> None:
+    (out / ".done").mkdir(exist_ok=True)
+    write_json_atomic(out / ".done" / f"{stage}.json", {"key": key})
+
+
 def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bool = True) -> dict:
-    """Run every stage of ``preset`` into ``out``; returns {stage: seconds} (0 for skipped)."""
+    """Run every stage of ``preset`` into ``out``; returns {"timings": {stage: s}, "test": results,
+    "test_no_language": results}."""
+    from peract_model.presets import get_preset
+    from stages.evaluate import EvalConfig, evaluate_test_split, validate_run
     from stages.generate import GenerateConfig, generate_demos
+    from stages.keyframe import KeyframeStageConfig, extract_keyframes
+    from stages.train import TrainConfig, train
+    from stages.voxelize import VoxelizeConfig, voxelize_demos
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
-    start = time.perf_counter()
-    generate_demos(GenerateConfig(tasks=preset.tasks, episodes=preset.train_episodes, split="train",
-                                  seed=preset.seed, workers=preset.workers, image_size=preset.image_size),
-                   out / "demos_train", resume=True, progress=progress)
-    timings["generate"] = time.perf_counter() - start
+    demos, kf, vox, run = out / "demos_train", out / "keyframes", out / "voxels", out / "run"
 
-    from stages.keyframe import KeyframeStageConfig, extract_keyframes
+    def timed(stage, fn):
+        start = time.perf_counter()
+        fn()
+        timings[stage] = round(time.perf_counter() - start, 1)
 
-    start = time.perf_counter()
+    timed("generate", lambda: generate_demos(
+        GenerateConfig(tasks=preset.tasks, episodes=preset.train_episodes, split="train", seed=preset.seed,
+                       workers=preset.workers, image_size=preset.image_size),
+        demos, resume=True, progress=progress))
+    demos_id = read_manifest(demos)["content_id"]
+
     kf_config = KeyframeStageConfig()
-    if not _is_current(out / "keyframes", asdict(kf_config), {"demos": read_manifest(out / "demos_train")["content_id"]}):
-        extract_keyframes(out / "demos_train", out / "keyframes", kf_config, overwrite=True)
-    timings["keyframe"] = time.perf_counter() - start
-    return timings
+    kf_key = _key(asdict(kf_config), demos_id)
 
+    def keyframe():
+        if not _done(out, "keyframe", kf_key):
+            extract_keyframes(demos, kf, kf_config, overwrite=True)
+            _mark(out, "keyframe", kf_key)
+    timed("keyframe", keyframe)
 
-def _is_current(path: Path, config: dict, inputs: dict) -> bool:
-    """Whether ``path`` holds an artifact made from exactly this config, these inputs and this code."""
-    if not (path / "manifest.json").exists():
-        return False
-    return read_manifest(path)["content_id"] == content_id(config, code_version(), inputs)
+    model = get_preset(preset.model_preset)
+    vox_config = VoxelizeConfig(voxel_size=model.voxel_size, patch_size=model.patch_size,
+                                language_encoder=preset.language_encoder, workers=preset.workers)
+    vox_key = _key(asdict(vox_config), demos_id, read_manifest(kf)["content_id"])
+
+    def voxelize():
+        if not _done(out, "voxelize", vox_key):
+            voxelize_demos(demos, kf, vox, vox_config, overwrite=True, progress=progress)
+            _mark(out, "voxelize", vox_key)
+    timed("voxelize", voxelize)
+
+    train_config = TrainConfig(preset=preset.model_preset, iterations=preset.iterations,
+                               batch_size=preset.batch_size, checkpoint_every=preset.checkpoint_every,
+                               seed=preset.seed, bf16=preset.bf16)
+    train_key = _key(asdict(train_config), read_manifest(vox)["content_id"])
+
+    def training():
+        if _done(out, "train", train_key):
+            return
+        resumable = (run / "checkpoints" / "last").exists() and (run / ".pipeline_key").exists() \
+            and (run / ".pipeline_key").read_text() == train_key
+        if not resumable:
+            run.mkdir(parents=True, exist_ok=True)
+            (run / ".pipeline_key").write_text(train_key)
+        train(vox, run, train_config, resume=resumable, overwrite=not resumable, progress=progress)
+        _mark(out, "train", train_key)
+    timed("train", training)
+
+    common = dict(max_steps=preset.max_steps, seed=preset.seed, workers=preset.workers)
+    timed("eval_val", lambda: validate_run(run, EvalConfig(split="val", episodes=preset.val_episodes, **common),
+                                           progress=progress))
+    results = {}
+    for stage, no_lang in (("eval_test", False), ("eval_test_no_language", True)):
+        config = EvalConfig(split="test", episodes=preset.test_episodes, no_language=no_lang, **common)
+        folder = run / "eval" / ("test-nolang" if no_lang else "test")
+        best = os.path.realpath(run / "best")
+        key = _key(config.identity(), best, train_key)
+
+        def test(config=config, folder=folder, key=key, stage=stage, no_lang=no_lang):
+            if not _done(out, stage, key):
+                evaluate_test_split(run / "best", config, folder, progress=progress,
+                                name="PerAct w/o Lang" if no_lang else "PerAct (peract)")
+                _mark(out, stage, key)
+            results[stage] = json.loads((folder / "results.json").read_text())
+        timed(stage, test)
+    return {"timings": timings, "test": results["eval_test"], "test_no_language": results["eval_test_no_language"]}

@@ -66,6 +66,7 @@ def data_contract(shards) -> dict:
     a = shards.attrs
     return {"voxel_size": int(a["voxel_size"]), "scene_bounds": [float(b) for b in a["scene_bounds"]],
             "rotation_bins": int(a.get("rotation_bins", 72)), "cameras": list(a.get("cameras", [])),
+            "image_size": int(a.get("image_size", 128)), "episode_length": int(a.get("episode_length", 25)),
             "language_encoder": a["language_encoder"], "language_dim": int(a["language_dim"]),
             "tasks": list(a["tasks"])}
 

@@ -543,7 +543,7 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
         g.update_attributes({
             "format": FORMAT, "schema_version": SCHEMA_VERSION, "voxel_size": V,
             "scene_bounds": list(SCENE_BOUNDS), "tasks": list(reader.tasks), "cameras": list(reader.cameras),
-            "goals": list(goals), "language_encoder": encoder.name, "language_dim": int(encoder.dim),
+            "image_size": int(reader.image_size), "goals": list(goals), "language_encoder": encoder.name, "language_dim": int(encoder.dim),
             "max_tokens": int(encoder.max_tokens), "rotation_bins": ROTATION_BINS,
             "proprio": list(PROPRIO_FIELDS), "episode_length": config.episode_length,
             "num_samples": S, "num_voxels": total, "voxel_chunk": VOXEL_CHUNK,

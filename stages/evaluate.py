@@ -1,0 +1,366 @@
+"""``eval``: closed-loop evaluation of a trained agent in the simulator (the paper's §4.1 and
+Appendix C workflow).
+
+The observe-act loop of one episode: render the four cameras -> voxelize with the same code as
+training (points -> sparse voxels -> dense grid) -> model -> argmax discrete action -> continuous
+target (voxel centre, rotation bins -> quaternion, gripper, collide) -> the same ``MotionExecutor``
+that recorded the demos (OMPL when collisions are to be avoided, a straight line when ignored)
+-> next observation. An episode ends when the task's success check passes or after
+``max_steps`` actions (25, the paper's limit). No oracle state reaches the agent. As in the
+reference, an action the arm cannot execute (no IK solution, no path) ends the episode.
+
+Validation evaluates every checkpoint of a run (``RUN/eval/val/step-XXXXXXX.json``, skipping
+those already evaluated with the same settings) and points ``RUN/best`` at the one with the
+highest mean success over tasks; the test split is then run on ``RUN/best`` only.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from peract_data.errors import ArtifactError, MotionError
+from peract_data.seeds import SPLIT_SEED_RANGES, check_split
+from peract_data.storage import canonical_json, write_json_atomic
+
+FAILURE_REASONS = ("ik_unreachable", "plan_failed", "max_steps", "collision")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    split: str = "val"
+    """Seed range of the episodes: val while choosing a checkpoint, test for the final number."""
+    episodes: int = 25
+    """Episodes per task (the paper: 25)."""
+    tasks: tuple[str, ...] = ()
+    """Tasks to evaluate; empty = every task of the checkpoint's data contract."""
+    max_steps: int = 25
+    """Actions per episode before it counts as failed (the paper: 25)."""
+    seed: int = 0
+    """Base seed inside the split's range: episode e of every task uses seed start + seed + e."""
+    no_language: bool = False
+    """Evaluate with the language features zeroed (the paper's "w/o Lang" ablation)."""
+    workers: int = 1
+    """Processes (spawn), each with its own simulator and copy of the model."""
+    shard: tuple[int, int] = (0, 1)
+    """i/n: evaluate only episode indices with index % n == i (to fan out over machines)."""
+
+    def identity(self) -> dict:
+        """What changes the results (not the worker count)."""
+        d = asdict(self)
+        d.pop("workers")
+        return d
+
+
+@dataclass
+class EpisodeResult:
+    task: str
+    episode: int
+    seed: int
+    variation: int
+    goal: str
+    success: bool
+    steps: int
+    failure_reason: str | None
+    actions: list[dict] = field(default_factory=list)
+
+
+def episode_seeds(config: EvalConfig) -> list[int]:
+    check_split(config.split)
+    start, stop = SPLIT_SEED_RANGES[config.split]
+    seeds = [start + config.seed + e for e in range(config.episodes)]
+    if config.episodes < 1:
+        raise ArtifactError(f"--episodes must be >= 1, got {config.episodes}")
+    if config.seed < 0 or seeds[-1] >= stop:
+        raise ArtifactError(f"the {config.split} split has no seeds left for {config.episodes} episodes from base seed "
+                            f"{config.seed} (range [{start}, {stop})); use a smaller --seed or fewer --episodes")
+    return seeds
+
+
+class AgentPolicy:
+    """A checkpoint loaded for acting: observation in, continuous action out."""
+
+    def __init__(self, checkpoint: str | os.PathLike, no_language: bool = False):
+        import torch
+
+        from peract_data.language import get_encoder
+        from peract_model.agent import PerActAgent
+        from peract_model.checkpoint import load_model
+
+        torch.set_num_threads(1)
+        self.model, self.meta = load_model(checkpoint)
+        self.contract = self.meta["data_contract"]
+        self.agent = PerActAgent(self.model)
+        self.encoder = get_encoder(self.contract["language_encoder"])
+        self.no_language = no_language
+        self._lang: dict[str, tuple] = {}
+
+    def language(self, goal: str):
+        import torch
+
+        if goal not in self._lang:
+            tokens, mask, _ = self.encoder.encode([goal])
+            tokens, mask = torch.from_numpy(np.asarray(tokens, np.float32)), torch.from_numpy(np.asarray(mask, bool))
+            if self.no_language:
+                tokens, mask = torch.zeros_like(tokens), torch.zeros_like(mask)
+                mask[:, 0] = True  # as in training with --no-language
+            self._lang[goal] = (tokens, mask)
+        return self._lang[goal]
+
+    def observe(self, images: dict, gripper_open: bool, finger_positions, step: int):
+        """Voxels and proprioception exactly as the voxelize stage stores them."""
+        import torch
+
+        from peract_data.voxels import densify_batch, points_from_cameras, sparse_from_points
+        from stages.voxelize import proprio_vector
+
+        c = self.contract
+        bounds, V = tuple(c["scene_bounds"]), int(c["voxel_size"])
+        cams = c["cameras"]
+        depth = torch.from_numpy(np.stack([images[n].depth for n in cams]))[None]
+        K = torch.from_numpy(np.stack([images[n].intrinsics for n in cams]))[None]
+        T = torch.from_numpy(np.stack([images[n].extrinsics for n in cams]))[None]
+        pts = points_from_cameras(depth, K, T)[0]
+        rgb = torch.from_numpy(np.ascontiguousarray(np.stack([images[n].rgb for n in cams]).reshape(-1, 3)))
+        sparse = sparse_from_points(pts, rgb, bounds, V)
+        voxels = densify_batch([sparse], V, bounds)
+        proprio = proprio_vector(gripper_open, finger_positions, step, int(c.get("episode_length", 25)))
+        return voxels, torch.from_numpy(proprio)[None], sparse
+
+    def act(self, voxels, proprio, goal: str) -> dict:
+        tokens, mask = self.language(goal)
+        return self.agent.act_continuous(voxels, proprio, tokens, mask, bounds=self.contract["scene_bounds"])
+
+
+def run_episode(policy: AgentPolicy, task: str, episode: int, seed: int, config: EvalConfig,
+                recorder=None) -> EpisodeResult:
+    """One closed-loop episode; deterministic given the checkpoint and the seed."""
+    from peract_data.sim.cameras import CameraRig
+    from peract_data.sim.executor import MotionExecutor
+    from peract_data.sim.recorder import make_task, variation_for_seed
+    from peract_data.sim.world import HAND_LINK, SimConfig, World
+
+    t = make_task(task)
+    variation, rng = variation_for_seed(type(t), seed)
+    goal = t.goal(variation)
+    world = World(SimConfig(image_size=int(policy.contract.get("image_size", 128))))
+    result = EpisodeResult(task, episode, seed, variation, goal, False, 0, None)
+    try:
+        t.reset(world, variation, rng)
+        world.step(t.settle_steps)
+        executor = MotionExecutor(world, seed=seed)
+        cameras = CameraRig(world.client, image_size=world.config.image_size)
+        for step in range(config.max_steps):
+            images = cameras.render(world.link_pose(HAND_LINK))
+            voxels, proprio, sparse = policy.observe(images, world.gripper_open, world.finger_positions(), step)
+            out = policy.act(voxels, proprio, goal)
+            pos, quat = out["position"][0], out["quaternion"][0]
+            g_open, ignore = bool(out["gripper_open"][0]), bool(out["ignore_collisions"][0])
+            q = out["q_trans"][0]
+            record = {"step": step, "position": [round(float(x), 4) for x in pos],
+                      "quaternion": [round(float(x), 4) for x in quat], "gripper_open": g_open,
+                      "ignore_collisions": ignore, "translation_index": out["trans_index"][0].tolist(),
+                      "rotation_bins": out["rot_bins"][0].tolist(), "q_max": round(float(q.max()), 4),
+                      "motion_error": None}
+            if recorder is not None:
+                recorder(step=step, images=images, sparse=sparse, output=out, goal=goal)
+            result.steps = step + 1
+            try:
+                executor.move_to(pos, quat, g_open, ignore)
+            except MotionError as e:
+                record["motion_error"] = e.reason
+                result.actions.append(record)
+                result.failure_reason = e.reason
+                break
+            result.actions.append(record)
+            if t.success(world):
+                result.success = True
+                break
+        else:
+            result.failure_reason = "max_steps"
+    finally:
+        world.close()
+    return result
+
+
+# ------------------------------------------------------------------------------------------------
+# Many episodes, in worker processes
+# ------------------------------------------------------------------------------------------------
+
+_POLICY: dict[str, AgentPolicy] = {}
+
+
+def _episode_job(job: dict) -> dict:
+    key = f"{job['checkpoint']}\0{job['config']['no_language']}"
+    if key not in _POLICY:
+        _POLICY.clear()
+        _POLICY[key] = AgentPolicy(job["checkpoint"], no_language=job["config"]["no_language"])
+    cfg = EvalConfig(**{**job["config"], "tasks": tuple(job["config"]["tasks"]), "shard": tuple(job["config"]["shard"])})
+    return asdict(run_episode(_POLICY[key], job["task"], job["episode"], job["seed"], cfg))
+
+
+def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, progress: bool = True) -> dict:
+    """Evaluate one checkpoint on ``config.episodes`` episodes per task; returns the results dict."""
+    from peract_data.tasks import TASKS
+    from peract_model.checkpoint import check_contract, read_checkpoint_meta, resolve_checkpoint
+
+    ckpt = resolve_checkpoint(checkpoint)
+    meta = read_checkpoint_meta(ckpt)
+    contract = meta["data_contract"]
+    tasks = tuple(config.tasks) or tuple(contract["tasks"])
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise ArtifactError(f"unknown tasks {unknown}; the suite has: {', '.join(TASKS)}")
+    check_contract(contract, {**contract, "tasks": list(tasks)}, "the evaluation's task list")
+    i, n = config.shard
+    if not (n >= 1 and 0 <= i < n):
+        raise ArtifactError(f"--shard must be i/n with 0 <= i < n, got {i}/{n}")
+    seeds = episode_seeds(config)
+    cfg_dict = {**asdict(config), "tasks": list(tasks), "shard": list(config.shard)}
+    jobs = [{"checkpoint": str(ckpt), "config": cfg_dict, "task": t, "episode": e, "seed": s}
+            for t in tasks for e, s in enumerate(seeds) if e % n == i]
+    results = _map(jobs, config.workers, progress, desc=f"eval {ckpt.name} {config.split}")
+    return summarize(results, tasks, {"checkpoint": str(ckpt), "step": meta["step"], "config": cfg_dict,
+                                      "data_contract": contract})
+
+
+def _map(jobs: list[dict], workers: int, progress: bool, desc: str) -> list[dict]:
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress)
+    out = []
+    if workers <= 1:
+        for j in jobs:
+            out.append(_episode_job(j))
+            bar.update(1)
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for r in pool.imap(_episode_job, jobs):
+                out.append(r)
+                bar.update(1)
+    bar.close()
+    return out
+
+
+def summarize(episodes: list[dict], tasks: Sequence[str], header: dict) -> dict:
+    per_task = {}
+    for t in tasks:
+        eps = [e for e in episodes if e["task"] == t]
+        reasons: dict[str, int] = {}
+        for e in eps:
+            if not e["success"]:
+                reasons[e["failure_reason"] or "unknown"] = reasons.get(e["failure_reason"] or "unknown", 0) + 1
+        succ = sum(e["success"] for e in eps)
+        per_task[t] = {"successes": succ, "episodes": len(eps),
+                       "success_rate": round(100.0 * succ / len(eps), 2) if eps else 0.0,
+                       "mean_steps": round(float(np.mean([e["steps"] for e in eps])), 2) if eps else 0.0,
+                       "failure_reasons": reasons}
+    rates = [v["success_rate"] for v in per_task.values()]
+    return {**header, "per_task": per_task,
+            "aggregated": {"mean_success_rate": round(float(np.mean(rates)), 2) if rates else 0.0,
+                           "episodes": len(episodes)},
+            "per_episode": episodes}
+
+
+# ------------------------------------------------------------------------------------------------
+# The paper's workflow: validate every checkpoint, test the best
+# ------------------------------------------------------------------------------------------------
+
+def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool = True) -> dict:
+    """Evaluate every checkpoint of ``run`` on ``config.split``; mark the best as ``RUN/best``.
+    Returns {step: mean success}."""
+    run = Path(run)
+    ckpt_root = run / "checkpoints"
+    if not ckpt_root.is_dir():
+        raise ArtifactError(f"no run at {run}: expected {ckpt_root}; train first or fix --run")
+    steps = sorted(p for p in ckpt_root.glob("step-*") if (p / "checkpoint.json").is_file())
+    if not steps:
+        raise ArtifactError(f"{ckpt_root} holds no complete checkpoint; train first")
+    out_dir = run / "eval" / config.split
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scores = {}
+    for ckpt in steps:
+        path = out_dir / f"{ckpt.name}.json"
+        identity = canonical_json(config.identity())
+        if path.exists():
+            prev = json.loads(path.read_text())
+            if prev.get("identity") == identity:
+                scores[ckpt.name] = prev["aggregated"]["mean_success_rate"]
+                continue
+        res = evaluate_checkpoint(ckpt, config, progress=progress)
+        res["identity"] = identity
+        write_json_atomic(path, res)
+        scores[ckpt.name] = res["aggregated"]["mean_success_rate"]
+    # Highest mean success; among equals the later (longer-trained) checkpoint.
+    best = max(scores, key=lambda name: (scores[name], name))
+    link_tmp = run / f".best.tmp-{os.getpid()}"
+    if link_tmp.is_symlink() or link_tmp.exists():
+        link_tmp.unlink()
+    os.symlink(os.path.join("checkpoints", best), link_tmp)
+    os.replace(link_tmp, run / "best")
+    plot_validation(scores, out_dir / "success_vs_step.png")
+    return scores
+
+
+def plot_validation(scores: dict[str, float], png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [int(k.split("-")[1]) for k in scores]
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.plot(steps, list(scores.values()), marker="o")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("mean success (%)")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    tmp = png.with_name(f".{png.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, png)
+
+
+def results_table(results: dict, name: str = "PerAct (peract)") -> str:
+    """Markdown table laid out like the paper's Table 1: tasks as columns, success % in cells."""
+    tasks = list(results["per_task"])
+    short = [t.replace("_", " ") for t in tasks]
+    lines = ["| Method | " + " | ".join(short) + " | mean |", "|---" * (len(tasks) + 2) + "|",
+             f"| {name} | " + " | ".join(f"{results['per_task'][t]['success_rate']:.0f}" for t in tasks)
+             + f" | {results['aggregated']['mean_success_rate']:.1f} |"]
+    return "\n".join(lines) + "\n"
+
+
+def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: str | os.PathLike, *,
+                    progress: bool = True, name: str = "PerAct (peract)") -> dict:
+    """Evaluate one checkpoint (usually RUN/best) and write results.json + results.md into ``out``."""
+    res = evaluate_checkpoint(checkpoint, config, progress=progress)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "results.json", res)
+    tmp = out / ".results.md.tmp"
+    tmp.write_text(f"# {config.split} success (%), {config.episodes} episodes per task, step {res['step']}\n\n"
+                   + results_table(res, name))
+    os.replace(tmp, out / "results.md")
+    return res
+
+
+def run_dir_of(checkpoint: str | os.PathLike) -> Path:
+    """RUN from RUN, RUN/best, RUN/checkpoints/last or RUN/checkpoints/step-X."""
+    p = Path(checkpoint)
+    if p.name in ("best",) or (p / "checkpoints").is_dir():
+        return p.parent if p.name == "best" else p
+    if p.parent.name == "checkpoints":
+        return p.parent.parent
+    return p
+
+
+__all__ = ["EvalConfig", "EpisodeResult", "AgentPolicy", "run_episode", "evaluate_checkpoint", "validate_run",
+           "evaluate_test_split", "results_table", "summarize", "FAILURE_REASONS"]

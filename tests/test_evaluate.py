@@ -1,0 +1,128 @@
+"""Closed-loop evaluation: the observe-act loop, validation over checkpoints, results files."""
+import json
+import os
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from peract_cli.main import cli
+from peract_data.errors import ArtifactError
+from stages.evaluate import (AgentPolicy, EvalConfig, episode_seeds, run_episode, evaluate_test_split,
+                             validate_run)
+from stages.keyframe import extract_keyframes
+from stages.train import TrainConfig, train
+from stages.voxelize import VoxelizeConfig, voxelize_demos
+
+TASK = "slide_block_to_color_target"
+
+
+@pytest.fixture(scope="module")
+def run(small_demos, tmp_path_factory):
+    d = tmp_path_factory.mktemp("eval")
+    extract_keyframes(small_demos, d / "kf")
+    voxelize_demos(small_demos, d / "kf", d / "vox", VoxelizeConfig(voxel_size=20, language_encoder="hash"))
+    train(d / "vox", d / "run", TrainConfig(preset="smoke", iterations=4, batch_size=2, checkpoint_every=2),
+          progress=False)
+    return d / "run"
+
+
+def test_episode_is_deterministic_and_logged(run):
+    policy = AgentPolicy(run / "checkpoints/last")
+    cfg = EvalConfig(max_steps=3)
+    a = run_episode(policy, TASK, 0, 1_000_123, cfg)
+    b = run_episode(policy, TASK, 0, 1_000_123, cfg)
+    assert a.actions == b.actions and a.success == b.success
+    assert 1 <= a.steps <= 3
+    assert a.success or a.failure_reason in ("ik_unreachable", "plan_failed", "max_steps", "collision")
+    first = a.actions[0]
+    assert {"position", "quaternion", "gripper_open", "ignore_collisions", "q_max", "motion_error"} <= set(first)
+
+
+class OraclePolicy:
+    """Stands in for the network beside the real-network tests above: it replays the task's oracle
+    through the agent's action discretisation, to show that the loop executes actions and detects
+    success (a policy that acts right must succeed)."""
+
+    def __init__(self, voxel_size):
+        from peract_data.actions import ActionSpace
+        from peract_data.sim.world import SCENE_BOUNDS
+
+        self.space = ActionSpace(bounds=SCENE_BOUNDS, voxel_size=voxel_size)
+        self.contract = {"image_size": 32, "cameras": [], "scene_bounds": list(SCENE_BOUNDS), "voxel_size": voxel_size}
+        self.plan = None
+
+    def observe(self, images, gripper_open, fingers, step):
+        return None, None, None
+
+    def act(self, voxels, proprio, goal):
+        import torch
+
+        from peract_data.actions import continuous, discretize
+
+        wp = self.plan.pop(0)
+        a = discretize(wp.position, wp.quaternion, wp.gripper_open, wp.ignore_collisions, self.space)
+        pos, quat = continuous(a, self.space)
+        return {"position": [pos], "quaternion": [quat], "gripper_open": [a.gripper_open],
+                "ignore_collisions": [a.ignore_collisions], "q_trans": torch.zeros(1, 2, 2, 2),
+                "trans_index": torch.tensor([a.translation]), "rot_bins": torch.tensor([a.rotation])}
+
+
+def test_loop_succeeds_with_a_policy_that_acts_right():
+    from peract_data.sim.recorder import make_task, variation_for_seed
+    from peract_data.sim.world import World
+
+    seed = 1_000_007
+    t = make_task(TASK)
+    variation, rng = variation_for_seed(type(t), seed)
+    w = World()
+    t.reset(w, variation, rng)
+    w.step(t.settle_steps)
+    policy = OraclePolicy(100)
+    policy.plan = list(t.oracle(w))  # the oracle reads object poses only: no motion happens here
+    w.close()
+    res = run_episode(policy, TASK, 0, seed, EvalConfig(max_steps=25))
+    assert res.success and 2 <= res.steps <= 4 and res.failure_reason is None  # ends as soon as it succeeds
+
+
+def test_validate_marks_best_and_skips_done_checkpoints(run):
+    cfg = EvalConfig(split="val", episodes=1, max_steps=2)
+    scores = validate_run(run, cfg, progress=False)
+    assert set(scores) == {"step-0000002", "step-0000004"}
+    assert os.readlink(run / "best").startswith("checkpoints/step-")
+    first = (run / "eval/val/step-0000002.json").stat().st_mtime_ns
+    validate_run(run, cfg, progress=False)
+    assert (run / "eval/val/step-0000002.json").stat().st_mtime_ns == first
+    res = json.loads((run / "eval/val/step-0000002.json").read_text())
+    assert res["per_task"][TASK]["episodes"] == 1 and res["config"]["split"] == "val"
+    assert (run / "eval/val/success_vs_step.png").exists()
+
+
+def test_test_split_writes_results_like_lerobot(run, tmp_path):
+    res = evaluate_test_split(run / "checkpoints/last", EvalConfig(split="test", episodes=2, max_steps=2), tmp_path)
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["per_task"][TASK]["episodes"] == 2
+    seeds = [e["seed"] for e in saved["per_episode"]]
+    assert seeds == [2_000_000, 2_000_001], "test episodes draw from the test seed range"
+    assert {"seed", "variation", "goal", "success", "steps", "failure_reason"} <= set(saved["per_episode"][0])
+    assert "| Method |" in (tmp_path / "results.md").read_text()
+    assert res["aggregated"]["episodes"] == 2
+
+
+def test_no_language_changes_the_inputs(run):
+    with_lang, without = AgentPolicy(run / "checkpoints/last"), AgentPolicy(run / "checkpoints/last", no_language=True)
+    a, am = with_lang.language("slide the block to red target")
+    b, bm = without.language("slide the block to red target")
+    assert a.abs().sum() > 0 and b.abs().sum() == 0 and bm.sum() == 1
+
+
+def test_bad_input(run, tmp_path):
+    with pytest.raises(ArtifactError, match="no seeds left"):
+        episode_seeds(EvalConfig(split="val", episodes=5, seed=999_999))
+    with pytest.raises(ArtifactError, match="unknown tasks"):
+        evaluate_test_split(run / "best", EvalConfig(tasks=("fly_to_moon",), episodes=1), tmp_path / "a")
+    with pytest.raises(ArtifactError, match="not trained"):
+        evaluate_test_split(run / "best", EvalConfig(tasks=("open_drawer",), episodes=1), tmp_path / "b")
+    r = CliRunner().invoke(cli, ["eval", "--run", str(tmp_path / "missing")])
+    assert r.exit_code != 0 and "no run at" in r.output and len(r.output.strip().splitlines()) == 1
+    assert np.all(np.array(episode_seeds(EvalConfig(split="test", episodes=3))) >= 2_000_000)
