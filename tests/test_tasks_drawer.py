@@ -1,0 +1,199 @@
+"""open_drawer and put_item_in_drawer: goals, the cabinet asset, scene construction, determinism,
+reachability over the placement range, oracle success and the success checks rejecting wrong
+outcomes."""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pybullet as p
+import pytest
+
+from peract_data.keyframes import discover_keyframes
+from peract_data.sim.kinematics import PandaKinematics
+from peract_data.sim.planning import cartesian_path
+from peract_data.sim.recorder import record_demo
+from peract_data.sim.world import HOME_JOINTS, SCENE_BOUNDS, World
+from peract_data.tasks import TASKS
+from peract_data.tasks.assets import drawer as D
+from peract_data.tasks.open_drawer import PRE_GRASP, OpenDrawer
+from peract_data.tasks.put_item_in_drawer import BLOCK_HALF, PutItemInDrawer
+
+TASK_NAMES = ("open_drawer", "put_item_in_drawer")
+
+
+def _reset(task_cls, variation: int, seed: int):
+    task = task_cls()
+    world = World()
+    task.reset(world, variation, np.random.default_rng(seed))
+    world.step(task.settle_steps)
+    return task, world
+
+
+def _state(world: World, task) -> tuple:
+    poses = [tuple(np.concatenate(world.body_pose(n)).tolist()) for n in world.bodies if n not in ("table", "robot")]
+    drawers = [task.cabinet.drawer_pose(d)[0].tolist() for d in D.DRAWERS]
+    return tuple(poses), str(drawers)
+
+
+def test_registered_and_goals():
+    assert TASKS["open_drawer"] is OpenDrawer and TASKS["put_item_in_drawer"] is PutItemInDrawer
+    assert OpenDrawer.num_variations == PutItemInDrawer.num_variations == 3
+    assert [OpenDrawer().goal(v) for v in range(3)] == [
+        "open the top drawer", "open the middle drawer", "open the bottom drawer"]
+    assert PutItemInDrawer().goal(2) == "put the item in the bottom drawer"
+    with pytest.raises(ValueError):
+        OpenDrawer().goal(3)
+
+
+def test_cabinet_geometry():
+    # Drawers stack top > middle > bottom, inside the frame; the drawer box fits its slot.
+    zs = [D.slot_center_z(d) for d in D.DRAWERS]
+    assert zs[0] > zs[1] > zs[2] > 0 and zs[0] + D.SLOT_HEIGHT / 2 < D.HEIGHT
+    lo, hi = D.interior_bounds()
+    assert np.all(hi - lo > 2 * BLOCK_HALF + 0.02)
+    assert D.FLOOR_TOP > -D.SLOT_HEIGHT / 2 and D.RIM_TOP < D.SLOT_HEIGHT / 2
+    # Content-addressed: one file for every task and episode.
+    assert D.cabinet_urdf() == D.cabinet_urdf()
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_every_variation_builds_in_bounds(name):
+    cls = TASKS[name]
+    lo, hi = np.array(SCENE_BOUNDS[:3]), np.array(SCENE_BOUNDS[3:])
+    for v in range(cls.num_variations):
+        task, world = _reset(cls, v, seed=10 + v)
+        try:
+            assert not task.success(world)
+            cab = task.cabinet
+            assert all(abs(cab.opening(d)) < 1e-3 for d in D.DRAWERS), "drawers start closed and stay put"
+            for d in D.DRAWERS:  # every drawer fully out is still inside the workspace
+                cab.set_opening(d, D.TRAVEL)
+            for link in range(-1, 3):
+                a, b = p.getAABB(cab.body, link, physicsClientId=world.client)
+                assert np.all(np.array(a)[:2] >= lo[:2]) and np.all(np.array(b) <= hi), link
+            if name == "put_item_in_drawer":
+                a, b = p.getAABB(world.bodies["block"].body_id, -1, physicsClientId=world.client)
+                assert np.all(np.array(a)[:2] >= lo[:2]) and np.all(np.array(b) <= hi)
+                assert world.body_pose("block")[0][2] < 0.03, "the block rests on the table"
+        finally:
+            world.close()
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_reset_is_deterministic(name):
+    cls = TASKS[name]
+    runs = []
+    for _ in range(2):
+        task, world = _reset(cls, 1, seed=7)
+        runs.append(_state(world, task))
+        world.close()
+    assert runs[0] == runs[1]
+    task, world = _reset(cls, 1, seed=8)
+    assert _state(world, task) != runs[0]
+    world.close()
+
+
+def test_handles_reachable_over_the_placement_range():
+    # The corners of the placement range (x, y, yaw offset) for every drawer: the pre-grasp has an
+    # IK solution from home, and the straight approach and the full pull stay on one IK branch.
+    kin = PandaKinematics()
+    world = World()
+    try:
+        cab = D.Cabinet(world, D.CabinetPose(np.array([0.7, 0.0, 0.0]), 0.0))
+        for x, y, dyaw in itertools.product(D.X_RANGE, D.Y_RANGE, (-D.YAW_NOISE, D.YAW_NOISE)):
+            yaw = float(np.arctan2(y, x) + dyaw)
+            c, s = np.cos(yaw), np.sin(yaw)
+            inward, lateral = np.array([c, s, 0.0]), np.array([-s, c, 0.0])
+            cab.pose = D.CabinetPose(np.array([x, y, 0.0]), yaw)  # frames only; no need to move the body
+            assert np.allclose(cab.inward, inward) and np.allclose(cab.lateral, lateral)
+            for d in D.DRAWERS:
+                handle = np.array([x, y, D.slot_center_z(d)]) - (D.DEPTH / 2 + D.HANDLE_STANDOFF) * inward
+                quat = cab.handle_grasp_quat()
+                q = kin.ik(handle - PRE_GRASP * cab.handle_approach(), quat, np.array(HOME_JOINTS),
+                           rng=np.random.default_rng(0))
+                q = cartesian_path(kin, q, handle, quat)[-1]
+                cartesian_path(kin, q, handle - D.PULL_FRACTION * D.TRAVEL * inward,
+                               cab.handle_grasp_quat(D.PULL_PITCH))
+    finally:
+        world.close()
+
+
+@pytest.mark.parametrize("name,seeds", [("open_drawer", (0, 1)), ("put_item_in_drawer", (0, 1))])
+def test_oracle_succeeds_with_matching_keyframes(name, seeds):
+    lo, hi = np.array(SCENE_BOUNDS[:3]), np.array(SCENE_BOUNDS[3:])
+    for seed in seeds:
+        ep = record_demo(name, seed, render=False)  # raises DemoFailure unless success() holds
+        assert ep.success
+        assert len(ep.waypoints) == (3 if name == "open_drawer" else 10)
+        wp = np.array([w.position for w in ep.waypoints])
+        assert np.all(wp >= lo) and np.all(wp <= hi)
+        kf = discover_keyframes(ep.frames["joint_velocities"], ep.frames["gripper_open"])
+        assert len(kf) == len(wp)
+        assert np.all(np.linalg.norm(ep.frames["gripper_pose"][kf, :3] - wp, axis=1) <= 0.01)
+
+
+def test_open_drawer_rejects_wrong_outcomes():
+    for v, name in enumerate(D.DRAWERS):
+        task, world = _reset(OpenDrawer, v, seed=3)
+        cab = task.cabinet
+        try:
+            for other in D.DRAWERS:
+                if other != name:
+                    cab.set_opening(other, D.TRAVEL)
+            world.step(5)
+            assert not task.success(world), "opening the other drawers must not count"
+            cab.set_opening(name, 0.85 * D.TRAVEL)
+            world.step(5)
+            assert not task.success(world), "85 % of the travel is not fully extended"
+            cab.set_opening(name, 0.93 * D.TRAVEL)
+            world.step(5)
+            assert task.success(world)
+        finally:
+            world.close()
+
+
+def test_drawer_stays_where_it_is_left():
+    task, world = _reset(OpenDrawer, 0, seed=4)
+    try:
+        task.cabinet.set_opening("top", 0.1)
+        world.step(240)
+        assert abs(task.cabinet.opening("top") - 0.1) < 2e-3
+    finally:
+        world.close()
+
+
+def test_put_item_rejects_wrong_outcomes():
+    task, world = _reset(PutItemInDrawer, 1, seed=5)  # the middle drawer
+    cab = task.cabinet
+    block = world.bodies["block"].body_id
+    quat = world.body_pose("block")[1]
+
+    def place(drawer: str) -> None:
+        point = cab.open_floor_point(drawer, 0.08) + [0, 0, BLOCK_HALF + 0.002]
+        p.resetBasePositionAndOrientation(block, point.tolist(), quat.tolist(), physicsClientId=world.client)
+        world.step(60)
+
+    try:
+        for d in D.DRAWERS:
+            cab.set_opening(d, 0.95 * D.TRAVEL)
+        place("top")
+        assert cab.interior_contains("top", world.body_pose("block")[0])
+        assert not task.success(world), "the block in the top drawer is not in the middle one"
+        place("bottom")
+        assert not task.success(world)
+        # On top of the cabinet, right above the middle drawer's box: not inside.
+        top = cab.to_world([0.0, 0.0, D.HEIGHT + BLOCK_HALF + 0.002])
+        p.resetBasePositionAndOrientation(block, top.tolist(), quat.tolist(), physicsClientId=world.client)
+        world.step(60)
+        assert not task.success(world)
+        place("middle")
+        assert task.success(world)
+        # The check follows the drawer: pushed shut with the block inside, it still counts.
+        cab.set_opening("middle", 0.1)
+        p.resetBasePositionAndOrientation(block, (cab.open_floor_point("middle", 0.05) + [0, 0, BLOCK_HALF + 0.002])
+                                          .tolist(), quat.tolist(), physicsClientId=world.client)
+        world.step(30)
+        assert task.success(world)
+    finally:
+        world.close()
