@@ -1,8 +1,8 @@
 """Named model configurations (data only). Pick one with :func:`get_preset`.
 
 Parameter counts are exact (``count_parameters``, built on the meta device); times are one train
-step (forward + backward + LAMB) on this project's 2-core CPU with 2 threads, tcmalloc, bf16
-autocast and channels_last_3d, from ``bench/train_step.py`` (see its docstring for the full table).
+step (forward + backward + LAMB) on this project's 2-core CPU (AMD EPYC, AVX-512 BF16) from
+``bench/train_step.py``, best of several steps (other engineers share the two cores).
 
 ``paper``  — Appendix B: 100^3 grid, 5^3 patches (20^3 = 8000 voxel tokens + 77 CLIP tokens of
     512-d), 2048 latents x 512, 6 self-attention layers (8 heads x 64), 1-head cross-attentions,
@@ -15,8 +15,14 @@ autocast and channels_last_3d, from ``bench/train_step.py`` (see its docstring f
     the dense 100^3 convs (the field notes' 836 GMAC / 87 %).
 ``cpu``    — the default on a 2-core CPU: 40^3 grid (8^3 = 512 voxel tokens), 256 latents x 256,
     4 layers (8 heads x 32), MiniLM language features (384-d), light decoder (kernel-3 conv on the
-    patch grid, kernel-1 conv at full resolution). See the value below for the measured step time.
-``smoke``  — tiny, for tests: 20^3 grid, 32 latents x 64, 1 layer, 64-d language features.
+    patch grid, kernel-1 conv at full resolution). **6,339,101 parameters.** Measured train step at
+    batch 4 with tcmalloc + bf16 + channels_last_3d: 0.46 s with 1 thread, 0.28-0.29 s with
+    2 threads on a quiet machine (batch 1: 0.13 s / 1 thread; inference at batch 4: 0.105 s). The
+    alternatives measured the same way at 2 threads: kernel-3 full-resolution conv 0.48 s, 50^3 with
+    512 latents 0.73 s: over budget on a shared 2-core machine, where 1 thread is what one gets.
+``smoke``  — tiny, for tests: 20^3 grid, 16-channel voxel features, 32 latents x 64, 1 layer,
+    64-d language features (the test hash encoder). 158,765 parameters; a train step at batch 4
+    takes ~15 ms.
 """
 from __future__ import annotations
 

@@ -1,0 +1,430 @@
+"""Benchmark PerceiverActor train steps and inference on this machine (not a test).
+
+    .venv/bin/python bench/train_step.py                                  # smoke,cpu; B 1,4; all variants
+    .venv/bin/python bench/train_step.py --presets paper --batch-sizes 1 --dtypes bf16 \
+        --layouts channels_last --iters 1 --warmup 1 --split paper
+
+For every (allocator, preset, batch size, dtype, layout) one fresh worker process measures:
+
+* ``train``: one train step = forward + ``peract_loss`` + backward + LAMB step
+  (``pytorch_optimizer.Lamb``, lr 5e-4, weight decay 1e-6): min and median over ``--iters`` timed
+  steps after ``--warmup``, in each of ``--rounds`` interleaved passes over all configurations;
+* ``infer``: ``PerActAgent.act`` latency (eval, no grad), min and median;
+* peak RSS (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) after the inference runs (they come
+  first) and after the train steps (the process peak).
+
+Variants: fp32 vs bf16 autocast (``torch.autocast("cpu", torch.bfloat16)``), contiguous vs
+``channels_last_3d`` (model and voxel grid), glibc malloc vs tcmalloc (``LD_PRELOAD`` of
+``libtcmalloc_minimal.so.4`` in the worker's environment; Debian ``libtcmalloc-minimal4``).
+Ratios are against the baseline of the same preset and batch size measured in the same run:
+glibc, fp32, contiguous, or the closest variant measured when that one was not run
+(``x`` > 1 = faster), from the wall-time minima and from the process-CPU-time minima. On a shared
+machine other processes inflate wall medians (with 2 OpenMP threads on 2 busy cores one
+descheduled thread stalls both) far more than minima; with ``--threads 1`` the CPU time
+(user + sys, which includes glibc's page faults) is nearly independent of the other load.
+
+``--split PRESET`` times the forward of each submodule (forward hooks) and the backward of the
+decoder convolutions (full backward hooks) for one sample, and prints the hand count of
+multiply-accumulates per component (``peract_model.estimate_macs``): the share of the dense
+full-resolution decoder convolutions versus the rest.
+
+Measured here (AMD EPYC, 2 cores shared, AVX-512 BF16; torch 2.13.0 CPU; best of 3-8 steps)
+-------------------------------------------------------------------------------------------
+``cpu`` preset (40^3, 256 x 256, 4 layers), seconds per train step / inference call:
+
+=====  =======  ===================  ===================  ==========================
+batch  threads  glibc fp32 contig.   tcmalloc fp32         tcmalloc bf16 channels_last
+=====  =======  ===================  ===================  ==========================
+1      1        0.297 / 0.114        0.281 / 0.082        0.133 / 0.028  (2.2x / 4.0x)
+4      1        1.795 / 0.620        1.091 / 0.345        0.463 / 0.105  (3.9x / 5.9x)
+1      2        0.207 / 0.080        0.189 / 0.047        0.092 / 0.019  (2.3x / 4.3x)
+4      2        1.317 / 0.453        0.592 / 0.181        0.285 / 0.059  (4.6x / 7.7x)
+=====  =======  ===================  ===================  ==========================
+
+Peak RSS at batch 4: 1.6 GB fp32, 1.06-1.1 GB bf16 + channels_last. At batch 4 / 2 threads
+each of tcmalloc (2.2x), bf16 (2.0x) and channels_last_3d (1.6x; 1.5-1.8x on top of bf16) helps.
+``paper`` preset, batch 1, 1 thread: tcmalloc fp32 contiguous 21.9 s, glibc bf16 channels_last
+20.2 s, tcmalloc bf16 channels_last 14.0 s (peak RSS 5.5-6.8 GB); 2 threads tcmalloc bf16
+channels_last 8.2 s (light decoder ``decoder_kernel=1, decoder_patch_kernel=3``: 4.7 s).
+Compute split of ``paper`` (bf16, channels_last, 1 thread): the dense 100^3 decoder convs are
+83 % of the forward MACs (87.7 % for the ``reference`` preset with kernel-3 fusion / head) but
+39 % of the forward time and 56 % of forward + backward, because the Perceiver runs at
+~36 GMAC/s against ~240 GMAC/s for the convs. Attention dropout (0.1, the paper's) makes SDPA
+take its slow path in training: a 2048 x 512 self-attention block takes 0.63 s instead of 0.15 s.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+TCMALLOC_CANDIDATES = ("/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4",
+                       "/usr/lib/aarch64-linux-gnu/libtcmalloc_minimal.so.4")
+
+
+def find_tcmalloc() -> str | None:
+    return next((p for p in TCMALLOC_CANDIDATES if os.path.exists(p)), None)
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0   # KiB on Linux
+
+
+# ----------------------------------------------------------------------------------------------
+# Worker: one configuration in this process
+# ----------------------------------------------------------------------------------------------
+
+def _setup(preset: str, batch: int, threads: int, channels_last: bool, seed: int = 0,
+           overrides: dict | None = None):
+    import torch
+    from peract_model import PerceiverActor, get_preset
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    cfg = get_preset(preset, **(overrides or {}))
+    model = PerceiverActor(cfg)
+    n = cfg.voxel_size
+    g = torch.Generator().manual_seed(seed)
+    voxels = torch.randn(batch, cfg.in_channels, n, n, n, generator=g)
+    proprio = torch.rand(batch, cfg.proprio_dim, generator=g)
+    lang = torch.randn(batch, cfg.lang_tokens, cfg.lang_dim, generator=g)
+    mask = torch.zeros(batch, cfg.lang_tokens, dtype=torch.bool)
+    mask[:, :12] = True
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last_3d)
+        voxels = voxels.contiguous(memory_format=torch.channels_last_3d)
+    targets = {
+        "trans_index": torch.randint(0, n, (batch, 3), generator=g),
+        "rot_bins": torch.randint(0, cfg.rotation_bins, (batch, 3), generator=g),
+        "grip": torch.randint(0, 2, (batch,), generator=g),
+        "collide": torch.randint(0, 2, (batch,), generator=g),
+    }
+    return cfg, model, (voxels, proprio, lang, mask), targets
+
+
+def run_worker(spec: dict) -> dict:
+    import torch
+    from pytorch_optimizer import Lamb
+    from peract_model import PerActAgent, count_parameters, peract_loss
+
+    bf16 = spec["dtype"] == "bf16"
+    cfg, model, inputs, targets = _setup(spec["preset"], spec["batch"], spec["threads"],
+                                         spec["layout"] == "channels_last",
+                                         overrides=spec.get("overrides"))
+    autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else None
+
+    # inference first, so the RSS read after it is the inference peak
+    agent = PerActAgent(model, autocast_dtype=torch.bfloat16 if bf16 else None)
+    infer, infer_cpu = [], []
+    for i in range(spec["warmup"] + spec["iters"]):
+        t0, c0 = time.perf_counter(), time.process_time()
+        agent.act(*inputs)
+        if i >= spec["warmup"]:
+            infer.append(time.perf_counter() - t0)
+            infer_cpu.append(time.process_time() - c0)
+    rss_infer = _rss_mb()
+
+    model.train()
+    opt = Lamb(model.parameters(), lr=5e-4, weight_decay=1e-6)
+    train, train_cpu, losses = [], [], []
+    for i in range(spec["warmup"] + spec["iters"]):
+        t0, c0 = time.perf_counter(), time.process_time()
+        if autocast:
+            with autocast():
+                out = model(*inputs)
+        else:
+            out = model(*inputs)
+        loss = peract_loss(out, targets, with_metrics=False)["loss"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if i >= spec["warmup"]:
+            train.append(time.perf_counter() - t0)
+            train_cpu.append(time.process_time() - c0)
+        losses.append(loss.item())
+    return {**spec, "params": count_parameters(cfg), "train_all": train, "infer_all": infer,
+            "train_cpu_all": train_cpu, "infer_cpu_all": infer_cpu,
+            "rss_infer_mb": rss_infer, "rss_peak_mb": _rss_mb(),
+            "loss_first": losses[0], "loss_last": losses[-1],
+            "ld_preload": os.environ.get("LD_PRELOAD", "")}
+
+
+def aggregate(results: list[dict]) -> dict:
+    """Merge the rounds of one configuration: min and median over every timed iteration."""
+    ok = [r for r in results if "error" not in r]
+    if not ok:
+        return results[-1]
+    r = dict(ok[0])
+    r["train_all"] = [t for x in ok for t in x["train_all"]]
+    r["infer_all"] = [t for x in ok for t in x["infer_all"]]
+    r["train_s"], r["train_min_s"] = statistics.median(r["train_all"]), min(r["train_all"])
+    r["infer_s"], r["infer_min_s"] = statistics.median(r["infer_all"]), min(r["infer_all"])
+    for k in ("train_cpu", "infer_cpu"):
+        r[f"{k}_all"] = [t for x in ok for t in x[f"{k}_all"]]
+        r[f"{k}_min_s"] = min(r[f"{k}_all"])
+    r["rss_infer_mb"] = max(x["rss_infer_mb"] for x in ok)
+    r["rss_peak_mb"] = max(x["rss_peak_mb"] for x in ok)
+    r["rounds"] = len(ok)
+    return r
+
+
+def run_split(spec: dict) -> dict:
+    """Per-submodule forward time (hooks) and decoder-conv backward time for one sample."""
+    import torch
+    from peract_model import estimate_macs, peract_loss
+
+    bf16 = spec["dtype"] == "bf16"
+    cfg, model, inputs, targets = _setup(spec["preset"], spec["batch"], spec["threads"],
+                                         spec["layout"] == "channels_last",
+                                         overrides=spec.get("overrides"))
+    groups = {
+        "voxel_encoder": ["voxel_encoder"], "patchify": ["patchify"],
+        "perceiver": ["encoder_cross", "layers", "decoder_cross"],
+        "decoder_patch": ["up_conv"], "decoder_full_res": ["full_conv", "fuse", "trans_head"],
+        "heads": ["head_mlp", "rot_head", "grip_head", "collide_head"],
+    }
+    fwd = {k: 0.0 for k in groups}
+    bwd = {k: 0.0 for k in ("decoder_patch", "decoder_full_res")}
+    starts = {}
+
+    def hooks(group, name, mod, backward):
+        def pre(m, *a):
+            starts[(name, "f")] = time.perf_counter()
+
+        def post(m, *a):
+            fwd[group] += time.perf_counter() - starts[(name, "f")]
+
+        mod.register_forward_pre_hook(pre)
+        mod.register_forward_hook(post)
+        if backward:
+            def bpre(m, grad_out):
+                starts[(name, "b")] = time.perf_counter()
+
+            def bpost(m, grad_in, grad_out):
+                bwd[group] += time.perf_counter() - starts[(name, "b")]
+
+            mod.register_full_backward_pre_hook(bpre)
+            mod.register_full_backward_hook(bpost)
+
+    for group, names in groups.items():
+        for name in names:
+            mod = getattr(model, name)
+            if isinstance(mod, torch.nn.ModuleList):      # never called itself: hook its members
+                for i, sub in enumerate(mod):
+                    hooks(group, f"{name}.{i}", sub, group in bwd)
+            elif mod is not None:
+                hooks(group, name, mod, group in bwd)
+
+    # the trilinear upsampling is a function, not a module: time it by wrapping F.interpolate
+    import torch.nn.functional as F
+    fwd["upsample"] = 0.0
+    interpolate = F.interpolate
+
+    def timed_interpolate(*a, **k):
+        t = time.perf_counter()
+        y = interpolate(*a, **k)
+        fwd["upsample"] += time.perf_counter() - t
+        return y
+
+    F.interpolate = timed_interpolate
+    model.train()
+    ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else None
+    result = None
+    for it in range(spec["warmup"] + 1):
+        for d in (fwd, bwd):
+            for k in d:
+                d[k] = 0.0
+        t0 = time.perf_counter()
+        if ctx:
+            with ctx():
+                out = model(*inputs)
+        else:
+            out = model(*inputs)
+        t1 = time.perf_counter()
+        loss = peract_loss(out, targets, with_metrics=False)["loss"]
+        loss.backward()
+        t2 = time.perf_counter()
+        model.zero_grad(set_to_none=True)
+        result = {"forward_s": t1 - t0, "backward_s": t2 - t1, "fwd": dict(fwd), "bwd": dict(bwd)}
+    result["macs"] = estimate_macs(cfg)
+    return {**spec, **result}
+
+
+# ----------------------------------------------------------------------------------------------
+# Parent: spawn workers, print the table
+# ----------------------------------------------------------------------------------------------
+
+def spawn(spec: dict, tcmalloc: str | None, mode: str = "worker", timeout: float = 3600) -> dict:
+    env = dict(os.environ)
+    env.pop("LD_PRELOAD", None)
+    if tcmalloc:
+        env["LD_PRELOAD"] = tcmalloc
+    env["OMP_NUM_THREADS"] = str(spec["threads"])
+    cmd = [sys.executable, str(Path(__file__).resolve()), f"--{mode}", json.dumps(spec)]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    if proc.returncode != 0:
+        return {**spec, "error": (proc.stderr or proc.stdout).strip().splitlines()[-1:]}
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    res["wall_s"] = time.perf_counter() - t0
+    return res
+
+
+def print_table(rows: list[dict]):
+    # baseline per (preset, batch): glibc fp32 contiguous, else the closest variant measured
+    def rank(r):
+        return (r["alloc"] != "glibc", r["dtype"] != "fp32", r["layout"] != "contiguous")
+
+    base = {}
+    for r in rows:
+        key = (r["preset"], r["batch"])
+        if "error" not in r and (key not in base or rank(r) < rank(base[key])):
+            base[key] = r
+    for (preset, batch), b in base.items():
+        if rank(b) != (False, False, False):
+            print(f"note: baseline of {preset} B{batch} is {b['alloc']} {b['dtype']} {b['layout']}")
+    hdr = (f"{'preset':<9}{'B':>3} {'alloc':<9}{'dtype':<6}{'layout':<14}"
+           f"{'train min':>10}{'med':>7}{'cpu':>7}{'x':>6}{'x cpu':>6}"
+           f"{'infer min':>10}{'med':>7}{'cpu':>7}{'x':>6}{'x cpu':>6}{'RSS inf':>9}{'RSS peak':>9}")
+    print(hdr)
+    print("-" * len(hdr))
+    for r in rows:
+        head = f"{r['preset']:<9}{r['batch']:>3} {r['alloc']:<9}{r['dtype']:<6}{r['layout']:<14}"
+        if "error" in r:
+            print(head + f" ERROR {r['error']}")
+            continue
+        b = base.get((r["preset"], r["batch"]))
+        cols = ""
+        for k in ("train", "infer"):
+            x = b[f"{k}_min_s"] / r[f"{k}_min_s"]
+            xc = b[f"{k}_cpu_min_s"] / r[f"{k}_cpu_min_s"]
+            cols += f"{r[f'{k}_min_s']:10.3f}{r[f'{k}_s']:7.3f}{r[f'{k}_cpu_min_s']:7.3f}{x:6.2f}{xc:6.2f}"
+        print(head + cols + f"{r['rss_infer_mb']:9.0f}{r['rss_peak_mb']:9.0f}")
+    print("seconds per step / call; min and median wall time; cpu = min process CPU time (user + sys, "
+          "all threads); x = baseline / this (wall min, CPU min); RSS = peak resident MB")
+
+
+def print_split(r: dict):
+    if "error" in r:
+        print(f"split ERROR {r['error']}")
+        return
+    print(f"\nCompute split of preset {r['preset']!r}, batch {r['batch']}, {r['dtype']}, {r['layout']}, "
+          f"{r['alloc']} (one train forward + backward, hook timing):")
+    fwd, tot = r["fwd"], r["forward_s"]
+    other = tot - sum(fwd.values())
+    print(f"  forward {tot:.2f} s:")
+    for k, v in fwd.items():
+        print(f"    {k:<17}{v:8.3f} s {100 * v / tot:6.1f} %")
+    print(f"    {'other (cat, relu, pool, embeddings)':<17}{other:8.3f} s {100 * other / tot:6.1f} %")
+    bt = r["backward_s"]
+    print(f"  backward {bt:.2f} s: decoder_full_res {r['bwd']['decoder_full_res']:.3f} s "
+          f"({100 * r['bwd']['decoder_full_res'] / bt:.1f} %), decoder_patch {r['bwd']['decoder_patch']:.3f} s")
+    full = fwd["decoder_full_res"] + r["bwd"]["decoder_full_res"]
+    print(f"  (load average now {os.getloadavg()[0]:.2f})")
+    print(f"  dense full-resolution decoder convs: {full:.2f} s of {tot + bt:.2f} s forward+backward "
+          f"({100 * full / (tot + bt):.1f} %)")
+    m = r["macs"]
+    print("  hand count, GMAC per sample forward:")
+    for k, v in m.items():
+        print(f"    {k:<17}{v / 1e9:9.2f} {100 * v / m['total']:6.2f} %")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--presets", default="smoke,cpu", help="comma-separated; '' = none (e.g. with --split)")
+    ap.add_argument("--batch-sizes", default="1,4")
+    ap.add_argument("--dtypes", default="fp32,bf16")
+    ap.add_argument("--layouts", default="contiguous,channels_last")
+    ap.add_argument("--alloc", default="both", choices=("both", "glibc", "tcmalloc"),
+                    help="both: every configuration with and without LD_PRELOAD=tcmalloc")
+    ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--warmup", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=2,
+                    help="run every configuration this many times, interleaved (robust to other load)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--split", default="", help="preset whose compute split to measure (e.g. paper)")
+    ap.add_argument("--split-dtype", default="bf16", choices=("fp32", "bf16"))
+    ap.add_argument("--split-layout", default="channels_last", choices=("contiguous", "channels_last"))
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a PerceiverConfig field of every preset (repeatable), e.g. voxel_size=50")
+    ap.add_argument("--json", default="", help="also write all results to this file")
+    ap.add_argument("--worker", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--split-worker", default="", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+
+    if args.worker:
+        print(json.dumps(run_worker(json.loads(args.worker))))
+        return
+    if args.split_worker:
+        print(json.dumps(run_split(json.loads(args.split_worker))))
+        return
+
+    overrides = {}
+    for item in args.set:
+        k, _, v = item.partition("=")
+        try:
+            overrides[k] = json.loads(v)
+        except json.JSONDecodeError:
+            overrides[k] = v
+    tc = find_tcmalloc()
+    allocs = {"both": ["glibc", "tcmalloc"], "glibc": ["glibc"], "tcmalloc": ["tcmalloc"]}[args.alloc]
+    if "tcmalloc" in allocs and not tc:
+        print("tcmalloc not found (apt-get install -y libtcmalloc-minimal4); glibc only")
+        allocs = [a for a in allocs if a != "tcmalloc"] or ["glibc"]
+    import torch
+    print(f"torch {torch.__version__}, {args.threads} threads, {os.cpu_count()} CPUs, "
+          f"tcmalloc: {tc or 'absent'}, iters {args.iters} after {args.warmup} warm-up, "
+          f"load average {os.getloadavg()[0]:.2f} (other processes skew timings: compare ratios "
+          f"of runs made together; 'x' uses minima)")
+    from peract_model import get_preset
+    presets = [p for p in args.presets.split(",") if p]
+    for preset in presets + ([args.split] if args.split else []):
+        get_preset(preset, **overrides)          # fail fast on unknown names / bad overrides
+    specs = []
+    for preset in presets:
+        for batch in [int(b) for b in args.batch_sizes.split(",")]:
+            for alloc in allocs:
+                for dtype in args.dtypes.split(","):
+                    for layout in args.layouts.split(","):
+                        specs.append(dict(preset=preset, batch=batch, dtype=dtype, layout=layout,
+                                          alloc=alloc, threads=args.threads, iters=args.iters,
+                                          warmup=args.warmup, overrides=overrides))
+    results = [[] for _ in specs]
+    for rnd in range(args.rounds):
+        for spec, res in zip(specs, results):
+            r = spawn(spec, tc if spec["alloc"] == "tcmalloc" else None)
+            res.append(r)
+            msg = r.get("error") or (f"train {min(r['train_all']):.3f} s, infer {min(r['infer_all']):.3f} s, "
+                                     f"peak {r['rss_peak_mb']:.0f} MB")
+            print(f"  round {rnd + 1}: {spec['preset']} B{spec['batch']} {spec['alloc']} {spec['dtype']} "
+                  f"{spec['layout']}: {msg} (load {os.getloadavg()[0]:.2f})", flush=True)
+    rows = [aggregate(res) for res in results]
+    if rows:
+        from peract_model import count_parameters, get_preset
+        print()
+        for preset in dict.fromkeys(r["preset"] for r in rows):
+            print(f"{preset}: {count_parameters(get_preset(preset, **overrides)):,} parameters"
+                  + (f" (with {overrides})" if overrides else ""))
+        print_table(rows)
+    split = None
+    if args.split:
+        alloc = "tcmalloc" if tc and "tcmalloc" in allocs else "glibc"
+        spec = dict(preset=args.split, batch=1, dtype=args.split_dtype, layout=args.split_layout,
+                    alloc=alloc, threads=args.threads, iters=1, warmup=args.warmup, overrides=overrides)
+        split = spawn(spec, tc if alloc == "tcmalloc" else None, mode="split-worker")
+        print_split(split)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"rows": rows, "split": split}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
