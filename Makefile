@@ -1,10 +1,11 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-# tcmalloc roughly halves train-step time on CPU (page faults dominate with glibc malloc); used when present.
-TCMALLOC := $(firstword $(wildcard /usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4 /usr/lib/aarch64-linux-gnu/libtcmalloc_minimal.so.4))
-RUN_ENV := $(if $(TCMALLOC),LD_PRELOAD=$(TCMALLOC),)
 PIPELINE_OUT ?= runs/pipeline
+# tcmalloc speeds CPU training 2x (with glibc malloc the 3D convs spend as long in page faults as
+# in compute): preloaded when the library is on the machine (Debian: libtcmalloc-minimal4).
+WITH_TCMALLOC := tc=$$(ls /usr/lib/*-linux-gnu/libtcmalloc_minimal.so.4 2>/dev/null | head -n1); \
+	if [ -n "$$tc" ]; then export LD_PRELOAD=$$tc; fi;
 
 .PHONY: install test pipeline bench clean
 
@@ -15,18 +16,25 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install torch==2.13.0
 	echo "torch==2.13.0" > $(VENV)/constraints.txt
 	$(PY) -m pip install -c $(VENV)/constraints.txt -e '.[dev]'
+	# Best effort: tcmalloc from Debian when we may install system packages.
+	-if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && ! ls /usr/lib/*-linux-gnu/libtcmalloc_minimal.so.4 >/dev/null 2>&1; then \
+		(apt-get install -y -q libtcmalloc-minimal4 >/dev/null 2>&1 || \
+		 (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q libtcmalloc-minimal4 >/dev/null 2>&1)) || \
+		echo "note: libtcmalloc-minimal4 not installed; training will be slower"; fi
 	touch $(STAMP)
 
 install: $(STAMP)
 
 test: $(STAMP)
-	$(RUN_ENV) $(PY) -m pytest -q
+	$(WITH_TCMALLOC) $(PY) -m pytest -q
 
 pipeline: $(STAMP)
-	$(RUN_ENV) $(VENV)/bin/peract pipeline --preset default --out $(PIPELINE_OUT)
+	$(WITH_TCMALLOC) $(VENV)/bin/peract pipeline --preset default --out $(PIPELINE_OUT)
 
 bench: $(STAMP)
-	$(RUN_ENV) $(PY) bench/generate.py
+	$(WITH_TCMALLOC) $(PY) bench/generate.py
+	$(WITH_TCMALLOC) $(PY) bench/voxelize.py
+	$(WITH_TCMALLOC) $(PY) bench/train_step.py
 
 clean:
 	rm -rf $(VENV) runs
