@@ -1,12 +1,18 @@
-"""Rerun logging cost: a 100^3 voxel sample as Boxes3D, and the `peract view` demo recording.
+"""Rerun logging cost: a 100^3 voxel sample as Boxes3D, a translation Q-map's top-k, and the
+`peract view` demo recording.
 
     python bench/view.py                          # records one slide_block demo at 128 px first
     python bench/view.py --demos runs/demos       # or view an existing demos artifact
     python bench/view.py --image-size 64 --voxels 24000 --voxel-frames 10
+    python bench/view.py --no-demo --top-k 1000     # parts 1 and 1b only (no simulator)
 
 Part 1 (synthetic, no simulator): ``--voxels`` occupied voxels of a ``--voxel-size``^3 grid over
 SCENE_BOUNDS (a table layer plus a few boxes, random colours), logged ``--voxel-frames`` times
 with ``visualize.log_voxels`` into an .rrd: time per log call and file bytes per voxel frame.
+Part 1b: a random ``--voxel-size``^3 Q-map logged with ``visualize.log_q_map`` (softmax over all
+voxels, top ``--top-k``) plus the rotation / gripper / collide ``BarChart``s
+(``log_action_distributions``), as ``peract view --checkpoint`` and ``peract eval --record`` do each
+step: time per call and bytes per frame.
 Part 2: ``stages.view.view_demos`` on one episode with the default options and with parts turned
 off: seconds and .rrd bytes per demo frame.
 """
@@ -66,6 +72,34 @@ def bench_voxels(V: int, n: int, frames: int, tmp: Path) -> None:
           f"{per_frame / 1e6:.3f} MB per voxel frame ({per_frame / len(idx):.1f} B/voxel)")
 
 
+def bench_q_map(V: int, k: int, frames: int, tmp: Path) -> None:
+    rng = np.random.default_rng(2)
+    qs = [rng.normal(size=(V, V, V)).astype(np.float32) for _ in range(min(frames, 2))]
+    rot, grip, col = rng.normal(size=(3, 72)), rng.normal(size=2), rng.normal(size=2)
+    empty = tmp / "empty_q.rrd"
+    rec = viz.new_recording("bench")
+    viz.attach_sinks(rec, save=empty)
+    rec.disconnect()
+    path = tmp / "q_map.rrd"
+    rec = viz.new_recording("bench")
+    viz.attach_sinks(rec, save=path)
+    tq, tb = [], []
+    for f in range(frames):
+        rec.set_time("step", sequence=f)
+        t = time.perf_counter()
+        viz.log_q_map(rec, viz.Q_MAP, qs[f % len(qs)], SCENE_BOUNDS, k)
+        tq.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        viz.log_action_distributions(rec, viz.Q, rot, grip, col)
+        tb.append(time.perf_counter() - t)
+    rec.flush()
+    rec.disconnect()
+    per_frame = (path.stat().st_size - empty.stat().st_size) / frames
+    print(f"q-map: top {k} of {V}^3, {frames} frames: log_q_map median {np.median(tq) * 1e3:.1f} ms, "
+          f"bar charts {np.median(tb) * 1e3:.1f} ms; {per_frame / 1e3:.1f} kB per frame "
+          f"({per_frame / k:.1f} B per Q-map voxel, bar charts included)")
+
+
 def bench_demo(demos: Path, tmp: Path) -> None:
     from stages.view import ViewConfig, view_demos
 
@@ -90,10 +124,15 @@ def main() -> None:
     ap.add_argument("--voxel-frames", type=int, default=5)
     ap.add_argument("--demos", type=Path, default=None, help="A demos artifact (default: record one demo)")
     ap.add_argument("--image-size", type=int, default=128, help="Image size of the recorded demo")
+    ap.add_argument("--top-k", type=int, default=1000, help="Q-map voxels logged per frame")
+    ap.add_argument("--no-demo", action="store_true", help="Skip part 2 (the demo recording)")
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="bench_view_"))
     try:
         bench_voxels(args.voxel_size, args.voxels, args.voxel_frames, tmp)
+        bench_q_map(args.voxel_size, args.top_k, args.voxel_frames, tmp)
+        if args.no_demo:
+            return
         demos = args.demos
         if demos is None:
             from stages.generate import GenerateConfig, generate_demos

@@ -171,9 +171,14 @@ def train_command(shards, out, preset, iterations, batch_size, lr, checkpoint_ev
 @click.option("--shard", default="0/1", show_default=True, help="i/n: episode indices with index % n == i.")
 @click.option("--no-language", is_flag=True, help="Neutral goal features (the w/o-language ablation).")
 @click.option("--out", type=click.Path(), default=None, help="With --checkpoint: results folder (default RUN/eval/SPLIT).")
+@click.option("--record", type=click.Path(dir_okay=False), default=None,
+              help="With --checkpoint: also write a Rerun recording of every step of every episode to this .rrd "
+                   "(cameras, voxels, Q-map, action, outcome; replaced when complete). Needs --workers 1.")
+@click.option("--record-top-k", "record_top_k", type=int, default=1000, show_default=True,
+              help="With --record: Q-map voxels logged per step (the most probable).")
 @click.option("--progress/--no-progress", default=True)
 def eval_command(run_dir, checkpoint, split, episodes, tasks, max_steps, seed, workers, shard, no_language, out,
-                 progress) -> None:
+                 record, record_top_k, progress) -> None:
     """Closed-loop evaluation: --run validates all checkpoints, --checkpoint tests one."""
     from stages.evaluate import EvalConfig, results_table, run_dir_of, evaluate_test_split, validate_run  # noqa: PLC0415
     from stages.generate import parse_shard  # noqa: PLC0415
@@ -184,6 +189,8 @@ def eval_command(run_dir, checkpoint, split, episodes, tasks, max_steps, seed, w
         config = EvalConfig(split=split, episodes=episodes, tasks=tuple(t for t in tasks.split(",") if t),
                             max_steps=max_steps, seed=seed, no_language=no_language, workers=workers,
                             shard=parse_shard(shard))
+        if run_dir is not None and record is not None:
+            raise ArtifactError("--record works with --checkpoint CKPT (one checkpoint), not with --run")
         if run_dir is not None:
             scores = validate_run(run_dir, config, progress=progress)
             for name, score in scores.items():
@@ -193,9 +200,14 @@ def eval_command(run_dir, checkpoint, split, episodes, tasks, max_steps, seed, w
             suffix = "-nolang" if no_language else ""
             out = out or os.path.join(run_dir_of(checkpoint), "eval", split + suffix)
             res = evaluate_test_split(checkpoint, config, out, progress=progress,
-                                  name="PerAct w/o Lang" if no_language else "PerAct (peract)")
+                                  name="PerAct w/o Lang" if no_language else "PerAct (peract)",
+                                  record=record, record_top_k=record_top_k)
             click.echo(results_table(res, "PerAct w/o Lang" if no_language else "PerAct (peract)"))
             click.echo(f"wrote {os.path.join(out, 'results.json')} and results.md")
+            if res.get("recording"):
+                r = res["recording"]
+                click.echo(f"wrote {r['path']} ({r['bytes'] / 1e6:.1f} MB, {r['episodes']} episode(s), "
+                           f"{r['steps']} step(s)); open it with: rerun {r['path']}")
     except ArtifactError as e:
         raise _fail(e) from None
 
@@ -273,17 +285,24 @@ def voxelize(demos, keyframes, out, voxel_size, augment_copies, shard_size, work
 @click.option("--points/--no-points", default=True, show_default=True, help="Demos: log the fused point cloud.")
 @click.option("--point-stride", "point_stride", type=int, default=1, show_default=True,
               help="Demos: keep every n-th pixel per image axis in the point cloud.")
+@click.option("--checkpoint", type=click.Path(), default=None,
+              help="Shards: run this checkpoint (RUN, RUN/best, a step folder) on the sample and show its Q-map, "
+                   "predicted action and rotation/gripper/collide distributions.")
+@click.option("--top-k", "top_k", type=int, default=1000, show_default=True,
+              help="With --checkpoint: Q-map voxels shown (the most probable).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing .rrd file.")
 def view(artifact, episode, task, keyframes, sample, augmented, seed, save, spawn, connect, images, points,
-         point_stride, overwrite) -> None:
+         point_stride, checkpoint, top_k, overwrite) -> None:
     """Show a demo episode (cameras, fused point cloud, gripper, trajectory, keyframes) or a training
-    sample (voxels, target) in Rerun; by default writes an .rrd file to open with `rerun FILE`."""
+    sample (voxels, target; with --checkpoint the model's prediction) in Rerun; by default writes an
+    .rrd file to open with `rerun FILE`."""
     from stages.view import ViewConfig, format_view_summary, view_artifact  # noqa: PLC0415
 
     try:
         config = ViewConfig(episode=episode, task=task, images=images, points=points, point_stride=point_stride)
         summary = view_artifact(artifact, sample=sample, augmented=augmented, seed=seed, keyframes=keyframes,
-                                config=config, save=save, spawn=spawn, connect=connect, overwrite=overwrite)
+                                config=config, checkpoint=checkpoint, top_k=top_k, save=save, spawn=spawn,
+                                connect=connect, overwrite=overwrite)
     except ArtifactError as e:
         raise _fail(e) from None
     click.echo(format_view_summary(summary))

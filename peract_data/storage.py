@@ -193,6 +193,18 @@ def read_manifest(path: str | os.PathLike, kind: str | None = None) -> dict:
 # Atomic artifact folders
 # ---------------------------------------------------------------------------------------------
 
+def disk_bytes(path: str | os.PathLike) -> int:
+    """Bytes of every file under ``path`` (files that vanish meanwhile are skipped)."""
+    total = 0
+    for root, _, files in os.walk(path):
+        for f in files:
+            try:
+                total += os.path.getsize(os.path.join(root, f))
+            except OSError:
+                pass
+    return total
+
+
 def _nearest_existing(path: Path) -> Path:
     p = path
     while not p.exists():

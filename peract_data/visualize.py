@@ -45,6 +45,9 @@ NEXT_KEYFRAME = "world/keyframes/next"  # pose of the next keyframe (the action 
 VOXELS = "world/voxels"            # occupied voxels of a sample (Boxes3D)
 TARGET = "world/target"            # .../voxel: target voxel (wire box), .../pose: continuous target pose,
                                    # .../discrete: the pose decoded from the discrete action
+Q_MAP = "world/q_map"              # top-k voxels of the translation Q-map by softmax probability (Boxes3D)
+PREDICTION = "world/prediction"    # .../voxel: the argmax voxel (wire box), .../pose: the predicted pose
+Q = "q"                            # q/rotation/x|y|z, q/gripper, q/collide: softmax probabilities (BarChart)
 GOAL = "goal"                      # TextDocument
 EVENTS = "events"                  # TextLog: goal, keyframes
 JOINTS = "robot/joints"            # robot/joints/<i>: Scalars
@@ -52,10 +55,10 @@ GRIPPER_OPEN = "robot/gripper_open"
 
 __all__ = [
     "WORLD", "SCENE_BOX", "CAMERAS", "POINTS", "GRIPPER", "TRAJECTORY", "WAYPOINTS", "KEYFRAMES",
-    "NEXT_KEYFRAME", "VOXELS", "TARGET", "GOAL", "EVENTS", "JOINTS", "GRIPPER_OPEN",
+    "NEXT_KEYFRAME", "VOXELS", "TARGET", "Q_MAP", "PREDICTION", "Q", "GOAL", "EVENTS", "JOINTS", "GRIPPER_OPEN",
     "new_recording", "grpc_url", "attach_sinks", "log_world", "log_camera", "fused_points",
     "log_points", "log_pose", "log_trajectory", "log_markers", "log_scalars", "log_voxels",
-    "log_voxel_box", "value_colors", "rrd_index",
+    "log_voxel_box", "value_colors", "softmax", "q_map_top_k", "log_q_map", "log_action_distributions", "rrd_index",
 ]
 
 
@@ -266,6 +269,76 @@ def value_colors(values: np.ndarray, vmin: float | None = None, vmax: float | No
 
 
 # ----------------------------------------------------------------------------------------------
+# Model outputs: the translation Q-map and the rotation / gripper / collide distributions
+# ----------------------------------------------------------------------------------------------
+
+def softmax(logits: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Numerically stable softmax (float64)."""
+    x = np.asarray(logits, np.float64)
+    x = np.exp(x - np.max(x, axis=axis, keepdims=True))
+    return x / np.sum(x, axis=axis, keepdims=True)
+
+
+def q_map_top_k(q: np.ndarray, k: int = 1000) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` most probable voxels of one (V, V, V) translation Q-map under the softmax over all
+    V³ voxels: (k, 3) indices (i, j, k) and their probabilities (k,), most probable first (ties by
+    flat index)."""
+    q = np.asarray(q, np.float64)
+    if q.ndim != 3 or len(set(q.shape)) != 1:
+        raise ValueError(f"a translation Q-map is (V, V, V), got {q.shape}")
+    if k < 1:
+        raise ValueError(f"top-k must be >= 1, got {k}")
+    p = softmax(q.reshape(-1))
+    k = min(int(k), p.size)
+    top = np.argpartition(-p, k - 1)[:k] if k < p.size else np.arange(p.size)
+    top = top[np.lexsort((top, -p[top]))]
+    return unflatten_index(top, q.shape[0]), p[top]
+
+
+def log_q_map(rec: rr.RecordingStream, entity: str, q: np.ndarray, bounds: Sequence[float], k: int = 1000,
+              shrink: float = 0.6, static: bool = False) -> dict:
+    """The top-``k`` voxels of a (V, V, V) translation Q-map (:func:`q_map_top_k`) as solid boxes
+    ``shrink`` times their cell, coloured by probability (:func:`value_colors`, viridis from 0 to
+    the highest probability); the probabilities themselves go beside the boxes as an ``AnyValues``
+    column ``probability`` (same order as the boxes). Returns {"voxels", "max_probability", "mass"} (mass = the
+    probability the k voxels cover)."""
+    q = np.asarray(q)
+    V = int(q.shape[-1])
+    idx, prob = q_map_top_k(q, k)
+    centers = voxel_center(idx, bounds, V).astype(np.float32)
+    half = (voxel_sizes(bounds, V) * 0.5 * shrink).astype(np.float32)
+    rec.log(entity, rr.Boxes3D(centers=centers, half_sizes=[half], colors=value_colors(prob, 0.0, float(prob[0])),
+                               fill_mode=rr.components.FillMode.Solid),
+            rr.AnyValues(probability=prob.astype(np.float32)), static=static)
+    return {"voxels": int(len(idx)), "max_probability": float(prob[0]), "mass": float(prob.sum())}
+
+
+ROTATION_AXES = ("x", "y", "z")
+
+
+def log_action_distributions(rec: rr.RecordingStream, prefix: str, rot_logits: np.ndarray | None = None,
+                             grip_logits: np.ndarray | None = None, collide_logits: np.ndarray | None = None,
+                             static: bool = False) -> dict:
+    """Softmax probabilities as ``BarChart``s: ``prefix/rotation/x|y|z`` (one bar per Euler bin of
+    roll, pitch, yaw; ``rot_logits`` (3, bins)), ``prefix/gripper`` (bars: closed, open) and
+    ``prefix/collide`` (bars: avoid, ignore collisions). Any of the three may be None (not logged).
+    Returns the probabilities logged, as lists."""
+    out: dict = {}
+    if rot_logits is not None:
+        p = softmax(np.asarray(rot_logits).reshape(3, -1))
+        for axis, row in zip(ROTATION_AXES, p):
+            rec.log(f"{prefix}/rotation/{axis}", rr.BarChart(row.astype(np.float32), color=(80, 160, 255)),
+                    static=static)
+        out["rotation"] = p.tolist()
+    for name, logits in (("gripper", grip_logits), ("collide", collide_logits)):
+        if logits is not None:
+            p = softmax(np.asarray(logits).reshape(-1))
+            rec.log(f"{prefix}/{name}", rr.BarChart(p.astype(np.float32), color=(255, 160, 60)), static=static)
+            out[name] = p.tolist()
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
 # Reading a recording back
 # ----------------------------------------------------------------------------------------------
 
@@ -282,8 +355,9 @@ def rrd_index(path: str | os.PathLike, timeline: str = "frame") -> dict[str, dic
             continue
         e = out.setdefault(entity, {"static": False, "frames": set(), "components": set()})
         rb = chunk.to_record_batch()
-        for name in rb.schema.names:
-            if ":" in name:
+        timelines = set(chunk.timeline_names)
+        for name in rb.schema.names:  # archetype components ("Boxes3D:centers") and AnyValues columns
+            if name not in timelines and not name.startswith("rerun."):
                 e["components"].add(name)
         if chunk.is_static:
             e["static"] = True

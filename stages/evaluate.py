@@ -24,6 +24,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from peract_data.errors import ArtifactError, MotionError
+from peract_data.parallel import imap_spawn
 from peract_data.seeds import SPLIT_SEED_RANGES, check_split
 from peract_data.storage import canonical_json, write_json_atomic
 
@@ -203,8 +204,14 @@ def _episode_job(job: dict) -> dict:
     return asdict(run_episode(_POLICY[key], job["task"], job["episode"], job["seed"], cfg))
 
 
-def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, progress: bool = True) -> dict:
-    """Evaluate one checkpoint on ``config.episodes`` episodes per task; returns the results dict."""
+def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, progress: bool = True,
+                        record: str | os.PathLike | None = None, record_top_k: int = 1000) -> dict:
+    """Evaluate one checkpoint on ``config.episodes`` episodes per task; returns the results dict.
+
+    ``record``: also write a Rerun recording of every step of every episode to this .rrd file
+    (``stages.view.EvalRecording``; entity paths in docs/stages.md), with the ``record_top_k`` most
+    probable voxels of each translation Q-map. Recording runs the episodes in this process, so it
+    needs ``config.workers == 1``; the results are the same as without it."""
     from peract_data.tasks import TASKS
     from peract_model.checkpoint import check_contract, read_checkpoint_meta, resolve_checkpoint
 
@@ -219,13 +226,42 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, pr
     i, n = config.shard
     if not (n >= 1 and 0 <= i < n):
         raise ArtifactError(f"--shard must be i/n with 0 <= i < n, got {i}/{n}")
+    if record is not None and config.workers > 1:
+        raise ArtifactError(f"--record runs the episodes in this process: use --workers 1 (got --workers {config.workers})")
     seeds = episode_seeds(config)
     cfg_dict = {**asdict(config), "tasks": list(tasks), "shard": list(config.shard)}
     jobs = [{"checkpoint": str(ckpt), "config": cfg_dict, "task": t, "episode": e, "seed": s}
             for t in tasks for e, s in enumerate(seeds) if e % n == i]
-    results = _map(jobs, config.workers, progress, desc=f"eval {ckpt.name} {config.split}")
-    return summarize(results, tasks, {"checkpoint": str(ckpt), "step": meta["step"], "config": cfg_dict,
-                                      "data_contract": contract})
+    desc = f"eval {ckpt.name} {config.split}"
+    header = {"checkpoint": str(ckpt), "step": meta["step"], "config": cfg_dict, "data_contract": contract}
+    if record is None:
+        return summarize(_map(jobs, config.workers, progress, desc=desc), tasks, header)
+    results, rrd = _map_recorded(jobs, ckpt, config, record, record_top_k, progress, desc)
+    return {**summarize(results, tasks, header), "recording": rrd}
+
+
+def _map_recorded(jobs: list[dict], ckpt: Path, config: EvalConfig, record, top_k: int, progress: bool,
+                  desc: str) -> tuple[list[dict], dict]:
+    """The episodes one after another in this process, each step logged to the .rrd ``record``."""
+    from tqdm import tqdm
+
+    from stages.view import EvalRecording
+
+    recording = EvalRecording(record, {}, top_k=top_k, name=desc)  # checks the path before any work
+    policy = AgentPolicy(ckpt, no_language=config.no_language)
+    recording.contract = policy.contract
+    bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress)
+    out = []
+    with recording:
+        for j in jobs:
+            ep = recording.episode(j["task"], j["episode"], j["seed"])
+            res = asdict(run_episode(policy, j["task"], j["episode"], j["seed"], config, recorder=ep))
+            ep.end(res)
+            out.append(res)
+            bar.update(1)
+    bar.close()
+    return out, {"path": str(recording.out), "bytes": recording.bytes, "episodes": recording.episodes,
+                 "steps": recording.eval_step}
 
 
 def _map(jobs: list[dict], workers: int, progress: bool, desc: str) -> list[dict]:
@@ -233,17 +269,9 @@ def _map(jobs: list[dict], workers: int, progress: bool, desc: str) -> list[dict
 
     bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress)
     out = []
-    if workers <= 1:
-        for j in jobs:
-            out.append(_episode_job(j))
-            bar.update(1)
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for r in pool.imap(_episode_job, jobs):
-                out.append(r)
-                bar.update(1)
+    for r in imap_spawn(_episode_job, jobs, workers):
+        out.append(r)
+        bar.update(1)
     bar.close()
     return out
 
@@ -339,9 +367,11 @@ def results_table(results: dict, name: str = "PerAct (peract)") -> str:
 
 
 def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: str | os.PathLike, *,
-                    progress: bool = True, name: str = "PerAct (peract)") -> dict:
-    """Evaluate one checkpoint (usually RUN/best) and write results.json + results.md into ``out``."""
-    res = evaluate_checkpoint(checkpoint, config, progress=progress)
+                    progress: bool = True, name: str = "PerAct (peract)", record: str | os.PathLike | None = None,
+                    record_top_k: int = 1000) -> dict:
+    """Evaluate one checkpoint (usually RUN/best) and write results.json + results.md into ``out``;
+    ``record``: also a Rerun recording of every step (see :func:`evaluate_checkpoint`)."""
+    res = evaluate_checkpoint(checkpoint, config, progress=progress, record=record, record_top_k=record_top_k)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "results.json", res)

@@ -36,6 +36,7 @@ from typing import Any, Callable, Mapping, Sequence
 from peract_data.demo_store import DEMOS_KIND, SCHEMA_VERSION, ZARR_NAME, DemoReader, DemoWriter, demos_summary
 from peract_data.demos import CAMERA_NAMES, EpisodeRecord
 from peract_data.errors import ArtifactError, DemoFailure
+from peract_data.parallel import imap_spawn
 from peract_data.seeds import check_split, episode_seed, last_seed
 from peract_data.storage import (
     check_output, code_version, commit_folder, content_id, make_dirs, make_manifest, read_manifest,
@@ -434,24 +435,9 @@ def _run_jobs(config: GenerateConfig, rec: Recorder, recorder_ref: str, episodes
     bar = tqdm(total=total, initial=total - len(pending), desc="generate", unit="episode",
                disable=not progress, file=sys.stderr, dynamic_ncols=True)
     try:
-        if config.workers == 1 or len(payloads) <= 1:
-            for p in payloads:
-                _record_episode(p, rec)
-                bar.update()
-        else:
-            import multiprocessing as mp
-
-            ctx = mp.get_context("spawn")  # fork after PyBullet/Blosc initialisation deadlocks
-            pool = ctx.Pool(processes=min(config.workers, len(payloads)))
-            try:
-                for _ in pool.imap_unordered(_worker_main, payloads, chunksize=1):
-                    bar.update()
-                pool.close()
-            except BaseException:
-                pool.terminate()
-                raise
-            finally:
-                pool.join()
+        for _ in imap_spawn(_worker_main, payloads, config.workers, ordered=False,
+                            local_fn=lambda p: _record_episode(p, rec)):
+            bar.update()
     finally:
         bar.close()
 

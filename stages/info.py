@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 from typing import Any, Callable
 
-from peract_data.storage import read_manifest, verify_store
+from peract_data.storage import disk_bytes, read_manifest, verify_store
 
 __all__ = ["info", "format_info", "register_info", "INFO_HANDLERS"]
 
@@ -33,17 +33,6 @@ def register_info(kind: str, formatter: TextFormatter | None = None):
     return deco
 
 
-def _disk_bytes(path: Path) -> int:
-    total = 0
-    for root, _, files in os.walk(path):
-        for f in files:
-            try:
-                total += os.path.getsize(os.path.join(root, f))
-            except OSError:
-                pass
-    return total
-
-
 def info(path: str | os.PathLike, *, verify: bool = False) -> dict:
     """Describe the artifact at ``path``. ``verify=True`` also reads every chunk (checksums)."""
     path = Path(path)
@@ -56,7 +45,7 @@ def info(path: str | os.PathLike, *, verify: bool = False) -> dict:
         "created_by": manifest["created_by"],
         "config": manifest["config"],
         "inputs": manifest["inputs"],
-        "bytes": _disk_bytes(path),
+        "bytes": disk_bytes(path),
     }
     module = KIND_MODULES.get(manifest["kind"])
     if module is not None:

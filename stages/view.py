@@ -27,6 +27,27 @@ discrete action: voxel centre + rotation-bin centres); static ``world``, ``world
 ``goal`` (task, goal, ids, target, proprio). ``augmented``: the training-time SE(3) augmentation
 of ``VoxelShards.batch`` applied first.
 
+With a checkpoint (``peract view --checkpoint CKPT SHARDS --sample i``), the model runs on the
+sample (the same batch; with ``--augmented`` the augmented one) and, at the same time point:
+``world/q_map`` (the ``top_k`` most probable voxels of the translation Q-map under the softmax over
+all V³ voxels, solid boxes 0.6 of a cell coloured viridis from 0 to the highest probability, the
+probabilities as an ``AnyValues`` column ``probability``), ``world/prediction/voxel`` (the argmax
+voxel, cyan wire box) and ``world/prediction/pose`` (the predicted pose: voxel centre + bin-centre
+rotation) beside ``world/target/…``; ``q/rotation/x|y|z`` (roll, pitch, yaw: one bar per bin),
+``q/gripper`` (bars: closed, open), ``q/collide`` (bars: avoid, ignore collisions) as ``BarChart`` of
+softmax probabilities; ``q/summary`` (``TextDocument``: prediction vs target). The checkpoint's data
+contract must match the shards' (``check_contract``).
+
+Evaluation (``peract eval --checkpoint CKPT --record out.rrd``, :class:`EvalRecording`): each
+episode under ``episodes/<task>/<i>/`` (i = episode index within the task, as in results.json) on
+the ``step`` timeline (action index 0 … steps-1); the ``eval_step`` timeline counts steps over the
+whole recording. Per step: ``.../world/cameras/<name>`` (pose + pinhole) and ``.../rgb`` (the four
+cameras the agent saw), ``.../world/voxels`` (the voxelized observation), ``.../world/q_map``,
+``.../world/prediction/voxel|pose`` (the commanded action), ``.../world/actions`` (line through the
+commanded positions so far), ``.../q/rotation/x|y|z``, ``.../q/gripper``, ``.../q/collide``,
+``.../events`` (``TextLog``: the action; a motion error at its step; success / failure at the last
+step). Static: ``.../world``, ``.../world/scene_bounds``, ``.../goal`` (goal, seed, variation, outcome).
+
 The ``.rrd`` is written to a temporary sibling and renamed when complete; nothing is written when an
 input is wrong. An existing file is refused unless ``overwrite``.
 """
@@ -267,14 +288,42 @@ def artifact_kind(path: str | os.PathLike) -> str:
     return read_manifest(p)["kind"]
 
 
+def _check_top_k(top_k: int, option: str = "--top-k") -> int:
+    if int(top_k) < 1:
+        raise ArtifactError(f"{option} must be >= 1, got {top_k}")
+    return int(top_k)
+
+
+def load_checkpoint_for(checkpoint: str | os.PathLike, shards, what: str):
+    """(PerActAgent, checkpoint meta) of ``checkpoint``, after checking that its data contract
+    matches the voxels artifact ``shards`` (a ``VoxelShards``): voxel size, scene bounds, language
+    encoder, … (``check_contract``; one-line ArtifactError naming every mismatching field)."""
+    from peract_model.agent import PerActAgent  # noqa: PLC0415
+    from peract_model.checkpoint import check_contract, load_model, read_checkpoint_meta, resolve_checkpoint  # noqa: PLC0415
+    from stages.train import data_contract  # noqa: PLC0415
+
+    ckpt = resolve_checkpoint(checkpoint)
+    meta = read_checkpoint_meta(ckpt)
+    check_contract(meta["data_contract"], data_contract(shards), what)
+    model, meta = load_model(ckpt)
+    return PerActAgent(model), {**meta, "path": str(ckpt)}
+
+
 def view_sample(shards: str | os.PathLike, sample: int = 0, *, augmented: bool = False, seed: int = 0,
+                checkpoint: str | os.PathLike | None = None, top_k: int = 1000,
                 save: str | os.PathLike | None = None, spawn: bool = False, connect: str | None = None,
                 overwrite: bool = False) -> dict:
     """Log one sample of a voxels artifact: its occupied voxels (``Boxes3D`` coloured by RGB), the
     target voxel, the target gripper pose and the pose decoded from the discrete action, on the
     ``sample`` timeline. ``augmented``: apply the training-time SE(3) augmentation first
     (``VoxelShards.batch(augment=AugmentConfig(), rng=default_rng(seed))``), to check that points and
-    target move together. Sinks as in :func:`view_demos` (default file: ``<name>-sample<i>.rrd``)."""
+    target move together. Sinks as in :func:`view_demos` (default file: ``<name>-sample<i>.rrd``,
+    ``<name>-sample<i>-<checkpoint step>.rrd`` with a checkpoint).
+
+    ``checkpoint``: also run that model on the sample and log its outputs (see the module
+    docstring): the ``top_k`` most probable voxels of the translation Q-map, the predicted action
+    next to the target, and the rotation / gripper / collide distributions. A checkpoint whose data
+    contract does not match the shards is refused before anything is written."""
     from peract_data.dataset import VoxelShards  # noqa: PLC0415
 
     ds = VoxelShards(shards)
@@ -283,15 +332,21 @@ def view_sample(shards: str | os.PathLike, sample: int = 0, *, augmented: bool =
         raise ArtifactError(f"{shards} holds no samples; nothing to view")
     if not 0 <= sample < n:
         raise ArtifactError(f"sample {sample} out of range: {shards} holds {n} samples (0 … {n - 1})")
+    top_k = _check_top_k(top_k)
+    model = None
+    if checkpoint is not None:
+        model = load_checkpoint_for(checkpoint, ds, f"shards {shards}")
     if save is None and not spawn and not connect:
-        save = Path(f"{Path(shards).resolve().name}-sample{sample}{'-aug' if augmented else ''}.rrd")
+        step = f"-step{model[1]['step']}" if model is not None else ""
+        save = Path(f"{Path(shards).resolve().name}-sample{sample}{'-aug' if augmented else ''}{step}.rrd")
     out = _check_rrd_out(save, overwrite) if save is not None else None
     viz = _require_rerun()
 
-    return _record(viz, lambda rec: _log_sample(rec, viz, ds, sample, augmented, seed), out, spawn, connect)
+    return _record(viz, lambda rec: _log_sample(rec, viz, ds, sample, augmented, seed, model, top_k), out, spawn,
+                   connect)
 
 
-def _log_sample(rec, viz, ds, sample: int, augmented: bool, seed: int) -> dict:
+def _log_sample(rec, viz, ds, sample: int, augmented: bool, seed: int, model=None, top_k: int = 1000) -> dict:
     import rerun as rr  # noqa: PLC0415
 
     from peract_data.actions import ActionSpace, DiscreteAction, continuous  # noqa: PLC0415
@@ -331,24 +386,91 @@ def _log_sample(rec, viz, ds, sample: int, augmented: bool, seed: int) -> dict:
     viz.log_voxel_box(rec, f"{viz.TARGET}/voxel", t, V, bounds, color=(255, 0, 0), label=f"target {t.tolist()}")
     viz.log_pose(rec, f"{viz.TARGET}/pose", pose, axis_length=0.1)
     viz.log_pose(rec, f"{viz.TARGET}/discrete", np.concatenate([d_pos, d_quat]), axis_length=0.06)
-    return {**ids, "sample": sample, "task": task, "goal": goal, "augmented": augmented, "voxel_size": V,
-            "occupied": int(len(occ)), "translation": t.tolist(), "rotation": r.tolist(),
-            "target_pose": pose.tolist()}
+    summary = {**ids, "sample": sample, "task": task, "goal": goal, "augmented": augmented, "voxel_size": V,
+               "occupied": int(len(occ)), "translation": t.tolist(), "rotation": r.tolist(),
+               "target_pose": pose.tolist()}
+    if model is not None:
+        summary["prediction"] = _log_prediction(rec, viz, model, b, bounds, top_k,
+                                                (t, r, g_open, ignore))
+    return summary
+
+
+def _log_prediction(rec, viz, model, b: dict, bounds, top_k: int, target) -> dict:
+    """Run the checkpoint on the (one-sample) batch ``b`` and log its outputs at the current time."""
+    import rerun as rr  # noqa: PLC0415
+    import torch  # noqa: PLC0415
+
+    agent, meta = model
+    lang, mask = b["lang_tokens"], b["lang_mask"]
+    if meta.get("train_config", {}).get("no_language"):  # the inputs it was trained on
+        lang, mask = torch.zeros_like(lang), torch.zeros_like(mask)
+        mask[:, 0] = True
+    out = agent.act_continuous(b["voxels"], b["proprio"], lang, mask, bounds=bounds)
+    pred = log_model_output(rec, viz, "", out, bounds, top_k)
+    t, r, g_open, ignore = target
+    ti, rb = np.asarray(pred["translation"]), np.asarray(pred["rotation"])
+    pred.update(checkpoint=meta["path"], step=int(meta["step"]),
+                voxel_error=float(np.linalg.norm(ti - t)),
+                rotation_bin_error=[int(min(abs(a - c), len(d) - abs(a - c)))
+                                    for a, c, d in zip(rb.tolist(), r.tolist(), pred["probabilities"]["rotation"])],
+                gripper_correct=pred["gripper_open"] == g_open, collide_correct=pred["ignore_collisions"] == ignore)
+    p = pred["probabilities"]
+    rec.log(f"{viz.Q}/summary", rr.TextDocument(
+        f"checkpoint `{meta['path']}` (step {meta['step']})\n\n"
+        f"| | prediction | target |\n|---|---|---|\n"
+        f"| voxel | {pred['translation']} (p = {pred['q_map']['max_probability']:.4f}) | {t.tolist()} |\n"
+        f"| rotation bins | {pred['rotation']} | {r.tolist()} |\n"
+        f"| gripper | {'open' if pred['gripper_open'] else 'closed'} (p = {max(p['gripper']):.3f}) | "
+        f"{'open' if g_open else 'closed'} |\n"
+        f"| collisions | {'ignore' if pred['ignore_collisions'] else 'avoid'} (p = {max(p['collide']):.3f}) | "
+        f"{'ignore' if ignore else 'avoid'} |\n\n"
+        f"voxel distance {pred['voxel_error']:.2f}; top {pred['q_map']['voxels']} voxels of the Q-map shown, "
+        f"holding {100 * pred['q_map']['mass']:.1f} % of its probability",
+        media_type=rr.MediaType.MARKDOWN))
+    return pred
+
+
+def log_model_output(rec, viz, prefix: str, out: dict, bounds, top_k: int, label: str = "prediction") -> dict:
+    """Log one ``PerActAgent.act_continuous`` output (batch element 0) at the current time, under
+    ``prefix`` ("" or e.g. ``episodes/<task>/<i>/``): ``world/q_map`` (top-k voxels),
+    ``world/prediction/voxel`` + ``/pose`` and ``q/rotation/x|y|z``, ``q/gripper``, ``q/collide``
+    (those whose logits ``out`` holds). Returns the action and the logged probabilities."""
+    q = out["q_trans"][0]
+    q = q.detach().cpu().numpy() if hasattr(q, "detach") else np.asarray(q)
+    V = int(q.shape[-1])
+    ti = np.asarray(out["trans_index"][0]).astype(np.int64)
+    pose = np.concatenate([np.asarray(out["position"][0], np.float64), np.asarray(out["quaternion"][0], np.float64)])
+    qmap = viz.log_q_map(rec, f"{prefix}{viz.Q_MAP}", q, bounds, top_k)
+    viz.log_voxel_box(rec, f"{prefix}{viz.PREDICTION}/voxel", ti, V, bounds, color=(0, 255, 255),
+                      label=f"{label} {ti.tolist()}")
+    viz.log_pose(rec, f"{prefix}{viz.PREDICTION}/pose", pose, axis_length=0.1)
+
+    def logits(key):
+        v = out.get(key)
+        return None if v is None else (v[0].detach().cpu().numpy() if hasattr(v, "detach") else np.asarray(v[0]))
+
+    probs = viz.log_action_distributions(rec, f"{prefix}{viz.Q}", logits("rot_logits"), logits("grip_logits"),
+                                         logits("collide_logits"))
+    return {"translation": ti.tolist(), "rotation": np.asarray(out["rot_bins"][0]).astype(np.int64).tolist(),
+            "gripper_open": int(out["gripper_open"][0]), "ignore_collisions": int(out["ignore_collisions"][0]),
+            "pose": pose.tolist(), "q_map": qmap, "probabilities": probs}
 
 
 def view_artifact(path: str | os.PathLike, *, sample: int | None = None, augmented: bool = False, seed: int = 0,
-                  keyframes: str | os.PathLike | None = None, config: ViewConfig = ViewConfig(), **sinks) -> dict:
+                  keyframes: str | os.PathLike | None = None, config: ViewConfig = ViewConfig(),
+                  checkpoint: str | os.PathLike | None = None, top_k: int = 1000, **sinks) -> dict:
     """``peract view``: a demos artifact -> :func:`view_demos`, a voxels artifact -> :func:`view_sample`."""
     kind = artifact_kind(path)
     if kind == "demos":
-        if sample is not None or augmented:
-            raise ArtifactError(f"{path} is a demos artifact: --sample/--augmented apply to a voxels artifact "
-                                "(`peract voxelize`); use --episode")
+        if sample is not None or augmented or checkpoint is not None:
+            raise ArtifactError(f"{path} is a demos artifact: --sample/--augmented/--checkpoint apply to a voxels "
+                                "artifact (`peract voxelize`); use --episode")
         return view_demos(path, keyframes=keyframes, config=config, **sinks)
     if kind == "voxels":
         if keyframes is not None or config.episode != 0 or config.task is not None:
             raise ArtifactError(f"{path} is a voxels artifact: --episode/--task/--keyframes apply to demos; use --sample")
-        return view_sample(path, 0 if sample is None else sample, augmented=augmented, seed=seed, **sinks)
+        return view_sample(path, 0 if sample is None else sample, augmented=augmented, seed=seed,
+                           checkpoint=checkpoint, top_k=top_k, **sinks)
     raise ArtifactError(f"{path} is a {kind!r} artifact; `peract view` shows demos and voxels artifacts")
 
 
@@ -358,6 +480,13 @@ def format_view_summary(summary: dict) -> str:
                  f"frame {summary['frame']} -> keyframe {summary['target_frame']}"
                  f"{', augmented' if summary['augmented'] else ''}): {summary['occupied']} occupied voxels of "
                  f"{summary['voxel_size']}^3, target voxel {summary['translation']}"]
+        if summary.get("prediction"):
+            p = summary["prediction"]
+            lines.append(f"checkpoint step {p['step']}: predicted voxel {p['translation']} "
+                         f"(p = {p['q_map']['max_probability']:.4f}, {p['voxel_error']:.2f} voxels from the target), "
+                         f"rotation bins {p['rotation']}, gripper {'open' if p['gripper_open'] else 'closed'}, "
+                         f"{'ignore' if p['ignore_collisions'] else 'avoid'} collisions; Q-map top "
+                         f"{p['q_map']['voxels']} voxels hold {100 * p['q_map']['mass']:.1f} %")
     else:
         lines = [f"episode {summary['episode']} ({summary['task']}: {summary['goal']!r}), {summary['frames']} frames"]
     if summary.get("save"):
@@ -367,3 +496,156 @@ def format_view_summary(summary: dict) -> str:
     if summary.get("connect"):
         lines.append(f"streamed to the Rerun viewer at {summary['connect']}")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Closed-loop evaluation (stages.evaluate, ``peract eval --record``)
+# ---------------------------------------------------------------------------------------------
+
+EPISODES = "episodes"      # episodes/<task>/<i>: one evaluation episode
+ACTIONS = "world/actions"  # under an episode prefix: LineStrips3D of the commanded positions so far
+
+
+def episode_prefix(task: str, episode: int) -> str:
+    """Entity prefix of one evaluation episode: ``episodes/<task>/<episode index within the task>``."""
+    return f"{EPISODES}/{task}/{int(episode)}"
+
+
+class EvalRecording:
+    """A Rerun recording of closed-loop evaluation episodes, written to ``out`` (.rrd; replaced
+    when complete; removed if the evaluation fails). Use as a context manager; ``episode(...)``
+    gives the ``recorder`` callback of one ``run_episode`` and ``end(result)`` logs its outcome.
+
+    Every episode lives under :func:`episode_prefix` (``episodes/<task>/<i>/``) on the ``step``
+    timeline (its action index, 0 … steps-1); ``eval_step`` counts steps over the whole recording,
+    in the order the episodes ran. See the module docstring for the entities."""
+
+    def __init__(self, out: str | os.PathLike, contract: dict, *, top_k: int = 1000, name: str = "peract eval"):
+        self.out = _check_rrd_out(out, overwrite=True)
+        self.contract = contract
+        self.top_k = _check_top_k(top_k, "--record-top-k")
+        self.name = name
+        self.viz = _require_rerun()
+        self.rec = None
+        self.tmp = None
+        self.eval_step = 0
+        self.episodes = 0
+
+    def __enter__(self) -> "EvalRecording":
+        viz = self.viz
+        self.tmp = self.out.with_name(f".{self.out.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+        self.rec = viz.new_recording("peract")
+        try:
+            viz.attach_sinks(self.rec, save=self.tmp)
+        except (RuntimeError, OSError) as e:
+            self._discard()
+            raise ArtifactError(f"could not write the recording {self.out} ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        self.rec.send_recording_name(self.name)
+        return self
+
+    def _discard(self) -> None:
+        self.rec.disconnect()
+        if self.tmp is not None and self.tmp.exists():
+            self.tmp.unlink()
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is not None:
+            self._discard()
+            return False
+        try:
+            self.rec.flush()
+            self.rec.disconnect()  # closes the file sink (writes the footer)
+            os.replace(self.tmp, self.out)
+        except BaseException:
+            self._discard()
+            raise
+        return False
+
+    @property
+    def bytes(self) -> int | None:
+        return self.out.stat().st_size if self.out.exists() else None
+
+    def episode(self, task: str, episode: int, seed: int) -> "EpisodeRecorder":
+        self.episodes += 1
+        return EpisodeRecorder(self, task, episode, seed)
+
+
+class EpisodeRecorder:
+    """The ``recorder`` of one ``stages.evaluate.run_episode`` call (``step=, images=, sparse=,
+    output=, goal=``), and ``end(result)`` once it returns."""
+
+    def __init__(self, recording: EvalRecording, task: str, episode: int, seed: int):
+        self.r = recording
+        self.task, self.episode, self.seed = task, int(episode), int(seed)
+        self.prefix = episode_prefix(task, episode)
+        self.positions: list = []
+        self.started = False
+
+    def _begin(self, goal: str) -> None:
+        import rerun as rr  # noqa: PLC0415
+
+        viz, rec, p = self.r.viz, self.r.rec, self.prefix
+        bounds = self.r.contract["scene_bounds"]
+        rec.log(f"{p}/{viz.WORLD}", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        b = np.asarray(bounds, np.float64).reshape(6)
+        rec.log(f"{p}/{viz.SCENE_BOX}", rr.Boxes3D(mins=[b[:3]], sizes=[b[3:] - b[:3]], colors=[(160, 160, 160)],
+                                                   radii=0.002, labels=["scene bounds"]), static=True)
+        rec.log(f"{p}/{viz.GOAL}", rr.TextDocument(
+            f"# {goal}\n\ntask `{self.task}`, episode {self.episode}, seed {self.seed} (running)",
+            media_type=rr.MediaType.MARKDOWN), static=True)
+        self.started = True
+
+    def _time(self, step: int) -> None:
+        self.r.rec.set_time("step", sequence=int(step))
+
+    def __call__(self, *, step: int, images: dict, sparse, output: dict, goal: str) -> None:
+        import rerun as rr  # noqa: PLC0415
+
+        viz, rec, p = self.r.viz, self.r.rec, self.prefix
+        if not self.started:
+            self._begin(goal)
+        c = self.r.contract
+        bounds, V = c["scene_bounds"], int(c["voxel_size"])
+        self._time(step)
+        rec.set_time("eval_step", sequence=self.r.eval_step)
+        self.r.eval_step += 1
+        for name, img in images.items():
+            h, w = img.rgb.shape[:2]
+            viz.log_camera(rec, f"{p}/{viz.CAMERAS}/{name}", img.intrinsics, img.extrinsics, (w, h), rgb=img.rgb)
+        if sparse is not None:
+            viz.log_voxels(rec, f"{p}/{viz.VOXELS}", np.asarray(sparse.indices), np.asarray(sparse.rgb, np.uint8),
+                           V, bounds)
+        pred = log_model_output(rec, viz, f"{p}/", output, bounds, self.r.top_k, label=f"step {step}")
+        self.positions.append(pred["pose"][:3])
+        viz.log_trajectory(rec, f"{p}/{ACTIONS}", np.asarray(self.positions), color=(0, 255, 255))
+        pos = ", ".join(f"{x:.3f}" for x in pred["pose"][:3])
+        quat = ", ".join(f"{x:.3f}" for x in pred["pose"][3:])
+        rec.log(f"{p}/{viz.EVENTS}", rr.TextLog(
+            f"step {step}: move to ({pos}) quat xyzw ({quat}); voxel {pred['translation']} "
+            f"p={pred['q_map']['max_probability']:.4f}, rotation bins {pred['rotation']}, "
+            f"gripper {'open' if pred['gripper_open'] else 'closed'}, "
+            f"{'ignore' if pred['ignore_collisions'] else 'avoid'} collisions", level="INFO"))
+
+    def end(self, result: dict) -> None:
+        """Log the outcome of the episode (``asdict(EpisodeResult)``): a TextLog for every motion
+        error at its step and one for success / failure at the last step; the goal document
+        gets the result."""
+        import rerun as rr  # noqa: PLC0415
+
+        viz, rec, p = self.r.viz, self.r.rec, self.prefix
+        if not self.started:
+            self._begin(result["goal"])
+        for a in result["actions"]:
+            if a.get("motion_error"):
+                self._time(a["step"])
+                rec.log(f"{p}/{viz.EVENTS}", rr.TextLog(f"step {a['step']}: motion failed: {a['motion_error']}",
+                                                        level="ERROR"))
+        last = max(result["steps"] - 1, 0)
+        self._time(last)
+        verdict = (f"success after {result['steps']} step(s)" if result["success"] else
+                   f"failed ({result['failure_reason']}) after {result['steps']} step(s)")
+        rec.log(f"{p}/{viz.EVENTS}", rr.TextLog(verdict, level="INFO" if result["success"] else "WARN"))
+        rec.log(f"{p}/{viz.GOAL}", rr.TextDocument(
+            f"# {result['goal']}\n\ntask `{self.task}`, episode {self.episode}, seed {self.seed}, variation "
+            f"{result['variation']}: **{verdict}**", media_type=rr.MediaType.MARKDOWN), static=True)
+

@@ -45,10 +45,11 @@ import numpy as np
 
 from peract_data.augmentation import AugmentConfig
 from peract_data.errors import ArtifactError
+from peract_data.parallel import imap_spawn
 from peract_data.sim.world import SCENE_BOUNDS
 from peract_data.storage import (
-    atomic_artifact, check_output, code_version, create_array, make_manifest, open_group, read_manifest,
-    verify_store, write_manifest,
+    atomic_artifact, check_output, code_version, create_array, disk_bytes, make_manifest, open_group,
+    read_manifest, verify_store, write_manifest,
 )
 from stages.info import register_info
 
@@ -320,10 +321,6 @@ def _worker_init() -> None:
     torch.set_num_threads(1)
 
 
-def _worker_main(job: dict) -> dict:
-    return _voxelize_episode(job)
-
-
 # ---------------------------------------------------------------------------------------------
 # Writing the ragged voxel arrays (whole shards at a time)
 # ---------------------------------------------------------------------------------------------
@@ -416,38 +413,12 @@ def _results(jobs: list[dict], config: VoxelizeConfig, progress: bool) -> Iterab
     bar = tqdm(total=len(jobs), desc="voxelize", unit="episode", disable=not progress, file=sys.stderr,
                dynamic_ncols=True)
     try:
-        if config.workers == 1 or len(jobs) <= 1:
-            for j in jobs:
-                yield _voxelize_episode(j)
-                bar.update()
-        else:
-            import multiprocessing as mp
-
-            ctx = mp.get_context("spawn")  # fork after PyBullet/Blosc/torch initialisation can deadlock
-            pool = ctx.Pool(processes=min(config.workers, len(jobs)), initializer=_worker_init)
-            try:
-                for res in pool.imap(_worker_main, jobs, chunksize=1):  # ordered: canonical output
-                    yield res
-                    bar.update()
-                pool.close()
-            except BaseException:
-                pool.terminate()
-                raise
-            finally:
-                pool.join()
+        # Ordered, so the output does not depend on the worker count.
+        for res in imap_spawn(_voxelize_episode, jobs, config.workers, initializer=_worker_init):
+            yield res
+            bar.update()
     finally:
         bar.close()
-
-
-def _disk_bytes(path: Path) -> int:
-    total = 0
-    for root, _, files in os.walk(path):
-        for f in files:
-            try:
-                total += os.path.getsize(os.path.join(root, f))
-            except OSError:
-                pass
-    return total
 
 
 def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: str | os.PathLike,
@@ -551,7 +522,7 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
             "augment_copies": config.augment_copies,
         })
         verify_store(store)
-        summary = _summary(columns, counts, reader, config, _disk_bytes(store), tries, gave_up, clipped)
+        summary = _summary(columns, counts, reader, config, disk_bytes(store), tries, gave_up, clipped)
         manifest = make_manifest(KIND, resolved, schema_version=SCHEMA_VERSION, inputs=inputs,
                                  summary=summary, identity=identity, version=version)
         write_manifest(tmp, manifest)

@@ -11,3 +11,13 @@ def small_demos(tmp_path_factory):
     generate_demos(GenerateConfig(tasks=("slide_block_to_color_target",), episodes=2, split="train",
                                   image_size=32), out, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def small_keyframes(small_demos, tmp_path_factory):
+    """The keyframes artifact of ``small_demos`` (default keyframe settings)."""
+    from stages.keyframe import extract_keyframes
+
+    out = tmp_path_factory.mktemp("artifacts") / "keyframes"
+    extract_keyframes(small_demos, out)
+    return out

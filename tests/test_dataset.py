@@ -21,28 +21,13 @@ V = 20
 TASK = "slide_block_to_color_target"
 
 
-def shared_demos(tmp_path_factory):
-    """Same helper (and the same folder) as tests/test_voxelize_stage.py: demos made once per session."""
-    root = tmp_path_factory.getbasetemp() / "voxelize_shared"
-    demos, kf = root / "demos", root / "keyframes"
-    if not (kf / "manifest.json").exists():
-        from stages.generate import GenerateConfig, generate_demos
-        from stages.keyframe import extract_keyframes
-
-        root.mkdir(exist_ok=True)
-        generate_demos(GenerateConfig(tasks=(TASK,), episodes=2, split="train", image_size=32), demos,
-                       overwrite=True, progress=False)
-        extract_keyframes(demos, kf, overwrite=True)
-    return demos, kf
-
-
 @pytest.fixture(scope="module")
-def artifacts(tmp_path_factory):
+def artifacts(small_demos, small_keyframes, tmp_path_factory):
     """The same samples stored twice: default chunking, and tiny voxel chunks (many chunks and shard
     files per sample, a partial last shard) to exercise the ragged reads."""
     import stages.voxelize as vz
 
-    demos, kf = shared_demos(tmp_path_factory)
+    demos, kf = small_demos, small_keyframes
     root = tmp_path_factory.mktemp("ds")
     cfg = VoxelizeConfig(voxel_size=V, language_encoder="hash", augment_copies=1, shard_size=4)
     voxelize_demos(demos, kf, root / "default", cfg)
@@ -130,8 +115,8 @@ def test_on_the_fly_augmentation(ds):
         ds.batch([0], augment=AugmentConfig())
 
 
-def test_refuses_other_kinds_and_damage(artifacts, tmp_path):
-    demos = artifacts[0].parent.parent / "voxelize_shared" / "demos"
+def test_refuses_other_kinds_and_damage(artifacts, small_demos, tmp_path):
+    demos = small_demos
     with pytest.raises(ArtifactError, match="expected 'voxels'"):
         VoxelShards(demos)
     broken = tmp_path / "broken"

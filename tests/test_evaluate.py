@@ -10,7 +10,6 @@ from peract_cli.main import cli
 from peract_data.errors import ArtifactError
 from stages.evaluate import (AgentPolicy, EvalConfig, episode_seeds, run_episode, evaluate_test_split,
                              validate_run)
-from stages.keyframe import extract_keyframes
 from stages.train import TrainConfig, train
 from stages.voxelize import VoxelizeConfig, voxelize_demos
 
@@ -18,10 +17,9 @@ TASK = "slide_block_to_color_target"
 
 
 @pytest.fixture(scope="module")
-def run(small_demos, tmp_path_factory):
+def run(small_demos, small_keyframes, tmp_path_factory):
     d = tmp_path_factory.mktemp("eval")
-    extract_keyframes(small_demos, d / "kf")
-    voxelize_demos(small_demos, d / "kf", d / "vox", VoxelizeConfig(voxel_size=20, language_encoder="hash"))
+    voxelize_demos(small_demos, small_keyframes, d / "vox", VoxelizeConfig(voxel_size=20, language_encoder="hash"))
     train(d / "vox", d / "run", TrainConfig(preset="smoke", iterations=4, batch_size=2, checkpoint_every=2),
           progress=False)
     return d / "run"
@@ -120,9 +118,9 @@ def test_bad_input(run, tmp_path):
     with pytest.raises(ArtifactError, match="no seeds left"):
         episode_seeds(EvalConfig(split="val", episodes=5, seed=999_999))
     with pytest.raises(ArtifactError, match="unknown tasks"):
-        evaluate_test_split(run / "best", EvalConfig(tasks=("fly_to_moon",), episodes=1), tmp_path / "a")
+        evaluate_test_split(run / "checkpoints/last", EvalConfig(tasks=("fly_to_moon",), episodes=1), tmp_path / "a")
     with pytest.raises(ArtifactError, match="not trained"):
-        evaluate_test_split(run / "best", EvalConfig(tasks=("open_drawer",), episodes=1), tmp_path / "b")
+        evaluate_test_split(run / "checkpoints/last", EvalConfig(tasks=("open_drawer",), episodes=1), tmp_path / "b")
     r = CliRunner().invoke(cli, ["eval", "--run", str(tmp_path / "missing")])
     assert r.exit_code != 0 and "no run at" in r.output and len(r.output.strip().splitlines()) == 1
     assert np.all(np.array(episode_seeds(EvalConfig(split="test", episodes=3))) >= 2_000_000)

@@ -12,10 +12,8 @@ from stages.keyframe import (KIND_AUGMENTED, KIND_KEYFRAME, KeyframeStageConfig,
 
 
 @pytest.fixture(scope="module")
-def keyframes(small_demos, tmp_path_factory):
-    out = tmp_path_factory.mktemp("kf") / "kf"
-    extract_keyframes(small_demos, out)
-    return out
+def keyframes(small_keyframes):
+    return small_keyframes
 
 
 def test_keyframes_match_oracle_waypoints(small_demos, keyframes):

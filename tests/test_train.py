@@ -13,7 +13,6 @@ from safetensors.torch import load_file
 from peract_cli.main import cli
 from peract_data.errors import ArtifactError
 from peract_model.checkpoint import check_contract, load_model, read_checkpoint_meta
-from stages.keyframe import extract_keyframes
 from stages.train import TrainConfig, read_metrics, train
 from stages.voxelize import VoxelizeConfig, voxelize_demos
 
@@ -21,10 +20,9 @@ SMOKE = dict(preset="smoke", batch_size=2, checkpoint_every=4)
 
 
 @pytest.fixture(scope="module")
-def shards(small_demos, tmp_path_factory):
+def shards(small_demos, small_keyframes, tmp_path_factory):
     d = tmp_path_factory.mktemp("train")
-    extract_keyframes(small_demos, d / "kf")
-    voxelize_demos(small_demos, d / "kf", d / "vox", VoxelizeConfig(voxel_size=20, language_encoder="hash"))
+    voxelize_demos(small_demos, small_keyframes, d / "vox", VoxelizeConfig(voxel_size=20, language_encoder="hash"))
     return d / "vox"
 
 

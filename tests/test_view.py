@@ -308,3 +308,177 @@ def test_unreachable_viewer_is_a_one_line_error(small_demos, tmp_path, monkeypat
     assert res.output.startswith("Error: could not send the recording to the Rerun viewer at rerun+http://127.0.0.1:1/proxy")
     assert len(res.output.strip().splitlines()) == 1
     assert not list(tmp_path.rglob("*.rrd*"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Model outputs: `peract view --checkpoint`, `peract eval --record`
+# ---------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def tiny_run(small_demos, small_keyframes, tmp_path_factory):
+    """A 2-step smoke model on 20^3 hash-language shards: (shards, run)."""
+    from stages.train import TrainConfig, train
+    from stages.voxelize import VoxelizeConfig, voxelize_demos
+
+    d = tmp_path_factory.mktemp("view_model")
+    voxelize_demos(small_demos, small_keyframes, d / "vox", VoxelizeConfig(voxel_size=20, language_encoder="hash"),
+                   progress=False)
+    train(d / "vox", d / "run", TrainConfig(preset="smoke", iterations=2, batch_size=2, checkpoint_every=2),
+          progress=False)
+    return d / "vox", d / "run"
+
+
+def _temporal(path, entity):
+    """{component: value of the first temporal row} at ``entity``."""
+    from rerun.chunk import RrdReader
+
+    for c in RrdReader(str(path)).stream().to_chunks():
+        if c.entity_path.lstrip("/") == entity and not c.is_static:
+            rb = c.to_record_batch()
+            return {n: rb.column(n).to_pylist()[0] for n in rb.schema.names if n not in c.timeline_names}
+    raise AssertionError(f"{entity} not in {path}")
+
+
+def test_view_sample_with_checkpoint_logs_q_map_prediction_and_distributions(tiny_run, tmp_path):
+    import torch
+
+    from peract_data.dataset import VoxelShards
+    from peract_model.agent import PerActAgent
+    from peract_model.checkpoint import load_model
+
+    shards, run = tiny_run
+    i, k = 1, 300
+    out = tmp_path / "q.rrd"
+    res = CliRunner().invoke(cli, ["view", str(shards), "--sample", str(i), "--checkpoint", str(run),
+                                   "--top-k", str(k), "--save", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "checkpoint step 2: predicted voxel" in res.output and f"rerun {out}" in res.output
+    idx = viz.rrd_index(out, timeline="sample")
+    entities = [viz.Q_MAP, f"{viz.PREDICTION}/voxel", f"{viz.PREDICTION}/pose", f"{viz.TARGET}/voxel",
+                f"{viz.TARGET}/pose", viz.VOXELS, "q/rotation/x", "q/rotation/y", "q/rotation/z", "q/gripper",
+                "q/collide", "q/summary"]
+    for entity in entities:
+        assert idx[entity]["frames"] == [i], entity
+    assert "probability" in idx[viz.Q_MAP]["components"] and "BarChart:values" in idx["q/rotation/x"]["components"]
+
+    # the logged values are the model's: recompute independently
+    ds = VoxelShards(shards)
+    b = ds.batch([i])
+    model, _ = load_model(run)
+    o = PerActAgent(model).act_continuous(b["voxels"], b["proprio"], b["lang_tokens"], b["lang_mask"], bounds=ds.bounds)
+    V, bounds = ds.voxel_size, ds.bounds
+    p = torch.softmax(o["q_trans"][0].reshape(-1).double(), 0).numpy()
+    order = np.argsort(-p, kind="stable")[:k]
+    q = _temporal(out, viz.Q_MAP)
+    prob = np.asarray(q["probability"])
+    assert len(prob) == k and np.allclose(prob, p[order], rtol=1e-5) and np.all(np.diff(prob) <= 0)
+    from peract_data.voxels import unflatten_index
+    assert np.allclose(np.asarray(q["Boxes3D:centers"]), voxel_center(unflatten_index(order, V), bounds, V), atol=1e-6)
+    assert len(q["Boxes3D:colors"]) == k
+    t = o["trans_index"][0].numpy()
+    assert np.allclose(_temporal(out, f"{viz.PREDICTION}/voxel")["Boxes3D:centers"][0], voxel_center(t, bounds, V),
+                       atol=1e-6)
+    assert np.allclose(_temporal(out, f"{viz.PREDICTION}/pose")["Transform3D:translation"][0], o["position"][0],
+                       atol=1e-6)
+    for axis, logits in zip("xyz", o["rot_logits"][0]):
+        bars = np.asarray(_temporal(out, f"q/rotation/{axis}")["BarChart:values"][0]["buffer"])
+        assert bars.shape == (72,) and np.isclose(bars.sum(), 1, atol=1e-5)
+        assert np.allclose(bars, torch.softmax(logits.double(), 0).numpy(), atol=1e-6)
+    for name, logits in (("gripper", o["grip_logits"][0]), ("collide", o["collide_logits"][0])):
+        bars = np.asarray(_temporal(out, f"q/{name}")["BarChart:values"][0]["buffer"])
+        assert np.allclose(bars, torch.softmax(logits.double(), 0).numpy(), atol=1e-6)
+
+
+def test_view_checkpoint_with_other_data_contract_is_refused(tiny_run, shards, tmp_path):
+    """``shards`` (module fixture) are 50^3; the model was trained on 20^3."""
+    _, run = tiny_run
+    out = tmp_path / "m.rrd"
+    res = CliRunner().invoke(cli, ["view", str(shards), "--checkpoint", str(run), "--save", str(out)])
+    assert res.exit_code != 0
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("Error: ") and "data contract" in lines[0] and "voxel_size 50 vs 20" in lines[0]
+    assert not list(tmp_path.rglob("*.rrd*"))
+
+
+def test_view_checkpoint_bad_options(tiny_run, small_demos, tmp_path):
+    shards, run = tiny_run
+    for argv, message in [([str(shards), "--checkpoint", str(tmp_path / "nope")], "no checkpoint at"),
+                          ([str(shards), "--checkpoint", str(run), "--top-k", "0"], "--top-k"),
+                          ([str(small_demos), "--checkpoint", str(run)], "--checkpoint")]:
+        res = CliRunner().invoke(cli, ["view", *argv, "--save", str(tmp_path / "x.rrd")])
+        assert res.exit_code != 0 and res.output.startswith("Error: ") and message in res.output, res.output
+        assert len(res.output.strip().splitlines()) == 1
+    for argv, message in [(["--checkpoint", str(run), "--workers", "2"], "--workers 1"),
+                          (["--run", str(run)], "--checkpoint")]:
+        res = CliRunner().invoke(cli, ["eval", *argv, "--episodes", "1", "--max-steps", "1", "--no-progress",
+                                       "--out", str(tmp_path / "ev"), "--record", str(tmp_path / "e.rrd")])
+        assert res.exit_code != 0 and res.output.startswith("Error: ") and message in res.output, res.output
+        assert len(res.output.strip().splitlines()) == 1
+    assert not list(tmp_path.rglob("*.rrd*")) and not (tmp_path / "ev").exists()
+
+
+def test_eval_record_logs_every_step_of_the_episode(tiny_run, tmp_path):
+    import json
+
+    from stages.view import episode_prefix
+
+    _, run = tiny_run
+    out = tmp_path / "eval.rrd"
+    res = CliRunner().invoke(cli, ["eval", "--checkpoint", str(run), "--split", "test", "--episodes", "1",
+                                   "--max-steps", "2", "--out", str(tmp_path / "ev"), "--record", str(out),
+                                   "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert f"rerun {out}" in res.output
+    results = json.loads((tmp_path / "ev" / "results.json").read_text())
+    ep = results["per_episode"][0]
+    assert results["recording"]["path"] == str(out) and results["recording"]["bytes"] == out.stat().st_size
+    steps = list(range(ep["steps"]))
+    assert 1 <= ep["steps"] <= 2
+    p = episode_prefix(ep["task"], ep["episode"])
+    idx = viz.rrd_index(out, timeline="step")
+    per_step = [f"{p}/{e}" for e in (viz.VOXELS, viz.Q_MAP, f"{viz.PREDICTION}/voxel", f"{viz.PREDICTION}/pose",
+                                     "world/actions", "q/rotation/x", "q/rotation/y", "q/rotation/z", "q/gripper",
+                                     "q/collide", *[f"{viz.CAMERAS}/{c}/rgb" for c in
+                                                    ("front", "left_shoulder", "right_shoulder", "wrist")])]
+    for entity in per_step:
+        assert idx[entity]["frames"] == steps, entity
+    assert sorted(set().union(*(e["frames"] for e in idx.values()))) == steps
+    assert viz.rrd_index(out, timeline="eval_step")[f"{p}/{viz.Q_MAP}"]["frames"] == steps
+    for entity in ("world", "world/scene_bounds", "goal"):
+        assert idx[f"{p}/{entity}"]["static"], entity
+    # the executed action is the one in results.json
+    for a in ep["actions"]:
+        frames, cols = _rows_on(out, f"{p}/{viz.PREDICTION}/pose", "step")
+        assert np.allclose(cols["Transform3D:translation"][frames.index(a["step"])][0], a["position"], atol=1e-4)
+    frames, cols = _rows_on(out, f"{p}/{viz.EVENTS}", "step")
+    texts = [t[0] for t in cols["TextLog:text"]]
+    assert texts[0].startswith("step 0: move to")
+    verdict = texts[-1]
+    assert frames[-1] == ep["steps"] - 1
+    assert verdict.startswith("success") if ep["success"] else verdict.startswith(f"failed ({ep['failure_reason']})")
+    errors = [a for a in ep["actions"] if a["motion_error"]]
+    assert sum("motion failed" in t for t in texts) == len(errors)
+    rgb = _temporal(out, f"{p}/{viz.CAMERAS}/front/rgb")
+    assert rgb["Image:format"][0]["width"] == 32
+    # recording changes nothing
+    from stages.evaluate import EvalConfig, evaluate_checkpoint
+    plain = evaluate_checkpoint(run, EvalConfig(split="test", episodes=1, max_steps=2), progress=False)
+    assert plain["per_episode"] == results["per_episode"] and "recording" not in plain
+
+
+def _rows_on(path, entity, timeline):
+    """(times on ``timeline``, {component: [values per row]}) of the temporal rows at ``entity``."""
+    from rerun.chunk import RrdReader
+
+    times, row_ids, cols = [], [], {}
+    for chunk in RrdReader(str(path)).stream().to_chunks():
+        if chunk.entity_path.lstrip("/") != entity or chunk.is_static:
+            continue
+        rb = chunk.to_record_batch()
+        times += rb.column(timeline).to_pylist()
+        row_ids += rb.column("rerun.controls.RowId").to_pylist()  # time-ordered ids: logging order
+        for name in rb.schema.names:
+            if ":" in name:
+                cols.setdefault(name, []).extend(rb.column(name).to_pylist())
+    order = sorted(range(len(times)), key=lambda j: (times[j], row_ids[j]))
+    return [times[j] for j in order], {k: [v[j] for j in order] for k, v in cols.items()}

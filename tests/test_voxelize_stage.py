@@ -22,23 +22,9 @@ V = 20
 TASK = "slide_block_to_color_target"
 
 
-def shared_demos(tmp_path_factory) -> tuple[Path, Path]:
-    """Demos (real generate stage) + keyframes, made once per test session (also used by test_dataset)."""
-    root = tmp_path_factory.getbasetemp() / "voxelize_shared"
-    demos, kf = root / "demos", root / "keyframes"
-    if not (kf / "manifest.json").exists():
-        from stages.generate import GenerateConfig, generate_demos
-
-        root.mkdir(exist_ok=True)
-        generate_demos(GenerateConfig(tasks=(TASK,), episodes=2, split="train", image_size=32), demos,
-                       overwrite=True, progress=False)
-        extract_keyframes(demos, kf, overwrite=True)
-    return demos, kf
-
-
 @pytest.fixture(scope="module")
-def inputs(tmp_path_factory):
-    return shared_demos(tmp_path_factory)
+def inputs(small_demos, small_keyframes):
+    return small_demos, small_keyframes
 
 
 @pytest.fixture(scope="module")
