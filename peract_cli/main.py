@@ -271,8 +271,9 @@ def voxelize(demos, keyframes, out, voxel_size, augment_copies, shard_size, work
 @click.option("--task", default=None, help="Demos: pick the episode among this task's episodes.")
 @click.option("--keyframes", type=click.Path(), default=None,
               help="Demos: their keyframes artifact (`peract keyframe`), to mark keyframes and the next target.")
-@click.option("--sample", type=int, default=None, help="Shards (`peract voxelize` output): sample to show [0].")
-@click.option("--augmented", is_flag=True, help="Shards: apply the training-time SE(3) augmentation first.")
+@click.option("--sample", type=int, default=None,
+              help="Shards (`peract voxelize` output): sample to show [0]; demos with --checkpoint: frame of the episode.")
+@click.option("--augmented", is_flag=True, help="Shards: show the training-time SE(3) augmentation beside the original.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Shards: seed of --augmented.")
 @click.option("--save", type=click.Path(dir_okay=False), default=None,
               help="Write the recording to this .rrd file (default without --spawn/--connect: "
@@ -286,7 +287,7 @@ def voxelize(demos, keyframes, out, voxel_size, augment_copies, shard_size, work
 @click.option("--point-stride", "point_stride", type=int, default=1, show_default=True,
               help="Demos: keep every n-th pixel per image axis in the point cloud.")
 @click.option("--checkpoint", type=click.Path(), default=None,
-              help="Shards: run this checkpoint (RUN, RUN/best, a step folder) on the sample and show its Q-map, "
+              help="Run this checkpoint (RUN, RUN/best, a step folder) on the shards sample or demo frame and show its Q-map, "
                    "predicted action and rotation/gripper/collide distributions.")
 @click.option("--top-k", "top_k", type=int, default=1000, show_default=True,
               help="With --checkpoint: Q-map voxels shown (the most probable).")

@@ -382,10 +382,22 @@ def _log_sample(rec, viz, ds, sample: int, augmented: bool, seed: int, model=Non
         f"{len(occ)} occupied voxels of {V}^3",
         media_type=rr.MediaType.MARKDOWN), static=True)
     rec.set_time("sample", sequence=sample)
-    viz.log_voxels(rec, viz.VOXELS, occ, rgb, V, bounds)
-    viz.log_voxel_box(rec, f"{viz.TARGET}/voxel", t, V, bounds, color=(255, 0, 0), label=f"target {t.tolist()}")
-    viz.log_pose(rec, f"{viz.TARGET}/pose", pose, axis_length=0.1)
-    viz.log_pose(rec, f"{viz.TARGET}/discrete", np.concatenate([d_pos, d_quat]), axis_length=0.06)
+    # With augmentation, the original goes to the usual entities and the augmented copy beside it
+    # under augmented/ (same layout), so the two can be compared in one view.
+    voxels_entity, target_entity = (viz.AUGMENTED_VOXELS, viz.AUGMENTED_TARGET) if augmented else (viz.VOXELS, viz.TARGET)
+    viz.log_voxels(rec, voxels_entity, occ, rgb, V, bounds)
+    viz.log_voxel_box(rec, f"{target_entity}/voxel", t, V, bounds, color=(255, 0, 0), label=f"target {t.tolist()}")
+    viz.log_pose(rec, f"{target_entity}/pose", pose, axis_length=0.1)
+    viz.log_pose(rec, f"{target_entity}/discrete", np.concatenate([d_pos, d_quat]), axis_length=0.06)
+    if augmented:
+        b0 = ds.batch([sample])
+        g0 = b0["voxels"][0].numpy()
+        occ0 = np.argwhere(g0[CH_OCC] > 0.5)
+        rgb0 = np.clip(np.round((g0[CH_RGB][:, occ0[:, 0], occ0[:, 1], occ0[:, 2]].T + 1.0) * 127.5), 0, 255).astype(np.uint8)
+        t0 = b0["translation"][0].numpy()
+        viz.log_voxels(rec, viz.VOXELS, occ0, rgb0, V, bounds)
+        viz.log_voxel_box(rec, f"{viz.TARGET}/voxel", t0, V, bounds, color=(255, 0, 0), label=f"target {t0.tolist()}")
+        viz.log_pose(rec, f"{viz.TARGET}/pose", b0["target_pose"][0].numpy(), axis_length=0.1)
     summary = {**ids, "sample": sample, "task": task, "goal": goal, "augmented": augmented, "voxel_size": V,
                "occupied": int(len(occ)), "translation": t.tolist(), "rotation": r.tolist(),
                "target_pose": pose.tolist()}
@@ -456,15 +468,75 @@ def log_model_output(rec, viz, prefix: str, out: dict, bounds, top_k: int, label
             "pose": pose.tolist(), "q_map": qmap, "probabilities": probs}
 
 
+def view_demo_prediction(demos: str | os.PathLike, checkpoint: str | os.PathLike, *, frame: int = 0,
+                         config: ViewConfig = ViewConfig(), top_k: int = 1000, save: str | os.PathLike | None = None,
+                         spawn: bool = False, connect: str | None = None, overwrite: bool = False) -> dict:
+    """Run a checkpoint on one recorded frame of a demo, as the evaluation loop would see it (the
+    four cameras voxelized with the same code, proprioception with the keyframe step reached at
+    that frame), and log the voxels, the Q-map top-k, the predicted action, and the expert's next
+    keyframe pose as the target (``world/target/pose``)."""
+    from peract_data.keyframes import discover_keyframes  # noqa: PLC0415
+    from peract_data.sim.cameras import CameraImage  # noqa: PLC0415
+    from peract_model.checkpoint import check_contract  # noqa: PLC0415
+    from stages.evaluate import AgentPolicy  # noqa: PLC0415
+
+    config = config.validated()
+    reader = DemoReader(demos)
+    episode = resolve_episode(reader, config.episode, config.task)
+    meta = reader.episode_meta(episode)
+    n = int(reader.episode_lengths[episode])
+    if not 0 <= frame < n:
+        raise ArtifactError(f"frame {frame} out of range: episode {episode} has {n} frames (0 … {n - 1}); fix --sample")
+    top_k = _check_top_k(top_k)
+    policy = AgentPolicy(checkpoint)
+    check_contract(policy.contract, {"cameras": list(reader.cameras), "image_size": int(reader.image_size),
+                                     "tasks": [meta["task"]]}, f"demos {demos}")
+    if save is None and not spawn and not connect:
+        save = Path(f"{Path(demos).resolve().name}-ep{episode}-frame{frame}-step{policy.meta['step']}.rrd")
+    out = _check_rrd_out(save, overwrite) if save is not None else None
+    viz = _require_rerun()
+    names = [f"{c}_{k}" for c in reader.cameras for k in ("rgb", "depth", "intrinsics", "extrinsics", "mask")]
+    f = reader.episode_frames(episode, names + ["joint_velocities", "gripper_open", "finger_positions", "gripper_pose"])
+    keyframes = np.asarray(discover_keyframes(f["joint_velocities"], f["gripper_open"]))
+    images = {c: CameraImage(f[f"{c}_rgb"][frame], f[f"{c}_depth"][frame], f[f"{c}_mask"][frame],
+                             f[f"{c}_intrinsics"][frame], f[f"{c}_extrinsics"][frame]) for c in reader.cameras}
+    step = int(np.searchsorted(keyframes, frame, side="right"))  # keyframes already reached = actions taken
+    voxels, proprio, sparse = policy.observe(images, bool(f["gripper_open"][frame]), f["finger_positions"][frame], step)
+    output = policy.act(voxels, proprio, meta["goal"])
+    nxt = keyframes[keyframes > frame]
+    bounds, V = tuple(policy.contract["scene_bounds"]), int(policy.contract["voxel_size"])
+
+    def log(rec):
+        import rerun as rr  # noqa: PLC0415
+
+        viz.log_world(rec, bounds)
+        rec.log(viz.GOAL, rr.TextDocument(f"# {meta['goal']}\n\nepisode {episode}, frame {frame}, keyframe step {step}, "
+                                          f"checkpoint `{policy.meta['step']}`", media_type=rr.MediaType.MARKDOWN),
+                static=True)
+        rec.set_time("frame", sequence=frame)
+        viz.log_voxels(rec, viz.VOXELS, sparse.indices, sparse.rgb, V, bounds)
+        pred = log_model_output(rec, viz, "", output, bounds, top_k)
+        if len(nxt):
+            viz.log_pose(rec, f"{viz.TARGET}/pose", f["gripper_pose"][int(nxt[0])], axis_length=0.1)
+        return {"episode": episode, "frame": frame, "task": meta["task"], "goal": meta["goal"], "step": step,
+                "occupied": int(len(sparse.indices)), "prediction": pred,
+                "target_keyframe": int(nxt[0]) if len(nxt) else None}
+
+    return _record(viz, log, out, spawn, connect)
+
+
 def view_artifact(path: str | os.PathLike, *, sample: int | None = None, augmented: bool = False, seed: int = 0,
                   keyframes: str | os.PathLike | None = None, config: ViewConfig = ViewConfig(),
                   checkpoint: str | os.PathLike | None = None, top_k: int = 1000, **sinks) -> dict:
     """``peract view``: a demos artifact -> :func:`view_demos`, a voxels artifact -> :func:`view_sample`."""
     kind = artifact_kind(path)
     if kind == "demos":
-        if sample is not None or augmented or checkpoint is not None:
-            raise ArtifactError(f"{path} is a demos artifact: --sample/--augmented/--checkpoint apply to a voxels "
-                                "artifact (`peract voxelize`); use --episode")
+        if checkpoint is not None:
+            return view_demo_prediction(path, checkpoint, frame=0 if sample is None else sample, config=config,
+                                        top_k=top_k, **sinks)
+        if sample is not None or augmented:
+            raise ArtifactError(f"{path} is a demos artifact: --sample/--augmented apply to a voxels artifact "
+                                "(`peract voxelize`) or go with --checkpoint; use --episode")
         return view_demos(path, keyframes=keyframes, config=config, **sinks)
     if kind == "voxels":
         if keyframes is not None or config.episode != 0 or config.task is not None:
@@ -487,6 +559,12 @@ def format_view_summary(summary: dict) -> str:
                          f"rotation bins {p['rotation']}, gripper {'open' if p['gripper_open'] else 'closed'}, "
                          f"{'ignore' if p['ignore_collisions'] else 'avoid'} collisions; Q-map top "
                          f"{p['q_map']['voxels']} voxels hold {100 * p['q_map']['mass']:.1f} %")
+    elif "target_keyframe" in summary:
+        p = summary["prediction"]
+        lines = [f"episode {summary['episode']} frame {summary['frame']} ({summary['task']}: {summary['goal']!r}, "
+                 f"keyframe step {summary['step']}): predicted voxel {p['translation']} "
+                 f"(p = {p['q_map']['max_probability']:.4f}), rotation bins {p['rotation']}, "
+                 f"gripper {'open' if p['gripper_open'] else 'closed'}; next expert keyframe: frame {summary['target_keyframe']}"]
     else:
         lines = [f"episode {summary['episode']} ({summary['task']}: {summary['goal']!r}), {summary['frames']} frames"]
     if summary.get("save"):

@@ -287,6 +287,9 @@ def test_view_sample_voxels_and_target(shards, tmp_path):
 
     aug = view_sample(shards, i, augmented=True, seed=3, save=tmp_path / "a.rrd")
     assert aug["occupied"] > 0 and aug["target_pose"] != pose.tolist()
+    entities = set(viz.rrd_index(tmp_path / "a.rrd", timeline="sample"))
+    assert {viz.VOXELS, f"{viz.TARGET}/voxel", viz.AUGMENTED_VOXELS, f"{viz.AUGMENTED_TARGET}/voxel"} <= entities, \
+        "the augmented copy is logged beside the original"
     assert np.array_equal(point_to_voxel_index(np.asarray(aug["target_pose"][:3]), bounds, V), aug["translation"])
 
 
@@ -404,7 +407,7 @@ def test_view_checkpoint_bad_options(tiny_run, small_demos, tmp_path):
     shards, run = tiny_run
     for argv, message in [([str(shards), "--checkpoint", str(tmp_path / "nope")], "no checkpoint at"),
                           ([str(shards), "--checkpoint", str(run), "--top-k", "0"], "--top-k"),
-                          ([str(small_demos), "--checkpoint", str(run)], "--checkpoint")]:
+                          ([str(small_demos), "--checkpoint", str(run), "--sample", "10000"], "out of range")]:
         res = CliRunner().invoke(cli, ["view", *argv, "--save", str(tmp_path / "x.rrd")])
         assert res.exit_code != 0 and res.output.startswith("Error: ") and message in res.output, res.output
         assert len(res.output.strip().splitlines()) == 1
@@ -482,3 +485,25 @@ def _rows_on(path, entity, timeline):
                 cols.setdefault(name, []).extend(rb.column(name).to_pylist())
     order = sorted(range(len(times)), key=lambda j: (times[j], row_ids[j]))
     return [times[j] for j in order], {k: [v[j] for j in order] for k, v in cols.items()}
+
+
+def test_view_checkpoint_on_a_demo_frame(tiny_run, small_demos, tmp_path):
+    """The model on one recorded frame, observed as in closed-loop evaluation."""
+    from peract_data.demo_store import DemoReader
+    from peract_data.sim.cameras import CameraImage
+    from stages.evaluate import AgentPolicy
+    from stages.view import view_artifact
+
+    _, run = tiny_run
+    summary = view_artifact(small_demos, checkpoint=run, sample=3, save=tmp_path / "d.rrd")
+    entities = set(viz.rrd_index(tmp_path / "d.rrd"))
+    assert {viz.VOXELS, viz.Q_MAP, f"{viz.PREDICTION}/voxel", f"{viz.TARGET}/pose", "q/rotation/x"} <= entities
+    # The same observation through the evaluation code gives the same action.
+    r = DemoReader(small_demos)
+    f = r.episode_frames(0)
+    policy = AgentPolicy(run)
+    images = {c: CameraImage(f[f"{c}_rgb"][3], f[f"{c}_depth"][3], f[f"{c}_mask"][3], f[f"{c}_intrinsics"][3],
+                             f[f"{c}_extrinsics"][3]) for c in r.cameras}
+    vox, prop, _ = policy.observe(images, bool(f["gripper_open"][3]), f["finger_positions"][3], summary["step"])
+    out = policy.act(vox, prop, r.episode_meta(0)["goal"])
+    assert summary["prediction"]["translation"] == out["trans_index"][0].tolist()
