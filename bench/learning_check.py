@@ -54,6 +54,7 @@ def main() -> None:
     ap.add_argument("--checkpoint-every", type=int, default=200)
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--bf16", action="store_true")
+    ap.add_argument("--lr", type=float, default=5e-4)
     ap.add_argument("--out", default="runs/learning_check")
     args = ap.parse_args()
     out = Path(args.out)
@@ -66,10 +67,11 @@ def main() -> None:
         if not (out / f"voxels_{split}").exists():
             extract_keyframes(demos, out / f"kf_{split}")
             voxelize_demos(demos, out / f"kf_{split}", out / f"voxels_{split}", vcfg)
-    run = out / "run"
+    run = out / f"run-lr{args.lr:g}"
     start = time.perf_counter()
     train(out / "voxels_train", run, TrainConfig(preset=args.preset, iterations=args.iterations,
-                                                 checkpoint_every=args.checkpoint_every, bf16=args.bf16),
+                                                 checkpoint_every=args.checkpoint_every, bf16=args.bf16,
+                                                 lr=args.lr),
           overwrite=True, progress=False)
     train_s = time.perf_counter() - start
     rows = [json.loads(l) for l in open(run / "metrics.jsonl")]

@@ -42,6 +42,7 @@ from peract_data.storage import (
     check_output, code_version, commit_folder, content_id, make_dirs, make_manifest, read_manifest,
     verify_store, write_json_atomic, write_manifest,
 )
+from stages.checks import option_int
 
 __all__ = [
     "GenerateConfig", "generate_demos", "merge_demos", "available_tasks", "resolve_tasks", "tasks_from_spec",
@@ -97,28 +98,18 @@ class GenerateConfig:
             unknown = [t for t in tasks if t not in tasks_available]
             if unknown:
                 raise ArtifactError(f"unknown task(s) {', '.join(unknown)}; valid tasks: {', '.join(tasks_available)}")
-        episodes = _int(self.episodes, "episodes")
-        if episodes < 1:
-            raise ArtifactError(f"--episodes must be >= 1, got {episodes}")
+        episodes = option_int(self.episodes, "--episodes", 1)
         check_split(self.split)
-        seed = _int(self.seed, "seed")
-        if seed < 0:
-            raise ArtifactError(f"--seed must be >= 0, got {seed}")
-        workers = _int(self.workers, "workers")
-        if workers < 1:
-            raise ArtifactError(f"--workers must be >= 1, got {workers}")
+        seed = option_int(self.seed, "--seed", 0)
+        workers = option_int(self.workers, "--workers", 1)
         shard = tuple(self.shard)
         if len(shard) != 2:
             raise ArtifactError(f"shard must be (k, n), got {self.shard!r}")
-        k, n = _int(shard[0], "shard"), _int(shard[1], "shard")
+        k, n = option_int(shard[0], "--shard"), option_int(shard[1], "--shard")
         if n < 1 or not 0 <= k < n:
             raise ArtifactError(f"--shard {k}/{n} is invalid; use i/n with 0 <= i < n (e.g. 0/4)")
-        attempts = _int(self.max_attempts_per_episode, "max_attempts_per_episode")
-        if attempts < 1:
-            raise ArtifactError(f"--max-attempts must be >= 1, got {attempts}")
-        size = _int(self.image_size, "image_size")
-        if size < 1:
-            raise ArtifactError(f"--image-size must be >= 1, got {size}")
+        attempts = option_int(self.max_attempts_per_episode, "--max-attempts", 1)
+        size = option_int(self.image_size, "--image-size", 1)
         last_seed(self.split, seed, episodes, attempts)  # SeedRangeError if the run leaves its range
         return GenerateConfig(tasks=tasks, episodes=episodes, split=self.split, seed=seed, workers=workers,
                               shard=(k, n), max_attempts_per_episode=attempts, image_size=size)
@@ -142,12 +133,6 @@ class GenerateConfig:
         if "shard" in kw:
             kw["shard"] = tuple(kw["shard"])
         return cls(**kw)
-
-
-def _int(v: Any, name: str) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int,)) and not (hasattr(v, "__index__")):
-        raise ArtifactError(f"{name} must be an integer, got {v!r}")
-    return int(v)
 
 
 def parse_shard(text: str) -> tuple[int, int]:

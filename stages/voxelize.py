@@ -51,6 +51,7 @@ from peract_data.storage import (
     atomic_artifact, check_output, code_version, create_array, disk_bytes, make_manifest, open_group,
     read_manifest, verify_store, write_manifest,
 )
+from stages.checks import option_int
 from stages.info import register_info
 
 __all__ = [
@@ -122,33 +123,19 @@ class VoxelizeConfig:
 
     def validated(self) -> "VoxelizeConfig":
         """A normalised copy; ArtifactError (one line, naming the fix) for a bad value."""
-        v = _int(self.voxel_size, "voxel size")
-        p = _int(self.patch_size, "patch size")
-        if p < 1:
-            raise ArtifactError(f"--patch-size must be >= 1, got {p}")
-        if v < 1:
-            raise ArtifactError(f"--voxel-size must be >= 1, got {v}")
+        v = option_int(self.voxel_size, "--voxel-size", 1)
+        p = option_int(self.patch_size, "--patch-size", 1)
         if v % p:
             lo, hi = (v // p) * p, (v // p + 1) * p
             sugg = f"{lo} or {hi}" if lo else f"{hi}"
             raise ArtifactError(f"--voxel-size {v} is not a multiple of the model's patch size {p}; use {sugg}")
         if v > 1290:  # flat int32 index
             raise ArtifactError(f"--voxel-size {v} is too large (at most 1290 for int32 voxel indices)")
-        k = _int(self.augment_copies, "augment copies")
-        if k < 0:
-            raise ArtifactError(f"--augment-copies must be >= 0, got {k}")
-        s = _int(self.shard_size, "shard size")
-        if s < 1:
-            raise ArtifactError(f"--shard-size must be >= 1, got {s}")
-        w = _int(self.workers, "workers")
-        if w < 1:
-            raise ArtifactError(f"--workers must be >= 1, got {w}")
-        seed = _int(self.seed, "seed")
-        if seed < 0:
-            raise ArtifactError(f"--seed must be >= 0, got {seed}")
-        el = _int(self.episode_length, "episode length")
-        if el < 2:
-            raise ArtifactError(f"episode length must be >= 2, got {el}")
+        k = option_int(self.augment_copies, "--augment-copies", 0)
+        s = option_int(self.shard_size, "--shard-size", 1)
+        w = option_int(self.workers, "--workers", 1)
+        seed = option_int(self.seed, "--seed", 0)
+        el = option_int(self.episode_length, "episode length", 2)
         if not isinstance(self.language_encoder, str) or not self.language_encoder.strip():
             raise ArtifactError("--language-encoder must be a name (minilm, hash, hash:DIM or clip:PATH)")
         aug = self.augment
@@ -171,12 +158,6 @@ class VoxelizeConfig:
         if isinstance(kw.get("augment"), Mapping):
             kw["augment"] = AugmentConfig(**kw["augment"])
         return cls(**kw)
-
-
-def _int(v: Any, name: str) -> int:
-    if isinstance(v, bool) or not hasattr(v, "__index__"):
-        raise ArtifactError(f"{name} must be an integer, got {v!r}")
-    return int(v)
 
 
 # ---------------------------------------------------------------------------------------------
