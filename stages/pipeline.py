@@ -43,6 +43,8 @@ class PipelinePreset:
     """Goal encoder (``peract_data.language.get_encoder``)."""
     iterations: int = 1500
     batch_size: int = 4
+    lr: float = 5e-4
+    """LAMB learning rate (the paper's code: 5e-4 at batch 16)."""
     checkpoint_every: int = 500
     bf16: bool = True
     """bfloat16 autocast in training (CPU)."""
@@ -133,7 +135,7 @@ def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bo
     timed("voxelize", voxelize)
 
     train_config = TrainConfig(preset=preset.model_preset, iterations=preset.iterations,
-                               batch_size=preset.batch_size, checkpoint_every=preset.checkpoint_every,
+                               batch_size=preset.batch_size, lr=preset.lr, checkpoint_every=preset.checkpoint_every,
                                seed=preset.seed, bf16=preset.bf16)
     train_key = _key(asdict(train_config), read_manifest(vox)["content_id"])
 
