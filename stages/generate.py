@@ -46,12 +46,10 @@ from stages.checks import option_int
 
 __all__ = [
     "GenerateConfig", "generate_demos", "merge_demos", "available_tasks", "resolve_tasks", "tasks_from_spec",
-    "parse_shard", "format_summary", "DEFAULT_RECORDER", "FALLBACK_TASKS", "partial_path",
+    "parse_shard", "format_summary", "DEFAULT_RECORDER", "partial_path",
 ]
 
 DEFAULT_RECORDER = "peract_data.sim.recorder:record_demo"
-# Used only while peract_data.tasks.TASKS does not exist yet (the task registry is being written).
-FALLBACK_TASKS: tuple[str, ...] = ("open_drawer", "push_buttons")
 PARTIAL_SUFFIX = ".partial"
 PARTIAL_STATE = "partial.json"
 EPISODE_BLOCK = 64  # frames copied per block while concatenating
@@ -148,14 +146,11 @@ def parse_shard(text: str) -> tuple[int, int]:
 
 def available_tasks(recorder: Any = None) -> tuple[str, ...]:
     """Valid task names: the recorder's own ``tasks`` attribute if it has one, else the task
-    registry ``peract_data.tasks.TASKS`` (or FALLBACK_TASKS while that registry does not exist)."""
+    registry ``peract_data.tasks.TASKS``."""
     own = getattr(recorder, "tasks", None)
     if own is not None:
         return tuple(own)
-    try:
-        from peract_data.tasks import TASKS  # noqa: PLC0415 - lazy: pulls in the simulator
-    except ImportError:
-        return FALLBACK_TASKS
+    from peract_data.tasks import TASKS  # noqa: PLC0415 - lazy: pulls in the simulator
     return tuple(TASKS)
 
 
