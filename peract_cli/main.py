@@ -218,16 +218,15 @@ def eval_command(run_dir, checkpoint, split, episodes, tasks, max_steps, seed, w
 @click.option("--progress/--no-progress", default=True, help="Show progress bars.")
 def pipeline(preset, out, progress) -> None:
     """Run the whole chain from a preset; finished stages are skipped on a rerun."""
-    from stages.pipeline import load_preset, run_pipeline  # noqa: PLC0415
-
     from stages.evaluate import results_table  # noqa: PLC0415
+    from stages.pipeline import load_preset, run_pipeline  # noqa: PLC0415
 
     try:
         report = run_pipeline(load_preset(preset), out, progress=progress)
     except ArtifactError as e:
         raise _fail(e) from None
     click.echo(f"\ntest success (%), best checkpoint ({os.path.join(out, 'run', 'best')}):")
-    click.echo(results_table(report["test"]) + results_table(report["test_no_language"], "PerAct w/o Lang").split("\n", 2)[2])
+    click.echo(results_table(report["test"], "PerAct (peract)", ("PerAct w/o Lang", report["test_no_language"])))
     click.echo("stage times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in report["timings"].items()))
 
 

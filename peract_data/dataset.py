@@ -364,9 +364,13 @@ class TaskUniformSampler:
         return self
 
     def __next__(self) -> np.ndarray:
-        task = self.rng.integers(0, len(self.tasks), size=self.batch_size)
-        within = self.rng.integers(0, self._counts[task])
         self.batches += 1
+        return self.draw(self.rng)
+
+    def draw(self, rng: np.random.Generator) -> np.ndarray:
+        """One task-uniform batch drawn from ``rng`` (the sampler's own state is not touched)."""
+        task = rng.integers(0, len(self.tasks), size=self.batch_size)
+        within = rng.integers(0, self._counts[task])
         return self._members[self._offsets[task] + within]
 
     def state_dict(self) -> dict[str, Any]:

@@ -356,13 +356,15 @@ def plot_validation(scores: dict[str, float], png: Path) -> None:
     os.replace(tmp, png)
 
 
-def results_table(results: dict, name: str = "PerAct (peract)") -> str:
-    """Markdown table laid out like the paper's Table 1: tasks as columns, success % in cells."""
+def results_table(results: dict, name: str = "PerAct (peract)", *more: tuple[str, dict]) -> str:
+    """Markdown table laid out like the paper's Table 1: tasks as columns, success % in cells; one
+    row per (name, results), ``results`` first and then each of ``more`` (same tasks)."""
     tasks = list(results["per_task"])
     short = [t.replace("_", " ") for t in tasks]
-    lines = ["| Method | " + " | ".join(short) + " | mean |", "|---" * (len(tasks) + 2) + "|",
-             f"| {name} | " + " | ".join(f"{results['per_task'][t]['success_rate']:.0f}" for t in tasks)
-             + f" | {results['aggregated']['mean_success_rate']:.1f} |"]
+    lines = ["| Method | " + " | ".join(short) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
+    for row_name, row in ((name, results), *more):
+        lines.append(f"| {row_name} | " + " | ".join(f"{row['per_task'][t]['success_rate']:.0f}" for t in tasks)
+                     + f" | {row['aggregated']['mean_success_rate']:.1f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -385,9 +387,9 @@ def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: 
 def run_dir_of(checkpoint: str | os.PathLike) -> Path:
     """RUN from RUN, RUN/best, RUN/checkpoints/last or RUN/checkpoints/step-X."""
     p = Path(checkpoint)
-    if p.name in ("best",) or (p / "checkpoints").is_dir():
-        return p.parent if p.name == "best" else p
-    if p.parent.name == "checkpoints":
+    if p.name == "best":
+        return p.parent
+    if p.parent.name == "checkpoints" and not (p / "checkpoints").is_dir():
         return p.parent.parent
     return p
 

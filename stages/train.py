@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -125,7 +126,6 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
             for name in ("checkpoints", "metrics.jsonl", "loss.png"):
                 p = run / name
                 if p.is_dir():
-                    import shutil
                     shutil.rmtree(p)
                 elif p.exists():
                     p.unlink()
@@ -169,8 +169,7 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
     try:
         for step in range(start_step, config.iterations):
             t0 = time.perf_counter()
-            sampler.rng = np.random.default_rng(_step_seed(config.seed, rank, step, 0))
-            idx = next(sampler)
+            idx = sampler.draw(np.random.default_rng(_step_seed(config.seed, rank, step, 0)))
             batch = shards.batch(idx, augment=augment, rng=np.random.default_rng(_step_seed(config.seed, rank, step, 1)))
             lang, mask = batch["lang_tokens"], batch["lang_mask"]
             if config.no_language:
