@@ -19,8 +19,8 @@ import torch
 
 from peract_data.sim.world import SCENE_BOUNDS
 from peract_data.voxels import (
-    CH_OCC, densify_batch, points_from_cameras, sparse_from_points, to_sparse, voxelize_points,
-    voxelize_points_numpy,
+    CH_OCC, VoxelGridBuffer, densify_batch, points_from_cameras, sparse_from_points, to_sparse,
+    voxelize_points, voxelize_points_numpy,
 )
 
 
@@ -135,6 +135,14 @@ def main() -> None:
         t_sparse = timeit(lambda: sparse_from_points(pts[0], rgbt[0], bounds, V), args.reps)
         print(f"1 frame : torch into a reused out= buffer {ms(t_out)} -> {t_np[0] / t_out[0]:.1f}x; "
               f"straight to SparseVoxels (no dense grid) {ms(t_sparse)} -> {t_np[0] / t_sparse[0]:.1f}x")
+        grid1, gridb = VoxelGridBuffer(1, V, bounds), VoxelGridBuffer(B, V, bounds)
+        assert torch.equal(grid1.voxelize(pts, rgbt), grid)
+        t_buf = timeit(lambda: grid1.voxelize(pts, rgbt), args.reps)
+        t_buf_b = timeit(lambda: gridb.voxelize(pts_b, rgb_b), args.reps)
+        print(f"VoxelGridBuffer (the same dense grid, clearing only the voxels the previous frame "
+              f"occupied): 1 frame {ms(t_buf)} -> {t_np[0] / t_buf[0]:.1f}x; {B} frames "
+              f"{t_buf_b[0] / B * 1e3:5.2f} ms/frame, {B * P / t_buf_b[0] / 1e6:5.2f} M points/s "
+              f"-> {t_np[0] * B / t_buf_b[0]:.1f}x the numpy frame")
         t_torch_b = timeit(lambda: voxelize_points(pts_b, rgb_b, bounds, V), max(3, args.reps // 2))
         t_np_b = timeit(lambda: voxelize_points_numpy(pts_bn, rgb_bn, bounds, V), max(2, args.numpy_reps // 2))
         print(f"{B} frames: torch {ms(t_torch_b)} = {t_torch_b[0] / B * 1e3:5.2f} ms/frame, "

@@ -226,23 +226,36 @@ def _zeros(shape, dtype, device) -> torch.Tensor:
 def _voxel_means(pts: torch.Tensor, feats: torch.Tensor, bounds: Bounds, V: int):
     """Occupied voxels of a (B, P, 3) cloud: ascending ``b * V^3 + flat`` ids (U,) int64 and the
     mean of ``[xyz, feats]`` per voxel (U, 3 + C). In-bounds test and indices in float64, with the
-    same operations as :func:`voxelize_points_numpy`."""
+    same operations as :func:`voxelize_points_numpy`.
+
+    Out-of-bounds points are not removed (a ``nonzero`` + gathers of every array) but sent to one
+    sentinel id past the last voxel, grouped with the rest and dropped at the end; ids are int32
+    while ``B * V^3`` fits (sorting 32-bit keys is ~1.6x faster)."""
     B, P, _ = pts.shape
     dev, dt = pts.device, pts.dtype
     C = feats.shape[-1]
     lo_np, hi_np = _bounds_np(bounds)
     lo = torch.as_tensor(lo_np, dtype=torch.float64, device=dev)
     hi = torch.as_tensor(hi_np, dtype=torch.float64, device=dev)
+    V3 = V * V * V
+    sentinel = B * V3
+    id_dtype = torch.int32 if sentinel < 2**31 - 1 else torch.int64
     p64 = pts.reshape(B * P, 3).to(torch.float64)
     d = p64 - lo
-    valid = (d.amin(dim=1) >= 0) & ((p64 - hi).amax(dim=1) <= 0)      # p in [lo, hi]; NaN -> False
-    sel = valid.nonzero().squeeze(1)                                    # kept points (flat b*P + p)
-    ijk = torch.floor(d.index_select(0, sel) / (hi - lo) * V).clamp_(0, V - 1).to(torch.int64)
-    vox = (sel // P) * (V * V * V) + (ijk[:, 0] * V + ijk[:, 1]) * V + ijk[:, 2]
+    # p in [lo, hi] per axis; IEEE subtraction keeps the sign exactly, NaN compares False
+    valid = torch.minimum(d, hi - p64).amin(dim=1) >= 0
+    ijk = (d / (hi - lo) * V).floor_().clamp_(0, V - 1).to(id_dtype)
+    vox = (ijk[:, 0] * V + ijk[:, 1]) * V + ijk[:, 2]
+    if B > 1:
+        vox += torch.arange(B, dtype=id_dtype, device=dev).repeat_interleave(P) * V3
+    vox.masked_fill_(~valid, sentinel)
     occupied, inv, counts = torch.unique(vox, sorted=True, return_inverse=True, return_counts=True)
-    vals = torch.cat([pts.reshape(B * P, 3), feats.reshape(B * P, C)], dim=1).index_select(0, sel)
+    vals = torch.cat([pts.reshape(B * P, 3), feats.reshape(B * P, C)], dim=1)
     sums = torch.zeros(occupied.numel(), 3 + C, dtype=dt, device=dev).index_add_(0, inv, vals)
-    return occupied, sums / counts.unsqueeze(1).to(dt)
+    mean = sums / counts.unsqueeze(1).to(dt)
+    if occupied.numel() and int(occupied[-1]) == sentinel:
+        occupied, mean = occupied[:-1], mean[:-1]
+    return occupied.to(torch.int64), mean
 
 
 def voxelize_points(points: torch.Tensor, features: torch.Tensor | None, bounds: Bounds = SCENE_BOUNDS,
@@ -289,15 +302,77 @@ def voxelize_points(points: torch.Tensor, features: torch.Tensor | None, bounds:
         out.zero_()
 
     occupied, mean = _voxel_means(pts, feats, bounds, V)
-    o = out.view(B, nch, V3)
-    if occupied.numel():
-        # flat offsets b * nch * V3 + channel * V3 + voxel, for channels xyz, features, occupancy
-        base = (occupied // V3) * (nch * V3) + occupied % V3
-        tgt = base.view(-1, 1) + torch.arange(occ_ch + 1, device=dev).view(1, -1) * V3
-        vals = torch.cat([mean, mean.new_ones(mean.shape[0], 1)], dim=1)
-        out.view(-1).index_copy_(0, tgt.view(-1), vals.view(-1))
-    o[:, occ_ch + 1:] = index_grid(V, dev, dt).view(1, 3, V3)
+    _write_means(out, occupied, mean)
+    out.view(B, nch, V3)[:, occ_ch + 1:] = index_grid(V, dev, dt).view(1, 3, V3)
     return out
+
+
+def _write_means(out: torch.Tensor, occupied: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+    """Write the means and occupancy of the occupied voxels (ids ``b * V^3 + flat``) into the
+    (B, nch, V, V, V) grid ``out`` with one flat ``index_copy_``; returns the flat offsets written."""
+    V3 = out.shape[2] * out.shape[3] * out.shape[4]
+    nch = out.shape[1]
+    occ_ch = mean.shape[1]
+    # flat offsets b * nch * V3 + channel * V3 + voxel, for channels xyz, features, occupancy
+    base = (occupied // V3) * (nch * V3) + occupied % V3
+    tgt = (base.view(-1, 1) + torch.arange(occ_ch + 1, device=out.device).view(1, -1) * V3).view(-1)
+    if tgt.numel():
+        vals = torch.cat([mean, mean.new_ones(mean.shape[0], 1)], dim=1)
+        out.view(-1).index_copy_(0, tgt, vals.view(-1).to(out.dtype))
+    return tgt
+
+
+class VoxelGridBuffer:
+    """A dense (B, 10, V, V, V) grid that is voxelized into again and again (the evaluation loop,
+    benchmarks): the index channels are written once, and each call clears only the voxels the
+    previous call occupied (~2 % of the grid) instead of zeroing and refilling 40 MB per frame.
+    The result is the same grid :func:`voxelize_points` / :func:`densify_batch` return.
+
+    The returned tensor *is* the buffer: the next call overwrites it. Copy it (or finish with it)
+    before voxelizing the next frame.
+    """
+
+    def __init__(self, batch_size: int, voxel_size: int = 100, bounds: Bounds = SCENE_BOUNDS,
+                 device=None, dtype=torch.float32):
+        self.batch_size, self.voxel_size, self.bounds = int(batch_size), int(voxel_size), bounds
+        V = self.voxel_size
+        self.grid = _zeros((self.batch_size, NUM_CHANNELS, V, V, V), dtype,
+                           device if device is not None else "cpu")
+        self.grid[:, CH_INDEX] = index_grid(V, self.grid.device, dtype)
+        self._written = torch.empty(0, dtype=torch.int64, device=self.grid.device)
+
+    def _reset(self) -> torch.Tensor:
+        if self._written.numel():
+            self.grid.view(-1).index_fill_(0, self._written, 0.0)
+        return self.grid
+
+    def voxelize(self, points: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """(B, P, 3) points and (B, P, 3) RGB (uint8, or floats in [-1, 1]) -> the 10-channel grid,
+        as :func:`voxelize_points`."""
+        if points.dim() != 3 or points.shape[0] != self.batch_size or points.shape[-1] != 3:
+            raise ValueError(f"points must be ({self.batch_size}, P, 3), got {tuple(points.shape)}")
+        if features.shape[:2] != points.shape[:2] or features.shape[-1] != 3:
+            raise ValueError(f"features must be (B, P, 3) RGB matching points, got {tuple(features.shape)}")
+        dt = self.grid.dtype
+        pts = points.to(device=self.grid.device, dtype=dt)
+        feats = _features_to_float(features.to(self.grid.device), dt)
+        occupied, mean = _voxel_means(pts, feats, self.bounds, self.voxel_size)
+        self._written = _write_means(self._reset(), occupied, mean)
+        return self.grid
+
+    def densify(self, items: Sequence["SparseVoxels"]) -> torch.Tensor:
+        """:class:`SparseVoxels` of ``batch_size`` frames -> the grid, as :func:`densify_batch`."""
+        if len(items) != self.batch_size:
+            raise ValueError(f"expected {self.batch_size} SparseVoxels, got {len(items)}")
+        V = self.voxel_size
+        lo, hi = _bounds_np(self.bounds)
+        size = (hi - lo) / V
+        vals = np.concatenate([_sparse_values(s, V, lo, size)[:, :6] for s in items], axis=0)
+        ids = np.concatenate([s.indices.astype(np.int64) + b * V ** 3 for b, s in enumerate(items)])
+        dev = self.grid.device
+        self._written = _write_means(self._reset(), torch.from_numpy(ids).to(dev),
+                                     torch.from_numpy(vals).to(dev))
+        return self.grid
 
 
 def voxelize_cameras(rgb, depth, K, T, bounds: Bounds = SCENE_BOUNDS, voxel_size: int = 100) -> torch.Tensor:

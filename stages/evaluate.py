@@ -99,6 +99,7 @@ class AgentPolicy:
         self.encoder = get_encoder(self.contract["language_encoder"])
         self.no_language = no_language
         self._lang: dict[str, tuple] = {}
+        self._grid = None
 
     def language(self, goal: str):
         import torch
@@ -116,7 +117,7 @@ class AgentPolicy:
         """Voxels and proprioception exactly as the voxelize stage stores them."""
         import torch
 
-        from peract_data.voxels import densify_batch, points_from_cameras, sparse_from_points
+        from peract_data.voxels import VoxelGridBuffer, points_from_cameras, sparse_from_points
         from stages.voxelize import proprio_vector
 
         c = self.contract
@@ -128,7 +129,9 @@ class AgentPolicy:
         pts = points_from_cameras(depth, K, T)[0]
         rgb = torch.from_numpy(np.ascontiguousarray(np.stack([images[n].rgb for n in cams]).reshape(-1, 3)))
         sparse = sparse_from_points(pts, rgb, bounds, V)
-        voxels = densify_batch([sparse], V, bounds)
+        if self._grid is None:
+            self._grid = VoxelGridBuffer(1, V, bounds)
+        voxels = self._grid.densify([sparse])  # the buffer: used by act() before the next observe()
         proprio = proprio_vector(gripper_open, finger_positions, step, int(c.get("episode_length", 25)))
         return voxels, torch.from_numpy(proprio)[None], sparse
 

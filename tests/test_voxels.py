@@ -7,7 +7,7 @@ from peract_data.sim.cameras import depth_to_points
 from peract_data.sim.world import SCENE_BOUNDS
 from peract_data.voxels import (
     CH_INDEX, CH_OCC, CH_RGB, CH_XYZ, NUM_CHANNELS, RGB_QUANTIZATION_ERROR, SparseVoxels, densify_batch,
-    in_bounds, point_to_voxel_index, points_from_cameras, sparse_from_points, to_dense, to_sparse,
+    VoxelGridBuffer, in_bounds, point_to_voxel_index, points_from_cameras, sparse_from_points, to_dense, to_sparse,
     voxel_center, voxelize_cameras, voxelize_points, voxelize_points_numpy, xyz_quantization_error,
 )
 
@@ -119,6 +119,23 @@ def test_out_buffer_reuse_and_empty_input():
     assert empty[0, :7].abs().sum() == 0 and empty[0, CH_INDEX].max() == 1
     outside = voxelize_points(torch.full((1, 5, 3), 5.0), None, SCENE_BOUNDS, V)
     assert outside[0, 3].sum() == 0                                  # occupancy is channel 3 without features
+
+
+def test_voxel_grid_buffer_equals_fresh_grids_frame_after_frame():
+    # consecutive frames occupy different voxels: what the previous frame left must be cleared
+    rng = np.random.default_rng(11)
+    buf = VoxelGridBuffer(2, V, SCENE_BOUNDS)
+    for n in (4000, 50, 4000, 0):
+        pts = torch.from_numpy(rng.uniform(-0.2, 1.0, (2, n, 3)).astype(np.float32))
+        rgb = torch.from_numpy(rng.integers(0, 256, (2, n, 3), dtype=np.uint8))
+        g = buf.voxelize(pts, rgb)
+        assert g is buf.grid and torch.equal(g, voxelize_points(pts, rgb, SCENE_BOUNDS, V))
+        sparse = [sparse_from_points(pts[b], rgb[b], SCENE_BOUNDS, V) for b in range(2)]
+        assert torch.equal(buf.densify(sparse), densify_batch(sparse, V, SCENE_BOUNDS))
+    with pytest.raises(ValueError, match="points must be"):
+        buf.voxelize(torch.zeros(1, 10, 3), torch.zeros(1, 10, 3, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="expected 2 SparseVoxels"):
+        buf.densify(sparse[:1])
 
 
 def test_feature_channel_count_and_no_features():
