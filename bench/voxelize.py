@@ -1,5 +1,7 @@
-"""Voxelization throughput: torch ``voxelize_points`` vs the NumPy ``np.add.at`` reference, and the
-size and densify time of the sparse storage.
+"""Voxelization throughput against the NumPy ``np.add.at`` reference measured in the same run:
+``voxelize_points`` (a fresh torch grid), ``VoxelGridBuffer`` (a reused grid: the compiled CPU
+kernel, and its torch path), ``sparse_from_points``; and the size and densify time of the sparse
+storage.
 
     python bench/voxelize.py                      # renders a tabletop scene with peract_data.sim
     python bench/voxelize.py --synthetic          # no PyBullet: a synthetic table + boxes cloud
@@ -74,6 +76,20 @@ def timeit(fn, reps: int, warmup: int = 1) -> tuple[float, float]:
     return float(np.median(ts)), float(np.min(ts))
 
 
+def interleaved_ratio(slow, fast, fast_reps: int = 5) -> float:
+    """Time one ``slow`` call and then ``fast_reps`` ``fast`` calls (median) back to back; return
+    slow / fast."""
+    t = time.perf_counter()
+    slow()
+    t_slow = time.perf_counter() - t
+    ts = []
+    for _ in range(fast_reps):
+        t = time.perf_counter()
+        fast()
+        ts.append(time.perf_counter() - t)
+    return t_slow / float(np.median(ts))
+
+
 def ms(t: tuple[float, float]) -> str:
     return f"{t[0] * 1e3:7.2f} ms (min {t[1] * 1e3:6.2f})"
 
@@ -86,6 +102,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--numpy-reps", type=int, default=5)
     ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--pairs", type=int, default=15, help="interleaved numpy/torch pairs for the ratio")
     ap.add_argument("--synthetic", action="store_true", help="skip PyBullet rendering")
     args = ap.parse_args()
     threads = [int(t) for t in str(args.threads).split(",") if t.strip()]
@@ -136,13 +153,24 @@ def main() -> None:
         print(f"1 frame : torch into a reused out= buffer {ms(t_out)} -> {t_np[0] / t_out[0]:.1f}x; "
               f"straight to SparseVoxels (no dense grid) {ms(t_sparse)} -> {t_np[0] / t_sparse[0]:.1f}x")
         grid1, gridb = VoxelGridBuffer(1, V, bounds), VoxelGridBuffer(B, V, bounds)
-        assert torch.equal(grid1.voxelize(pts, rgbt), grid)
+        grid1_torch = VoxelGridBuffer(1, V, bounds, use_kernel=False)
+        assert torch.equal(grid1_torch.voxelize(pts, rgbt), grid)
+        print(f"VoxelGridBuffer max |diff| to the fresh torch grid: "
+              f"{(grid1.voxelize(pts, rgbt) - grid).abs().max().item():.2e} (compiled kernel), 0 (torch path)")
+        t_buf_torch = timeit(lambda: grid1_torch.voxelize(pts, rgbt), args.reps)
+        print(f"VoxelGridBuffer, torch path (use_kernel=False): 1 frame {ms(t_buf_torch)} -> "
+              f"{t_np[0] / t_buf_torch[0]:.1f}x")
         t_buf = timeit(lambda: grid1.voxelize(pts, rgbt), args.reps)
         t_buf_b = timeit(lambda: gridb.voxelize(pts_b, rgb_b), args.reps)
         print(f"VoxelGridBuffer (the same dense grid, clearing only the voxels the previous frame "
               f"occupied): 1 frame {ms(t_buf)} -> {t_np[0] / t_buf[0]:.1f}x; {B} frames "
               f"{t_buf_b[0] / B * 1e3:5.2f} ms/frame, {B * P / t_buf_b[0] / 1e6:5.2f} M points/s "
               f"-> {t_np[0] * B / t_buf_b[0]:.1f}x the numpy frame")
+        # interleaved pairs: numpy and torch see the same machine load, so the ratio is steadier
+        ratios = [interleaved_ratio(lambda: voxelize_points_numpy(pts_np, rgb_np, bounds, V),
+                                    lambda: grid1.voxelize(pts, rgbt)) for _ in range(args.pairs)]
+        print(f"VoxelGridBuffer vs numpy, {args.pairs} interleaved pairs: median {np.median(ratios):.1f}x "
+              f"(min {np.min(ratios):.1f}x, max {np.max(ratios):.1f}x)")
         t_torch_b = timeit(lambda: voxelize_points(pts_b, rgb_b, bounds, V), max(3, args.reps // 2))
         t_np_b = timeit(lambda: voxelize_points_numpy(pts_bn, rgb_bn, bounds, V), max(2, args.numpy_reps // 2))
         print(f"{B} frames: torch {ms(t_torch_b)} = {t_torch_b[0] / B * 1e3:5.2f} ms/frame, "

@@ -37,11 +37,12 @@ index channels are implied. ``to_dense(to_sparse(g))`` equals ``g`` up to that q
 second round trip is bit-exact (tests/test_voxels.py). A tabletop frame (4 x 128^2 points) occupies
 ~12 k voxels at 100^3: ~120 kB instead of the 40 MB dense float32 grid.
 
-Speed (bench/voxelize.py, 65,536 points -> 100^3 x 10 on this shared 2-core CPU; the NumPy
-reference takes ~28 ms): a fresh dense grid ~5-7.5 ms (3.7-5x), into a reused ``out=`` buffer
-~3.4-5 ms (5-8x), ``sparse_from_points`` with no dense grid ~2-3 ms (9-14x). Allocating, zeroing
-and filling the 40 MB grid is most of the dense cost. Fresh CPU grids are allocated with
-transparent huge pages (madvise), which removes ~15 ms of page faults per 40 MB grid.
+Speed (bench/voxelize.py, a rendered tabletop frame of 65,536 points -> 100^3 x 10 on this 2-core
+CPU; the NumPy ``np.add.at`` reference takes ~25-30 ms): :class:`VoxelGridBuffer` (a reused grid)
+with its compiled CPU kernel ~0.55 ms (37-50x), with its torch path ~2-3.5 ms (7-12x);
+``sparse_from_points`` ~2.3-3 ms; a fresh dense grid from :func:`voxelize_points` 5-8 ms, as
+allocating, zeroing and filling 40 MB costs more than the voxelization itself. Fresh CPU grids
+are allocated with transparent huge pages (madvise), which removes ~15 ms of page faults per grid.
 """
 from __future__ import annotations
 
@@ -250,8 +251,10 @@ def _voxel_means(pts: torch.Tensor, feats: torch.Tensor, bounds: Bounds, V: int)
         vox += torch.arange(B, dtype=id_dtype, device=dev).repeat_interleave(P) * V3
     vox.masked_fill_(~valid, sentinel)
     occupied, inv, counts = torch.unique(vox, sorted=True, return_inverse=True, return_counts=True)
-    vals = torch.cat([pts.reshape(B * P, 3), feats.reshape(B * P, C)], dim=1)
-    sums = torch.zeros(occupied.numel(), 3 + C, dtype=dt, device=dev).index_add_(0, inv, vals)
+    sums = torch.zeros(occupied.numel(), 3 + C, dtype=dt, device=dev)
+    sums[:, :3].index_add_(0, inv, pts.reshape(B * P, 3))  # two adds into column views: no
+    if C:                                                   # (P, 3 + C) concatenation
+        sums[:, 3:].index_add_(0, inv, feats.reshape(B * P, C))
     mean = sums / counts.unsqueeze(1).to(dt)
     if occupied.numel() and int(occupied[-1]) == sentinel:
         occupied, mean = occupied[:-1], mean[:-1]
@@ -302,48 +305,138 @@ def voxelize_points(points: torch.Tensor, features: torch.Tensor | None, bounds:
         out.zero_()
 
     occupied, mean = _voxel_means(pts, feats, bounds, V)
-    _write_means(out, occupied, mean)
+    _write_means(out, out, occupied, mean)
     out.view(B, nch, V3)[:, occ_ch + 1:] = index_grid(V, dev, dt).view(1, 3, V3)
     return out
 
 
-def _write_means(out: torch.Tensor, occupied: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+def _write_means(out: torch.Tensor, storage: torch.Tensor, occupied: torch.Tensor,
+                 mean: torch.Tensor) -> torch.Tensor:
     """Write the means and occupancy of the occupied voxels (ids ``b * V^3 + flat``) into the
-    (B, nch, V, V, V) grid ``out`` with one flat ``index_copy_``; returns the flat offsets written."""
+    (B, nch, V, V, V) grid ``out`` (channels-first or channels_last_3d), whose memory is the
+    contiguous tensor ``storage``, with one flat ``index_copy_``; returns the offsets written."""
     V3 = out.shape[2] * out.shape[3] * out.shape[4]
-    nch = out.shape[1]
+    s_b, s_c, s_v = out.stride(0), out.stride(1), out.stride(4)
     occ_ch = mean.shape[1]
-    # flat offsets b * nch * V3 + channel * V3 + voxel, for channels xyz, features, occupancy
-    base = (occupied // V3) * (nch * V3) + occupied % V3
-    tgt = (base.view(-1, 1) + torch.arange(occ_ch + 1, device=out.device).view(1, -1) * V3).view(-1)
+    # offset of (b, channel, voxel) = b * s_b + channel * s_c + voxel * s_v (s_v = stride of k,
+    # and of the flat voxel index in either layout)
+    base = (occupied // V3) * s_b + (occupied % V3) * s_v
+    tgt = (base.view(-1, 1) + torch.arange(occ_ch + 1, device=out.device).view(1, -1) * s_c).view(-1)
     if tgt.numel():
         vals = torch.cat([mean, mean.new_ones(mean.shape[0], 1)], dim=1)
-        out.view(-1).index_copy_(0, tgt, vals.view(-1).to(out.dtype))
+        storage.view(-1).index_copy_(0, tgt, vals.view(-1).to(out.dtype))
     return tgt
+
+
+def _cpu_kernel():
+    """The compiled one-pass voxelization kernel (numba), or None without numba. Compiled on
+    first use (~1 s) and cached on disk next to this module."""
+    global _KERNEL
+    if _KERNEL is None:
+        try:
+            import numba
+        except ImportError:  # pragma: no cover - numba is a dependency; the torch path remains
+            _KERNEL = False
+            return None
+
+        @numba.njit(cache=True, nogil=True)
+        def voxelize_into(grid, points, rgb, lo, hi, V, previous, occupied):
+            # grid: flat channels-last (B, V, V, V, 10) float32 storage; clears the 7 value channels
+            # of the ``previous`` voxels, accumulates sums and counts of every in-bounds point, turns
+            # them into means and occupancy 1, and writes the occupied ids (b * V^3 + flat) into
+            # ``occupied``; returns their number. Same float64 index arithmetic as the numpy
+            # reference; float32 sums in point order as the torch path.
+            C = 10
+            for t in range(previous.shape[0]):
+                o = previous[t] * C
+                for c in range(7):
+                    grid[o + c] = 0.0
+            V3 = V * V * V
+            e0, e1, e2 = hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]
+            n = 0
+            for b in range(points.shape[0]):
+                for p in range(points.shape[1]):
+                    x, y, z = np.float64(points[b, p, 0]), np.float64(points[b, p, 1]), np.float64(points[b, p, 2])
+                    if not (x >= lo[0] and x <= hi[0] and y >= lo[1] and y <= hi[1]
+                            and z >= lo[2] and z <= hi[2]):
+                        continue  # also NaN
+                    i = min(max(int(np.floor((x - lo[0]) / e0 * V)), 0), V - 1)
+                    j = min(max(int(np.floor((y - lo[1]) / e1 * V)), 0), V - 1)
+                    k = min(max(int(np.floor((z - lo[2]) / e2 * V)), 0), V - 1)
+                    vid = b * V3 + (i * V + j) * V + k
+                    o = vid * C
+                    if grid[o + 6] == 0.0:
+                        occupied[n] = vid
+                        n += 1
+                    grid[o] += points[b, p, 0]
+                    grid[o + 1] += points[b, p, 1]
+                    grid[o + 2] += points[b, p, 2]
+                    for c in range(3):
+                        grid[o + 3 + c] += np.float32(rgb[b, p, c]) / np.float32(127.5) - np.float32(1.0)
+                    grid[o + 6] += 1.0
+            for t in range(n):
+                o = occupied[t] * C
+                count = grid[o + 6]
+                for c in range(6):
+                    grid[o + c] /= count
+                grid[o + 6] = 1.0
+            return n
+
+        _KERNEL = voxelize_into
+    return _KERNEL or None
+
+
+_KERNEL = None
 
 
 class VoxelGridBuffer:
     """A dense (B, 10, V, V, V) grid that is voxelized into again and again (the evaluation loop,
     benchmarks): the index channels are written once, and each call clears only the voxels the
     previous call occupied (~2 % of the grid) instead of zeroing and refilling 40 MB per frame.
-    The result is the same grid :func:`voxelize_points` / :func:`densify_batch` return.
+    The values are those :func:`voxelize_points` / :func:`densify_batch` return.
+
+    ``channels_last`` (default) lays the grid out as ``torch.channels_last_3d`` - the layout the
+    model's 3D convs run fastest on (``TrainConfig.channels_last``) - so the 7 values of a voxel
+    share a cache line and writing or clearing a voxel touches one line instead of seven.
+
+    On CPU (channels-last, float32, uint8 RGB) :meth:`voxelize` runs a compiled one-pass kernel
+    (numba): per point the same float64 index arithmetic as :func:`voxelize_points_numpy`, the
+    sums and counts accumulated straight into the grid, then one division per occupied voxel. It
+    gives the values of the torch path (tests/test_voxels.py) at ~0.4 ms per frame instead of
+    ~2-3 ms, because the torch path needs ~30 passes over the points (sort-based grouping, scatter,
+    gathers). ``use_kernel=False`` (or another device / dtype) takes the torch path.
 
     The returned tensor *is* the buffer: the next call overwrites it. Copy it (or finish with it)
     before voxelizing the next frame.
     """
 
     def __init__(self, batch_size: int, voxel_size: int = 100, bounds: Bounds = SCENE_BOUNDS,
-                 device=None, dtype=torch.float32):
+                 device=None, dtype=torch.float32, channels_last: bool = True, use_kernel: bool = True):
         self.batch_size, self.voxel_size, self.bounds = int(batch_size), int(voxel_size), bounds
-        V = self.voxel_size
-        self.grid = _zeros((self.batch_size, NUM_CHANNELS, V, V, V), dtype,
-                           device if device is not None else "cpu")
+        B, V = self.batch_size, self.voxel_size
+        dev = device if device is not None else "cpu"
+        if channels_last:
+            self._storage = _zeros((B, V, V, V, NUM_CHANNELS), dtype, dev)
+            self.grid = self._storage.permute(0, 4, 1, 2, 3)
+        else:
+            self._storage = _zeros((B, NUM_CHANNELS, V, V, V), dtype, dev)
+            self.grid = self._storage
         self.grid[:, CH_INDEX] = index_grid(V, self.grid.device, dtype)
         self._written = torch.empty(0, dtype=torch.int64, device=self.grid.device)
+        """Ids ``b * V^3 + flat`` of the voxels the last call occupied (cleared by the next)."""
+        self._use_kernel = (use_kernel and channels_last and self.grid.device.type == "cpu"
+                            and dtype == torch.float32 and _cpu_kernel() is not None)
 
-    def _reset(self) -> torch.Tensor:
+    def _write(self, occupied: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
         if self._written.numel():
-            self.grid.view(-1).index_fill_(0, self._written, 0.0)
+            w = self._written
+            V3 = self.voxel_size ** 3
+            s_b, s_c, s_v = self.grid.stride(0), self.grid.stride(1), self.grid.stride(4)
+            base = (w // V3) * s_b + (w % V3) * s_v
+            offsets = base.view(-1, 1) + torch.arange(7, device=w.device).view(1, -1) * s_c
+            self._storage.view(-1).index_fill_(0, offsets.view(-1), 0.0)
+        _write_means(self.grid, self._storage, occupied, mean)
+        self._written = occupied
         return self.grid
 
     def voxelize(self, points: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
@@ -353,11 +446,22 @@ class VoxelGridBuffer:
             raise ValueError(f"points must be ({self.batch_size}, P, 3), got {tuple(points.shape)}")
         if features.shape[:2] != points.shape[:2] or features.shape[-1] != 3:
             raise ValueError(f"features must be (B, P, 3) RGB matching points, got {tuple(features.shape)}")
+        if self._use_kernel and features.dtype == torch.uint8:
+            return self._voxelize_kernel(points, features)
         dt = self.grid.dtype
         pts = points.to(device=self.grid.device, dtype=dt)
         feats = _features_to_float(features.to(self.grid.device), dt)
-        occupied, mean = _voxel_means(pts, feats, self.bounds, self.voxel_size)
-        self._written = _write_means(self._reset(), occupied, mean)
+        return self._write(*_voxel_means(pts, feats, self.bounds, self.voxel_size))
+
+    def _voxelize_kernel(self, points: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
+        kernel = _cpu_kernel()
+        pts = np.ascontiguousarray(points.detach().cpu().numpy(), dtype=np.float32)
+        col = np.ascontiguousarray(rgb.cpu().numpy())
+        lo, hi = _bounds_np(self.bounds)
+        occupied = np.empty(pts.shape[0] * pts.shape[1], np.int64)
+        n = kernel(self._storage.view(-1).numpy(), pts, col, lo, hi, self.voxel_size,
+                   self._written.numpy(), occupied)
+        self._written = torch.from_numpy(occupied[:n].copy())
         return self.grid
 
     def densify(self, items: Sequence["SparseVoxels"]) -> torch.Tensor:
@@ -370,9 +474,7 @@ class VoxelGridBuffer:
         vals = np.concatenate([_sparse_values(s, V, lo, size)[:, :6] for s in items], axis=0)
         ids = np.concatenate([s.indices.astype(np.int64) + b * V ** 3 for b, s in enumerate(items)])
         dev = self.grid.device
-        self._written = _write_means(self._reset(), torch.from_numpy(ids).to(dev),
-                                     torch.from_numpy(vals).to(dev))
-        return self.grid
+        return self._write(torch.from_numpy(ids).to(dev), torch.from_numpy(vals).to(dev))
 
 
 def voxelize_cameras(rgb, depth, K, T, bounds: Bounds = SCENE_BOUNDS, voxel_size: int = 100) -> torch.Tensor:

@@ -13,13 +13,22 @@ step (forward + backward + LAMB) on this project's 2-core CPU (AMD EPYC, AVX-512
 ``reference`` — ``paper`` with the reference's kernel-3 fusion conv and translation head:
     33,159,837 parameters (with the default global heads), ~838 GMAC per sample forward, 87.7 % in
     the dense 100^3 convs (the field notes' 836 GMAC / 87 %).
-``cpu``    — the default on a 2-core CPU: 40^3 grid (8^3 = 512 voxel tokens), 256 latents x 256,
-    4 layers (8 heads x 32), MiniLM language features (384-d), light decoder (kernel-3 conv on the
-    patch grid, kernel-1 conv at full resolution). **6,339,101 parameters.** Measured train step at
-    batch 4 with tcmalloc + bf16 + channels_last_3d: 0.46 s with 1 thread, 0.28-0.29 s with
-    2 threads on a quiet machine (batch 1: 0.13 s / 1 thread; inference at batch 4: 0.105 s). The
-    alternatives measured the same way at 2 threads: kernel-3 full-resolution conv 0.48 s, 50^3 with
-    512 latents 0.73 s: over budget on a shared 2-core machine, where 1 thread is what one gets.
+``cpu``    — the default on a 2-core CPU: 40^3 grid with 4^3 patches (10^3 = 1000 voxel tokens),
+    256 latents x 256, 4 layers (8 heads x 32), MiniLM language features (384-d), light decoder
+    (kernel-3 conv on the patch grid, kernel-1 conv at full resolution), no attention dropout.
+    **6,151,709 parameters**, ~3.0 GMAC per sample forward. Train step at batch 4 with tcmalloc +
+    bf16 + channels_last_3d: 0.28-0.30 s with 2 threads inside ``make pipeline``, 0.44-0.46 s
+    with 1 thread. Two choices differ from the paper's constants, both measured
+    (docs/stages.md, "Where we deviate"):
+
+    * 4^3 patches: on a 40^3 grid the paper's 5^3 patches are 12.5 cm wide (the paper's are 5 cm)
+      and trilinear upsampling makes the decoded features smooth inside a patch, so translation
+      predictions in free space (pre-grasp, above-button poses) snapped to patch centres. 4^3
+      patches cost the same step time here (0.45 s vs 0.46 s, 1 thread) and gave lower training
+      loss at equal steps.
+    * dropout 0 (paper 0.1): with dropout, ``scaled_dot_product_attention`` on CPU falls back to
+      the unfused path and draws a Bernoulli mask, 27 % of the step (0.345 s vs 0.251 s at
+      2 threads); at this budget the model underfits, so the regulariser buys nothing.
 ``smoke``  — tiny, for tests: 20^3 grid, 16-channel voxel features, 32 latents x 64, 1 layer,
     64-d language features (the test hash encoder). 158,765 parameters; a train step at batch 4
     takes ~15 ms.
@@ -46,10 +55,10 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
         head_pool="voxel+patch", head_hidden=256,
     ),
     "cpu": PerceiverConfig(
-        voxel_size=40, patch_size=5, voxel_channels=64,
+        voxel_size=40, patch_size=4, voxel_channels=64,
         num_latents=256, latent_dim=256, num_layers=4, num_heads=8, head_dim=32,
         cross_heads=1, cross_head_dim=64, ff_mult=4,
-        lang_dim=384, lang_tokens=77, rotation_bins=72, dropout=0.1,
+        lang_dim=384, lang_tokens=77, rotation_bins=72, dropout=0.0,
         decoder_patch_kernel=3, decoder_kernel=1, fuse_kernel=1, trans_kernel=1,
         head_pool="voxel+patch", head_hidden=256,
     ),

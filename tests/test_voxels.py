@@ -124,18 +124,33 @@ def test_out_buffer_reuse_and_empty_input():
 def test_voxel_grid_buffer_equals_fresh_grids_frame_after_frame():
     # consecutive frames occupy different voxels: what the previous frame left must be cleared
     rng = np.random.default_rng(11)
-    buf = VoxelGridBuffer(2, V, SCENE_BOUNDS)
+    kernel = VoxelGridBuffer(2, V, SCENE_BOUNDS)                        # compiled CPU kernel
+    torch_cl = VoxelGridBuffer(2, V, SCENE_BOUNDS, use_kernel=False)     # torch path, channels-last
+    torch_cf = VoxelGridBuffer(2, V, SCENE_BOUNDS, channels_last=False)  # torch path, channels-first
+    assert kernel._use_kernel and not torch_cl._use_kernel and not torch_cf._use_kernel
+    assert kernel.grid.is_contiguous(memory_format=torch.channels_last_3d) and torch_cf.grid.is_contiguous()
     for n in (4000, 50, 4000, 0):
-        pts = torch.from_numpy(rng.uniform(-0.2, 1.0, (2, n, 3)).astype(np.float32))
-        rgb = torch.from_numpy(rng.integers(0, 256, (2, n, 3), dtype=np.uint8))
-        g = buf.voxelize(pts, rgb)
-        assert g is buf.grid and torch.equal(g, voxelize_points(pts, rgb, SCENE_BOUNDS, V))
-        sparse = [sparse_from_points(pts[b], rgb[b], SCENE_BOUNDS, V) for b in range(2)]
-        assert torch.equal(buf.densify(sparse), densify_batch(sparse, V, SCENE_BOUNDS))
+        pts = rng.uniform(-0.2, 1.0, (2, n, 3)).astype(np.float32)
+        pts[:, :n // 10] = rng.uniform(0.4, 0.42, (2, n // 10, 3))     # many points per voxel
+        if n >= 3:  # the closed box's corners belong to the grid, NaN points do not
+            pts[0, :3] = [SCENE_BOUNDS[:3], SCENE_BOUNDS[3:], [np.nan, 0.5, 0.5]]
+        rgb = rng.integers(0, 256, (2, n, 3), dtype=np.uint8)
+        pts_t, rgb_t = torch.from_numpy(pts), torch.from_numpy(rgb)
+        fresh = voxelize_points(pts_t, rgb_t, SCENE_BOUNDS, V)
+        for buf in (torch_cl, torch_cf):
+            g = buf.voxelize(pts_t, rgb_t)
+            assert g is buf.grid and torch.equal(g, fresh)
+        g = kernel.voxelize(pts_t, rgb_t)
+        assert g is kernel.grid
+        assert torch.equal(g[:, CH_OCC], fresh[:, CH_OCC]) and torch.equal(g[:, CH_INDEX], fresh[:, CH_INDEX])
+        torch.testing.assert_close(g, fresh, atol=1e-6, rtol=0)
+        np.testing.assert_allclose(g.numpy(), voxelize_points_numpy(pts, rgb, SCENE_BOUNDS, V), atol=1e-5, rtol=0)
+        sparse = [sparse_from_points(pts_t[b], rgb_t[b], SCENE_BOUNDS, V) for b in range(2)]
+        assert torch.equal(torch_cl.densify(sparse), densify_batch(sparse, V, SCENE_BOUNDS))
     with pytest.raises(ValueError, match="points must be"):
-        buf.voxelize(torch.zeros(1, 10, 3), torch.zeros(1, 10, 3, dtype=torch.uint8))
+        kernel.voxelize(torch.zeros(1, 10, 3), torch.zeros(1, 10, 3, dtype=torch.uint8))
     with pytest.raises(ValueError, match="expected 2 SparseVoxels"):
-        buf.densify(sparse[:1])
+        kernel.densify(sparse[:1])
 
 
 def test_feature_channel_count_and_no_features():
