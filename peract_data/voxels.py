@@ -402,7 +402,7 @@ class VoxelGridBuffer:
     On CPU (channels-last, float32, uint8 RGB) :meth:`voxelize` runs a compiled one-pass kernel
     (numba): per point the same float64 index arithmetic as :func:`voxelize_points_numpy`, the
     sums and counts accumulated straight into the grid, then one division per occupied voxel. It
-    gives the values of the torch path (tests/test_voxels.py) at ~0.4 ms per frame instead of
+    gives the values of the torch path (tests/test_voxels.py) at ~0.5 ms per frame instead of
     ~2-3 ms, because the torch path needs ~30 passes over the points (sort-based grouping, scatter,
     gathers). ``use_kernel=False`` (or another device / dtype) takes the torch path.
 
