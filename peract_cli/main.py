@@ -113,14 +113,16 @@ def tasks_command(as_json) -> None:
               help="Frames after a keyframe in which no stop is detected.")
 @click.option("--every-n", type=int, default=10, show_default=True,
               help="Demo augmentation: also pair every n-th frame with the next keyframe (0 = off).")
+@click.option("--augment-min-gap", type=int, default=0, show_default=True,
+              help="Demo augmentation skips frames fewer than this many frames before their keyframe (0 = the paper).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing --out (only once the new one is complete).")
-def keyframe(demos, out, velocity_threshold, refractory_frames, every_n, overwrite) -> None:
+def keyframe(demos, out, velocity_threshold, refractory_frames, every_n, augment_min_gap, overwrite) -> None:
     """Extract keyframes and training samples from a demos artifact."""
     from stages.keyframe import KeyframeStageConfig, extract_keyframes, format_keyframe_summary  # noqa: PLC0415
 
     try:
-        manifest = extract_keyframes(demos, out, KeyframeStageConfig(velocity_threshold, refractory_frames, every_n),
-                                     overwrite=overwrite)
+        config = KeyframeStageConfig(velocity_threshold, refractory_frames, every_n, augment_min_gap=augment_min_gap)
+        manifest = extract_keyframes(demos, out, config, overwrite=overwrite)
     except ArtifactError as e:
         raise _fail(e) from None
     click.echo(format_keyframe_summary(manifest))

@@ -45,18 +45,24 @@ class KeyframeStageConfig:
     """Frames after a keyframe in which no stop is detected."""
     every_n: int = 10
     """Demo augmentation: every n-th frame is also paired with the next keyframe; 0 turns it off."""
+    augment_min_gap: int = 0
+    """Demo augmentation skips frames fewer than this many frames before their target keyframe
+    (0 = the paper). Such a frame looks like the keyframe's own input (the arm has almost
+    arrived) but is labelled with that keyframe instead of the next one: only the time
+    proprioception tells the two apart."""
     match_tolerance: float = 0.01
     """Metres: a keyframe matches its oracle waypoint when the tool positions are this close (1 voxel)."""
 
     def validated(self) -> "KeyframeStageConfig":
         if self.velocity_threshold <= 0:
             raise ArtifactError(f"velocity threshold must be > 0, got {self.velocity_threshold}")
-        if self.refractory_frames < 0 or self.every_n < 0:
-            raise ArtifactError("refractory frames and every-n must be >= 0")
+        if self.refractory_frames < 0 or self.every_n < 0 or self.augment_min_gap < 0:
+            raise ArtifactError("refractory frames, every-n and augment-min-gap must be >= 0")
         return self
 
 
-def episode_samples(keyframes: np.ndarray, num_frames: int, every_n: int) -> list[tuple[int, int, int]]:
+def episode_samples(keyframes: np.ndarray, num_frames: int, every_n: int,
+                    min_gap: int = 0) -> list[tuple[int, int, int]]:
     """(input frame, target keyframe, kind) pairs of one episode."""
     pairs = []
     previous = 0
@@ -67,7 +73,7 @@ def episode_samples(keyframes: np.ndarray, num_frames: int, every_n: int) -> lis
         starts = {p[0] for p in pairs}
         for i in range(0, num_frames, every_n):
             nxt = keyframes[keyframes > i]
-            if len(nxt) and i not in starts:
+            if len(nxt) and i not in starts and int(nxt[0]) - i >= min_gap:
                 pairs.append((i, int(nxt[0]), KIND_AUGMENTED))
     return sorted(pairs)
 
@@ -105,7 +111,8 @@ def extract_keyframes(demos: str | os.PathLike, out: str | os.PathLike,
         kf_ends.append(len(kf_frames))
         matches.append(ok)
         errors.append(err)
-        for frame, target, kind in episode_samples(kf, sl.stop - sl.start, config.every_n):
+        for frame, target, kind in episode_samples(kf, sl.stop - sl.start, config.every_n,
+                                                         config.augment_min_gap):
             samples.append((e, frame, target, kind))
         task = reader.tasks[int(reader.meta["task_index"][e])]
         t = per_task.setdefault(task, {"episodes": 0, "keyframes": 0, "matched": 0, "samples": 0})

@@ -37,6 +37,9 @@ class PipelinePreset:
     """Worker processes for generation and evaluation."""
     image_size: int = 128
     """Camera image side, pixels."""
+    augment_min_gap: int = 0
+    """Demo augmentation skips frames this close to their target keyframe
+    (``KeyframeStageConfig.augment_min_gap``; 0 = the paper)."""
     model_preset: str = "cpu"
     """``peract_model.presets`` name; its voxel size sets the voxelize stage's."""
     language_encoder: str = "minilm"
@@ -114,7 +117,7 @@ def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bo
         demos, resume=True, progress=progress))
     demos_id = read_manifest(demos)["content_id"]
 
-    kf_config = KeyframeStageConfig()
+    kf_config = KeyframeStageConfig(augment_min_gap=preset.augment_min_gap)
     kf_key = _key(asdict(kf_config), demos_id)
 
     def keyframe():

@@ -49,6 +49,16 @@ def test_episode_samples_without_augmentation():
     assert pairs == [(0, 5, 0), (5, 12, 0), (12, 20, 0)]
 
 
+def test_augment_min_gap_drops_frames_just_before_their_keyframe():
+    kf = np.array([14, 25, 40])
+    every = episode_samples(kf, 41, every_n=5)
+    aug = [(f, t) for f, t, kind in every if kind == 1]
+    assert aug == [(5, 14), (10, 14), (15, 25), (20, 25), (30, 40), (35, 40)]
+    gapped = [(f, t) for f, t, kind in episode_samples(kf, 41, every_n=5, min_gap=5) if kind == 1]
+    assert gapped == [(5, 14), (15, 25), (20, 25), (30, 40), (35, 40)]   # 10 is 4 frames before 14
+    assert [p for p in every if p[2] == 0] == [p for p in episode_samples(kf, 41, 5, 5) if p[2] == 0]
+
+
 def test_manifest_records_thresholds_and_input(small_demos, keyframes):
     m = read_manifest(keyframes, kind="keyframes")
     assert m["config"]["velocity_threshold"] == 0.1 and m["config"]["refractory_frames"] == 4
