@@ -30,7 +30,8 @@ full-resolution decoder convolutions versus the rest.
 
 Measured here (AMD EPYC, 2 cores shared, AVX-512 BF16; torch 2.13.0 CPU; best of 3-8 steps)
 -------------------------------------------------------------------------------------------
-``cpu`` preset (40^3, 256 x 256, 4 layers), seconds per train step / inference call:
+``cpu_large`` preset (40^3, 256 x 256, 4 layers; the ``cpu`` preset until 2026-12-16), seconds per
+train step / inference call:
 
 =====  =======  ===================  ===================  ==========================
 batch  threads  glibc fp32 contig.   tcmalloc fp32         tcmalloc bf16 channels_last
@@ -40,6 +41,20 @@ batch  threads  glibc fp32 contig.   tcmalloc fp32         tcmalloc bf16 channel
 1      2        0.207 / 0.080        0.189 / 0.047        0.092 / 0.019  (2.3x / 4.3x)
 4      2        1.317 / 0.453        0.592 / 0.181        0.285 / 0.059  (4.6x / 7.7x)
 =====  =======  ===================  ===================  ==========================
+
+Measured on the other kind of machine here (Intel Xeon 2.0 GHz, 2 cores, AVX-512 without BF16),
+batch 4, 2 threads, seconds per train step / inference call:
+
+=============  ==================  ===============================  ============================
+preset         glibc fp32 contig.  tcmalloc fp32 channels_last      tcmalloc bf16 channels_last
+=============  ==================  ===============================  ============================
+cpu_large      4.123 / 1.329       1.325 / 0.368  (3.1x / 3.6x)     2.782 / 0.847  (emulated bf16)
+cpu            --                  0.419 / 0.152                    --
+=============  ==================  ===============================  ============================
+
+So bf16 pays only with native support (``stages.train.cpu_has_native_bf16``; the pipeline presets
+leave ``bf16`` unset = auto). On that Xeon, 64 -> 32 voxel channels (1.33 -> 0.86 s), 4 -> 2
+layers (1.09 s) and 256 -> 128 latents (1.18 s) give the ``cpu`` preset's 0.42 s together.
 
 Peak RSS at batch 4: 1.6 GB fp32, 1.06-1.1 GB bf16 + channels_last. At batch 4 / 2 threads
 each of tcmalloc (2.2x), bf16 (2.0x) and channels_last_3d (1.6x; 1.5-1.8x on top of bf16) helps.

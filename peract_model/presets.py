@@ -1,8 +1,9 @@
 """Named model configurations (data only). Pick one with :func:`get_preset`.
 
 Parameter counts are exact (``count_parameters``, built on the meta device); times are one train
-step (forward + backward + LAMB) on this project's 2-core CPU (AMD EPYC, AVX-512 BF16) from
-``bench/train_step.py``, best of several steps (other engineers share the two cores).
+step (forward + backward + LAMB) from ``bench/train_step.py``, best of several steps, on this
+project's 2-core machines, whose CPU varies between sessions: an AMD EPYC with AVX-512 BF16, and
+an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and has no fast bf16.
 
 ``paper``  — Appendix B: 100^3 grid, 5^3 patches (20^3 = 8000 voxel tokens + 77 CLIP tokens of
     512-d), 2048 latents x 512, 6 self-attention layers (8 heads x 64), 1-head cross-attentions,
@@ -14,12 +15,15 @@ step (forward + backward + LAMB) on this project's 2-core CPU (AMD EPYC, AVX-512
     33,159,837 parameters (with the default global heads), ~838 GMAC per sample forward, 87.7 % in
     the dense 100^3 convs (the field notes' 836 GMAC / 87 %).
 ``cpu``    — the default on a 2-core CPU: 40^3 grid with 4^3 patches (10^3 = 1000 voxel tokens),
-    256 latents x 256, 4 layers (8 heads x 32), MiniLM language features (384-d), light decoder
-    (kernel-3 conv on the patch grid, kernel-1 conv at full resolution), no attention dropout.
-    **6,151,709 parameters**, ~3.0 GMAC per sample forward. Train step at batch 4 with tcmalloc +
-    bf16 + channels_last_3d: 0.28-0.30 s with 2 threads inside ``make pipeline``, 0.44-0.46 s
-    with 1 thread. Two choices differ from the paper's constants, both measured
-    (docs/stages.md, "Where we deviate"):
+    32-channel voxel features, 128 latents x 256, 2 layers (8 heads x 32), MiniLM language
+    features (384-d), light decoder (kernel-3 conv on the patch grid, kernel-1 conv at full
+    resolution), no attention dropout. **3,359,229 parameters.** Train step at batch 4, 2 threads,
+    tcmalloc + channels_last_3d, fp32: 0.42-0.48 s on an Intel Xeon without native bf16 (0.52-0.58 s
+    inside ``make pipeline``, data included), 3.2x less than ``cpu_large`` there (1.33 s). The
+    dense 40^3 convolutions dominate an fp32 step on such a CPU: 64 -> 32 voxel channels alone cut
+    it 1.33 -> 0.86 s, 4 -> 2 layers 1.33 -> 1.09 s, 256 -> 128 latents 1.33 -> 1.18 s.
+    Choices that differ from the paper's constants, all measured (docs/stages.md, "Where we
+    deviate"):
 
     * 4^3 patches: on a 40^3 grid the paper's 5^3 patches are 12.5 cm wide (the paper's are 5 cm)
       and trilinear upsampling makes the decoded features smooth inside a patch, so translation
@@ -29,6 +33,12 @@ step (forward + backward + LAMB) on this project's 2-core CPU (AMD EPYC, AVX-512
     * dropout 0 (paper 0.1): with dropout, ``scaled_dot_product_attention`` on CPU falls back to
       the unfused path and draws a Bernoulli mask, 27 % of the step (0.345 s vs 0.251 s at
       2 threads); at this budget the model underfits, so the regulariser buys nothing.
+``cpu_large`` — ``cpu`` with 64-channel voxel features, 256 latents and 4 layers (the default
+    until 2026-12-16). **6,151,709 parameters**, ~3.0 GMAC per sample forward. Train step at
+    batch 4, 2 threads: 0.28-0.30 s with tcmalloc + bf16 + channels_last_3d on an AMD EPYC with
+    AVX-512 BF16; 1.33 s in fp32 on an Intel Xeon without native bf16, where bf16 (emulated) is
+    2.1x *slower* (2.78 s). Closed-loop success was no better than ``cpu``'s at equal steps
+    (docs/stages.md, "What the default preset gives today").
 ``smoke``  — tiny, for tests: 20^3 grid, 16-channel voxel features, 32 latents x 64, 1 layer,
     64-d language features (the test hash encoder). 158,765 parameters; a train step at batch 4
     takes ~15 ms.
@@ -55,6 +65,14 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
         head_pool="voxel+patch", head_hidden=256,
     ),
     "cpu": PerceiverConfig(
+        voxel_size=40, patch_size=4, voxel_channels=32,
+        num_latents=128, latent_dim=256, num_layers=2, num_heads=8, head_dim=32,
+        cross_heads=1, cross_head_dim=64, ff_mult=4,
+        lang_dim=384, lang_tokens=77, rotation_bins=72, dropout=0.0,
+        decoder_patch_kernel=3, decoder_kernel=1, fuse_kernel=1, trans_kernel=1,
+        head_pool="voxel+patch", head_hidden=256,
+    ),
+    "cpu_large": PerceiverConfig(
         voxel_size=40, patch_size=4, voxel_channels=64,
         num_latents=256, latent_dim=256, num_layers=4, num_heads=8, head_dim=32,
         cross_heads=1, cross_head_dim=64, ff_mult=4,

@@ -49,8 +49,9 @@ class PipelinePreset:
     lr: float = 5e-4
     """LAMB learning rate (the paper's code: 5e-4 at batch 16)."""
     checkpoint_every: int = 500
-    bf16: bool = True
-    """bfloat16 autocast in training (CPU)."""
+    bf16: bool | None = None
+    """bfloat16 autocast in training (CPU); ``None`` = where the CPU has native bfloat16
+    (``stages.train.cpu_has_native_bf16``): 2x faster there, 2x slower elsewhere."""
     val_episodes: int = 5
     """Validation episodes per task for each checkpoint."""
     test_episodes: int = 10
@@ -98,7 +99,7 @@ def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bo
     from stages.evaluate import EvalConfig, evaluate_test_split, validate_run
     from stages.generate import GenerateConfig, generate_demos
     from stages.keyframe import KeyframeStageConfig, extract_keyframes
-    from stages.train import TrainConfig, train
+    from stages.train import TrainConfig, cpu_has_native_bf16, train
     from stages.voxelize import VoxelizeConfig, voxelize_demos
 
     out = Path(out)
@@ -139,7 +140,8 @@ def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bo
 
     train_config = TrainConfig(preset=preset.model_preset, iterations=preset.iterations,
                                batch_size=preset.batch_size, lr=preset.lr, checkpoint_every=preset.checkpoint_every,
-                               seed=preset.seed, bf16=preset.bf16)
+                               seed=preset.seed,
+                               bf16=cpu_has_native_bf16() if preset.bf16 is None else preset.bf16)
     train_key = _key(asdict(train_config), read_manifest(vox)["content_id"])
 
     def training():

@@ -50,7 +50,9 @@ class TrainConfig:
     no_language: bool = False
     """Train with the language features zeroed and masked out (the paper's "w/o Lang" ablation)."""
     bf16: bool = False
-    """bfloat16 autocast on CPU (about 2x faster here; logits within ~0.7 %)."""
+    """bfloat16 autocast on CPU: about 2x faster on a CPU with native bfloat16 (AVX512-BF16 or
+    AMX; logits within ~0.7 %), about 2x *slower* on one without (emulated);
+    see :func:`cpu_has_native_bf16`."""
     channels_last: bool = True
     """Feed the voxel grid as channels_last_3d (1.5-1.8x faster 3D convs on CPU; same results up to
     float rounding)."""
@@ -64,6 +66,14 @@ class TrainConfig:
         if self.lr <= 0:
             raise ArtifactError(f"--lr must be > 0, got {self.lr}")
         return self
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX tiles). Without it torch
+    emulates bf16 and a cpu-preset train step was measured 2.1x slower than fp32 (Intel Xeon,
+    AVX-512 without BF16: 2.78 s vs 1.33 s at batch 4), so presets enable bf16 only where it pays."""
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
 
 
 def data_contract(shards) -> dict:

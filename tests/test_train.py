@@ -135,3 +135,15 @@ def test_ddp_two_cpu_processes_keep_replicas_equal(shards, tmp_path):
         "the ranks should have trained on different batches"
     meta = json.loads((run / "checkpoints/last/checkpoint.json").read_text())
     assert meta["world_size"] == 2 and meta["step"] == 3
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/cpuinfo"), reason="reads the Linux CPU flags")
+def test_native_bf16_probe_agrees_with_the_cpu_flags():
+    # Presets turn bf16 on only where it pays (emulated bf16 is ~2x slower than fp32), so the
+    # probe must match what the kernel reports about this CPU.
+    from stages.train import cpu_has_native_bf16
+    flags = set()
+    for line in open("/proc/cpuinfo"):
+        if line.startswith("flags"):
+            flags |= set(line.split(":", 1)[1].split())
+    assert cpu_has_native_bf16() == bool(flags & {"avx512_bf16", "amx_bf16", "amx_tile"})
