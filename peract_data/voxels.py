@@ -37,11 +37,13 @@ index channels are implied. ``to_dense(to_sparse(g))`` equals ``g`` up to that q
 second round trip is bit-exact (tests/test_voxels.py). A tabletop frame (4 x 128^2 points) occupies
 ~12 k voxels at 100^3: ~120 kB instead of the 40 MB dense float32 grid.
 
-Speed (bench/voxelize.py, a rendered tabletop frame of 65,536 points -> 100^3 x 10 on this 2-core
-CPU; the NumPy ``np.add.at`` reference takes ~25-30 ms): :class:`VoxelGridBuffer` (a reused grid)
-with its compiled CPU kernel ~0.55 ms (37-50x), with its torch path ~2-3.5 ms (7-12x);
-``sparse_from_points`` ~2.3-3 ms; a fresh dense grid from :func:`voxelize_points` 5-8 ms, as
-allocating, zeroing and filling 40 MB costs more than the voxelization itself. Fresh CPU grids
+Speed (bench/voxelize.py, a rendered tabletop frame of 65,536 points -> 100^3 x 10 on the 2-core
+machines here; the NumPy ``np.add.at`` reference takes ~25-30 ms on the AMD EPYC kind, ~130-140 ms
+on the Intel Xeon kind): :class:`VoxelGridBuffer` (a reused grid) with its compiled CPU kernel
+~0.55 ms (37-50x) / ~3.3-3.9 ms (34-43x; 30-33x median of interleaved pairs), with its torch
+path ~2-3.5 ms (7-12x) / 12-20 ms (7-11x); ``sparse_from_points`` ~2.3-3 ms / 12-13 ms; a fresh
+dense grid from :func:`voxelize_points` 5-8 ms / 17-27 ms, as allocating, zeroing and filling
+40 MB costs more than the voxelization itself. Fresh CPU grids
 are allocated with transparent huge pages (madvise), which removes ~15 ms of page faults per grid.
 """
 from __future__ import annotations
@@ -403,7 +405,7 @@ class VoxelGridBuffer:
     (numba): per point the same float64 index arithmetic as :func:`voxelize_points_numpy`, the
     sums and counts accumulated straight into the grid, then one division per occupied voxel. It
     gives the values of the torch path (tests/test_voxels.py) at ~0.5 ms per frame instead of
-    ~2-3 ms, because the torch path needs ~30 passes over the points (sort-based grouping, scatter,
+    ~2-3 ms (AMD EPYC; 3.3-3.9 ms instead of 12-20 ms on the Intel Xeon kind), because the torch path needs ~30 passes over the points (sort-based grouping, scatter,
     gathers). ``use_kernel=False`` (or another device / dtype) takes the torch path.
 
     The returned tensor *is* the buffer: the next call overwrites it. Copy it (or finish with it)
