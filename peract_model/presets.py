@@ -72,14 +72,6 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
         decoder_patch_kernel=3, decoder_kernel=1, fuse_kernel=1, trans_kernel=1,
         head_pool="voxel+patch", head_hidden=256,
     ),
-    "cpu_large": PerceiverConfig(
-        voxel_size=40, patch_size=4, voxel_channels=64,
-        num_latents=256, latent_dim=256, num_layers=4, num_heads=8, head_dim=32,
-        cross_heads=1, cross_head_dim=64, ff_mult=4,
-        lang_dim=384, lang_tokens=77, rotation_bins=72, dropout=0.0,
-        decoder_patch_kernel=3, decoder_kernel=1, fuse_kernel=1, trans_kernel=1,
-        head_pool="voxel+patch", head_hidden=256,
-    ),
     "smoke": PerceiverConfig(
         voxel_size=20, patch_size=5, voxel_channels=16,
         num_latents=32, latent_dim=64, num_layers=1, num_heads=2, head_dim=32,
@@ -89,6 +81,9 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
         head_pool="voxel+patch", head_hidden=64,
     ),
 }
+
+# The cpu preset before 2026-12-16: wider voxel features, more latents and layers.
+MODEL_PRESETS["cpu_large"] = MODEL_PRESETS["cpu"].replace(voxel_channels=64, num_latents=256, num_layers=4)
 
 DEFAULT_PRESET = "cpu"
 
