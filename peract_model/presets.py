@@ -37,7 +37,8 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
     until 2026-12-16). **6,151,709 parameters**, ~3.0 GMAC per sample forward. Train step at
     batch 4, 2 threads: 0.28-0.30 s with tcmalloc + bf16 + channels_last_3d on an AMD EPYC with
     AVX-512 BF16; 1.33 s in fp32 on an Intel Xeon without native bf16, where bf16 (emulated) is
-    2.1x *slower* (2.78 s). Closed-loop success was no better than ``cpu``'s at equal steps
+    2.1x *slower* (2.78 s). In the closed-loop runs so far (3000 steps on the EPYC, against
+    ``cpu`` on the Xeon; not a controlled comparison) it did no better than ``cpu``
     (docs/stages.md, "What the default preset gives today").
 ``smoke``  — tiny, for tests: 20^3 grid, 16-channel voxel features, 32 latents x 64, 1 layer,
     64-d language features (the test hash encoder). 158,765 parameters; a train step at batch 4
