@@ -70,7 +70,7 @@ class TrainConfig:
 
 def cpu_has_native_bf16() -> bool:
     """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX tiles). Without it torch
-    emulates bf16 and a cpu-preset train step was measured 2.1x slower than fp32 (Intel Xeon,
+    emulates bf16 and a ``cpu_large`` train step was measured 2.1x slower than fp32 (Intel Xeon,
     AVX-512 without BF16: 2.78 s vs 1.33 s at batch 4), so presets enable bf16 only where it pays."""
     probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
     return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)

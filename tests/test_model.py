@@ -168,8 +168,8 @@ def test_validate_rejects_bad_configs():
 
 
 def test_config_roundtrip_and_presets():
-    cfg = get_preset("cpu", num_layers=2)
-    assert cfg.num_layers == 2 and get_preset("cpu").num_layers == 2
+    cfg = get_preset("cpu", num_layers=3)
+    assert cfg.num_layers == 3 and get_preset("cpu").num_layers == 2
     assert PerceiverConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match="unknown"):
         PerceiverConfig.from_dict({**cfg.to_dict(), "bogus": 1})
