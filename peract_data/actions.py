@@ -12,8 +12,12 @@ Rotation (same convention as the reference, ``utils.quaternion_to_discrete_euler
     ``pitch``, then world z by ``yaw``; ``roll, yaw`` in (-180, 180], ``pitch`` in [-90, 90].
     Implemented here without scipy (tests cross-check against scipy where it is installed). At
     gimbal lock (|pitch| = 90 deg) yaw is set to 0 and roll carries the whole remaining angle.
-    Bin per axis: ``floor((deg + 180) / 5) % 72``; back to angles with the bin centre
-    ``bin * 5 - 180 + 2.5``.
+    Bin per axis: ``round((deg + 180) / 5) % 72``, so bins are *centred* on multiples of 5 deg
+    (bin 36 = 0 deg, bin 0 = +-180 deg) and back to angles as ``bin * 5 - 180``. The reference
+    rounds too. Flooring instead (bins from k*5 to (k+1)*5 deg) puts the angles that oracles and
+    people pick most - 0, 90, 180 deg, e.g. a top-down grasp has roll 180 and pitch 0 - on bin
+    edges, where sub-degree noise flips the label between neighbours (71 <-> 0, 35 <-> 36) and
+    the rotation head is trained on noise. Ties (exactly k*5 + 2.5) round up.
 
     Error (tests/test_actions.py): every Euler angle is within 2.5 deg of its bin centre (by
     construction). The rotation itself - the geodesic angle between the original and reconstructed
@@ -39,6 +43,23 @@ import numpy as np
 
 from peract_data.sim.world import SCENE_BOUNDS
 from peract_data.voxels import point_to_voxel_index, voxel_center
+
+
+ROTATION_CONVENTION = "euler-xyz-centred"
+"""Names the rotation-bin convention above; stored in voxels stores and checkpoint contracts so
+labels made under another convention (``euler-xyz-floor``: the floored bins of peract <= 0.1.0
+before this change) are refused instead of silently decoded 2.5 deg off."""
+
+
+LEGACY_ROTATION_CONVENTION = "euler-xyz-floor"
+"""What a voxels store or checkpoint without a ``rotation_convention`` field was made with."""
+
+
+def check_rotation_convention(found: str | None, what: str, fix: str) -> None:
+    """Raise ValueError when ``found`` (None = legacy) is not this code's :data:`ROTATION_CONVENTION`."""
+    found = found or LEGACY_ROTATION_CONVENTION
+    if found != ROTATION_CONVENTION:
+        raise ValueError(f"{what} uses rotation bins {found!r}, this peract uses {ROTATION_CONVENTION!r}: {fix}")
 
 
 @dataclass(frozen=True)
@@ -138,16 +159,17 @@ def euler_xyz_to_quat(euler) -> np.ndarray:
 
 
 def quaternion_to_rotation_bins(q, space: ActionSpace = ActionSpace()) -> np.ndarray:
-    """xyzw quaternion(s) (..., 4) -> int64 Euler bins (..., 3): ``floor((deg + 180) / res) % bins``."""
+    """xyzw quaternion(s) (..., 4) -> int64 Euler bins (..., 3): ``round((deg + 180) / res) % bins``
+    (half up, not numpy's half-to-even, so a tie does not depend on the bin's parity)."""
     deg = np.degrees(quat_to_euler_xyz(q))
     res = space.rotation_resolution
-    return (np.floor((deg + 180.0) / res).astype(np.int64)) % space.rotation_bins
+    return (np.floor((deg + 180.0) / res + 0.5).astype(np.int64)) % space.rotation_bins
 
 
 def rotation_bins_to_quaternion(bins, space: ActionSpace = ActionSpace()) -> np.ndarray:
     """Euler bins (..., 3) -> xyzw quaternion(s) (..., 4) of the bin centres, w >= 0."""
     res = space.rotation_resolution
-    deg = np.asarray(bins, np.float64) * res - 180.0 + res / 2.0
+    deg = np.asarray(bins, np.float64) * res - 180.0
     return euler_xyz_to_quat(np.radians(deg))
 
 

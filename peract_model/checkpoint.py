@@ -29,7 +29,7 @@ OPTIMIZER = "optimizer.pt"
 LAST = "last"
 
 # Fields of the data contract: what a model was trained on and what its inputs must look like.
-CONTRACT_FIELDS = ("voxel_size", "scene_bounds", "rotation_bins", "cameras", "image_size", "language_encoder",
+CONTRACT_FIELDS = ("voxel_size", "scene_bounds", "rotation_bins", "rotation_convention", "cameras", "image_size", "language_encoder",
                    "language_dim", "episode_length", "tasks")
 
 

@@ -216,11 +216,17 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, pr
     probable voxels of each translation Q-map. Recording runs the episodes in this process, so it
     needs ``config.workers == 1``; the results are the same as without it."""
     from peract_data.tasks import TASKS
+    from peract_data.actions import check_rotation_convention
     from peract_model.checkpoint import check_contract, read_checkpoint_meta, resolve_checkpoint
 
     ckpt = resolve_checkpoint(checkpoint)
     meta = read_checkpoint_meta(ckpt)
     contract = meta["data_contract"]
+    try:
+        check_rotation_convention(contract.get("rotation_convention"), f"checkpoint {ckpt}",
+                                  "retrain it on voxels from this peract")
+    except ValueError as e:
+        raise ArtifactError(str(e)) from None
     tasks = tuple(config.tasks) or tuple(contract["tasks"])
     unknown = [t for t in tasks if t not in TASKS]
     if unknown:

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from peract_data.actions import LEGACY_ROTATION_CONVENTION, check_rotation_convention
 from peract_data.errors import ArtifactError
 from peract_model.checkpoint import (CONTRACT_FIELDS, check_contract, load_optimizer_state, load_weights,
                                      read_checkpoint_meta, resolve_checkpoint, save_checkpoint)
@@ -79,7 +80,9 @@ def cpu_has_native_bf16() -> bool:
 def data_contract(shards) -> dict:
     a = shards.attrs
     return {"voxel_size": int(a["voxel_size"]), "scene_bounds": [float(b) for b in a["scene_bounds"]],
-            "rotation_bins": int(a.get("rotation_bins", 72)), "cameras": list(a.get("cameras", [])),
+            "rotation_bins": int(a.get("rotation_bins", 72)),
+            "rotation_convention": a.get("rotation_convention", LEGACY_ROTATION_CONVENTION),
+            "cameras": list(a.get("cameras", [])),
             "image_size": int(a.get("image_size", 128)), "episode_length": int(a.get("episode_length", 25)),
             "language_encoder": a["language_encoder"], "language_dim": int(a["language_dim"]),
             "tasks": list(a["tasks"])}
@@ -111,6 +114,11 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
     run = Path(run)
     shards = VoxelShards(shards_path)
     contract = data_contract(shards)
+    try:
+        check_rotation_convention(contract["rotation_convention"], f"voxels {shards_path}",
+                                  "rerun peract voxelize on its demos")
+    except ValueError as e:
+        raise ArtifactError(str(e)) from None
     model_cfg = get_preset(config.preset)
     if model_cfg.voxel_size != contract["voxel_size"]:
         raise ArtifactError(f"preset {config.preset!r} expects {model_cfg.voxel_size}^3 voxels but the shards have "

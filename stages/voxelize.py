@@ -43,6 +43,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from peract_data.actions import ROTATION_CONVENTION
 from peract_data.augmentation import AugmentConfig
 from peract_data.errors import ArtifactError
 from peract_data.parallel import imap_spawn
@@ -436,7 +437,8 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     V = config.voxel_size
     resolved = config.to_dict()
     resolved.update({"scene_bounds": list(SCENE_BOUNDS), "cameras": list(reader.cameras),
-                     "rotation_bins": ROTATION_BINS, "language_dim": int(encoder.dim),
+                     "rotation_bins": ROTATION_BINS, "rotation_convention": ROTATION_CONVENTION,
+                     "language_dim": int(encoder.dim),
                      "proprio": list(PROPRIO_FIELDS)})
     identity = {k: v for k, v in resolved.items() if k != "workers"}
     version = code_version()
@@ -497,6 +499,7 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
             "scene_bounds": list(SCENE_BOUNDS), "tasks": list(reader.tasks), "cameras": list(reader.cameras),
             "image_size": int(reader.image_size), "goals": list(goals), "language_encoder": encoder.name, "language_dim": int(encoder.dim),
             "max_tokens": int(encoder.max_tokens), "rotation_bins": ROTATION_BINS,
+            "rotation_convention": ROTATION_CONVENTION,
             "proprio": list(PROPRIO_FIELDS), "episode_length": config.episode_length,
             "num_samples": S, "num_voxels": total, "voxel_chunk": VOXEL_CHUNK,
             "voxel_shard": VOXEL_CHUNK * VOXEL_SHARD_CHUNKS, "shard_size": config.shard_size,

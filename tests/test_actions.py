@@ -59,11 +59,19 @@ def test_euler_matches_scipy_when_installed():
 
 
 def test_bins_formula_and_wrap():
-    # identity -> (0, 0, 0) deg -> bin 36 on every axis; centre 2.5 deg
+    # identity -> (0, 0, 0) deg -> bin 36 on every axis, whose centre is exactly 0 deg
     assert quaternion_to_rotation_bins([0, 0, 0, 1]).tolist() == [36, 36, 36]
-    # 180 deg roll: (180 + 180) / 5 = 72 wraps to 0, whose centre is -177.5 deg (2.5 deg away)
+    assert np.allclose(rotation_bins_to_quaternion([36, 36, 36]), [0, 0, 0, 1])
+    # 180 deg roll: (180 + 180) / 5 = 72 wraps to 0, whose centre is -180 deg = the same rotation
     b = quaternion_to_rotation_bins([1, 0, 0, 0])
     assert b.tolist() == [0, 36, 36]
+    assert np.allclose(np.abs(rotation_bins_to_quaternion(b)), [1, 0, 0, 0], atol=1e-12)
+    # bins are centred on multiples of 5 deg: angles a little either side of 0 / +-180 / 90 share a
+    # bin (with floored bins 0 deg and 180 deg sit on edges and the label flips with noise)
+    for roll, pitch, yaw, want in [(179.6, 0.4, 89.7, [0, 36, 54]), (-179.6, -0.4, 90.3, [0, 36, 54]),
+                                   (2.4, -2.4, 7.6, [36, 36, 38]), (2.5, 0, -2.5, [37, 36, 36])]:
+        q = euler_xyz_to_quat(np.radians([roll, pitch, yaw]))
+        assert quaternion_to_rotation_bins(q).tolist() == want, (roll, pitch, yaw)
     # q and -q, and unnormalised q, give the same bins (normalise, w >= 0)
     q = _random_quats(np.random.default_rng(3), 100)
     assert np.array_equal(quaternion_to_rotation_bins(q), quaternion_to_rotation_bins(-3.0 * q))
@@ -97,7 +105,7 @@ def test_rotation_error_random_rotations():
     bins = quaternion_to_rotation_bins(q, SPACE)
     q2 = rotation_bins_to_quaternion(bins, SPACE)
     e = np.degrees(quat_to_euler_xyz(q))
-    centres = bins * 5.0 - 180.0 + 2.5
+    centres = bins * 5.0 - 180.0
     assert _angle_diff(e, centres).max() <= HALF_BIN + 1e-9
     geo = _geodesic_deg(q, q2)
     print(f"random rotations: geodesic max {geo.max():.3f} deg, mean {geo.mean():.3f} deg")

@@ -121,6 +121,16 @@ def test_bad_input(run, tmp_path):
         evaluate_test_split(run / "checkpoints/last", EvalConfig(tasks=("fly_to_moon",), episodes=1), tmp_path / "a")
     with pytest.raises(ArtifactError, match="not trained"):
         evaluate_test_split(run / "checkpoints/last", EvalConfig(tasks=("open_drawer",), episodes=1), tmp_path / "b")
+    import shutil
+
+    old = tmp_path / "old_ckpt"
+    shutil.copytree(run / "checkpoints/last", old)
+    meta = json.loads((old / "checkpoint.json").read_text())
+    assert meta["data_contract"].pop("rotation_convention") == "euler-xyz-centred"
+    (old / "checkpoint.json").write_text(json.dumps(meta))
+    with pytest.raises(ArtifactError, match="rotation bins 'euler-xyz-floor'.*retrain"):
+        evaluate_test_split(old, EvalConfig(episodes=1), tmp_path / "c")
+    assert not (tmp_path / "c").exists()
     r = CliRunner().invoke(cli, ["eval", "--run", str(tmp_path / "missing")])
     assert r.exit_code != 0 and "no run at" in r.output and len(r.output.strip().splitlines()) == 1
     assert np.all(np.array(episode_seeds(EvalConfig(split="test", episodes=3))) >= 2_000_000)

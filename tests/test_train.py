@@ -92,6 +92,26 @@ def test_bad_input_is_refused(shards, tmp_path):
     assert r.exit_code != 0 and "unknown model preset" in r.output and len(r.output.strip().splitlines()) == 1
 
 
+def test_voxels_with_floored_rotation_bins_are_refused(shards, tmp_path):
+    """Stores written before the bins were centred carry no ``rotation_convention``: their labels
+    are a half bin off what this code decodes, so training on them must stop with the fix."""
+    import shutil
+
+    from peract_data.storage import open_group
+
+    old = tmp_path / "old_vox"
+    shutil.copytree(shards, old)
+    g = open_group(old / "shards.zarr", "r+")
+    assert g.attrs["rotation_convention"] == "euler-xyz-centred"
+    attrs = dict(g.attrs)
+    del attrs["rotation_convention"]
+    g.attrs.clear()
+    g.update_attributes(attrs)
+    with pytest.raises(ArtifactError, match="'euler-xyz-floor'.*rerun peract voxelize"):
+        train(old, tmp_path / "run", TrainConfig(iterations=1, **SMOKE), progress=False)
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(shards, tmp_path, monkeypatch):
     import peract_model.losses as losses
 
