@@ -138,21 +138,24 @@ def keyframe(demos, out, velocity_threshold, refractory_frames, every_n, augment
 @click.option("--checkpoint-every", type=int, default=500, show_default=True, help="Steps between checkpoints.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--augment/--no-augment", default=True, show_default=True, help="On-the-fly SE(3) augmentation.")
+@click.option("--augment-translation", type=float, default=0.125, show_default=True, help="Augmentation: +- metres per axis.")
+@click.option("--augment-yaw", type=float, default=45.0, show_default=True, help="Augmentation: +- degrees of yaw (5-degree steps).")
 @click.option("--no-language", is_flag=True, help="Zero the language features (the w/o-language ablation).")
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU: 2x faster where the CPU has native bf16 (AVX512-BF16, AMX), 2x slower elsewhere.")
 @click.option("--threads", type=int, default=0, help="torch threads (0 = torch's default).")
 @click.option("--resume", is_flag=True, help="Continue from RUN/checkpoints/last, bit for bit.")
 @click.option("--overwrite", is_flag=True, help="Discard the run's checkpoints and metrics and start over.")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
-def train_command(shards, out, preset, iterations, batch_size, lr, checkpoint_every, seed, augment, no_language,
-                  bf16, threads, resume, overwrite, progress) -> None:
+def train_command(shards, out, preset, iterations, batch_size, lr, checkpoint_every, seed, augment,
+                  augment_translation, augment_yaw, no_language, bf16, threads, resume, overwrite, progress) -> None:
     """Train the PerAct agent on a voxels artifact (DDP: launch with torchrun)."""
     from stages.train import TrainConfig, train  # noqa: PLC0415
 
     try:
         row = train(shards, out, TrainConfig(preset=preset, iterations=iterations, batch_size=batch_size, lr=lr,
                                              checkpoint_every=checkpoint_every, seed=seed, augment=augment,
-                                             no_language=no_language, bf16=bf16, threads=threads),
+                                             augment_translation=augment_translation,
+                                             augment_yaw_degrees=augment_yaw, no_language=no_language, bf16=bf16, threads=threads),
                     resume=resume, overwrite=overwrite, progress=progress)
     except ArtifactError as e:
         raise _fail(e) from None

@@ -24,7 +24,8 @@ Data flow (``C = voxel_channels`` = 64, ``P = patch_size`` = 5, ``G = voxel_size
     heads
         translation: conv (trans_kernel) u -> Q_trans (B, 1, N, N, N)
         global: max-pool of u over the grid (C)  [+ max-pool of the patch features (D) when
-                head_pool = "voxel+patch"]  -> (optional MLP of head_hidden, ReLU) ->
+                head_pool = "voxel+patch"; + spatial-softmax keypoints of the patch features
+                and of u and the max-pool of d0 when "keypoints"] -> (optional MLP of head_hidden, ReLU) ->
                 independent linear layers: rotation (3 x rotation_bins), gripper (2), collide (2)
 
 Every block of the transformer is pre-LayerNorm with a residual connection; the MLPs are GEGLU
@@ -44,7 +45,8 @@ Deviations from the reference implementation (peract ``perceiver_lang_io.py``), 
   independent linear layers. The reference concatenates spatial-softmax keypoints and max-pools of
   three feature maps and runs a 2-layer MLP. Here: max-pool of the decoded voxel features, plus by
   default (``head_pool="voxel+patch"``) the max-pool of the Perceiver's patch output features,
-  one hidden layer (``head_hidden``, 0 = none) and three independent linear layers.
+  or five of the reference's six features (``head_pool="keypoints"``); one hidden layer (``head_hidden``,
+  0 = none) and three independent linear layers.
 * Convolutions use zero padding (the reference uses replicate padding, an extra copy of every
   full-resolution tensor on CPU).
 * The decoder's full-resolution convolution kernel is configurable (``decoder_kernel``): the
@@ -62,7 +64,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-HEAD_POOLS = ("voxel", "voxel+patch")
+HEAD_POOLS = ("voxel", "voxel+patch", "keypoints")
+KEYPOINT_TEMPERATURE = 0.01
+"""Softmax temperature of the spatial keypoints (the reference's ``SpatialSoftmax3D``: 0.01)."""
 
 
 @dataclass(frozen=True)
@@ -118,9 +122,14 @@ class PerceiverConfig:
     trans_kernel: int = 1
     """Kernel of the translation head C -> 1 (paper text 1, reference 3)."""
     head_pool: str = "voxel+patch"
-    """Features max-pooled for the rotation / gripper / collide heads: "voxel" (the decoded
-    per-voxel features, C, as in the paper's text) or "voxel+patch" (plus the Perceiver's patch
-    output features, C + 2C, closer to the reference)."""
+    """Features pooled for the rotation / gripper / collide heads: "voxel" (max-pool of the
+    decoded per-voxel features, C, as in the paper's text), "voxel+patch" (plus the max-pool of
+    the Perceiver's patch output features, C + 2C) or "keypoints" (close to the reference: spatial
+    softmax keypoints - the expected grid position of each channel, 3 numbers - and max-pools of
+    the patch output features and of the decoded features u, plus the max-pool of the encoded
+    voxels d0, C + 4*2C + 4C; the reference also takes d0's keypoints, ~0.1 s a step on CPU).
+    Max-pools say *what* is in the scene, not *where*; an orientation such as the yaw of a
+    cabinet or the direction from a block to its target needs the where."""
     head_hidden: int = 256
     """Hidden layer (ReLU) between the pooled features and the three linear heads; 0 = none
     (the paper's text)."""
@@ -257,6 +266,23 @@ class Block(nn.Module):
         return x + self.ff(x)
 
 
+def grid_coordinates(n: int) -> torch.Tensor:
+    """(n^3, 3) float32 coordinates in [-1, 1] of the cells of an n^3 grid, flattened in the
+    grid convention (i along x slowest, k fastest)."""
+    t = torch.linspace(-1.0, 1.0, n)
+    return torch.stack(torch.meshgrid(t, t, t, indexing="ij"), dim=-1).reshape(n ** 3, 3)
+
+
+def spatial_softmax_keypoints(x: torch.Tensor, coords: torch.Tensor,
+                              temperature: float = KEYPOINT_TEMPERATURE) -> torch.Tensor:
+    """(B, C, n, n, n) features -> (B, 3C): per channel, the softmax-weighted mean grid position
+    (``coords`` from :func:`grid_coordinates`), channel-major (x, y, z of channel 0 first).
+    Computed in float32: at temperature 0.01 bf16 logits lose the position information."""
+    b, c = x.shape[:2]
+    p = torch.softmax(x.flatten(2).float() / temperature, dim=-1)     # (B, C, n^3)
+    return (p @ coords.to(p.device)).reshape(b, 3 * c)
+
+
 def _conv(cin: int, cout: int, k: int, stride: int = 1, padding: int | None = None) -> nn.Conv3d:
     return nn.Conv3d(cin, cout, k, stride=stride, padding=k // 2 if padding is None else padding)
 
@@ -309,7 +335,11 @@ class PerceiverActor(nn.Module):
         self.trans_head = _conv(c, 1, cfg.trans_kernel)
 
         # global heads
-        pool_dim = c + (d if cfg.head_pool == "voxel+patch" else 0)
+        pool_dim = head_pool_dim(cfg)
+        if cfg.head_pool == "keypoints":
+            # not persistent: derived from the config, so checkpoints stay the same set of tensors
+            self.register_buffer("voxel_coords", grid_coordinates(cfg.voxel_size), persistent=False)
+            self.register_buffer("patch_coords", grid_coordinates(g), persistent=False)
         if cfg.head_hidden > 0:
             self.head_mlp = nn.Sequential(nn.Linear(pool_dim, cfg.head_hidden), nn.ReLU())
             head_in = cfg.head_hidden
@@ -403,6 +433,11 @@ class PerceiverActor(nn.Module):
         pooled = u.amax(dim=(2, 3, 4))
         if cfg.head_pool == "voxel+patch":
             pooled = torch.cat([pooled, out_tok.amax(dim=1).to(pooled.dtype)], dim=-1)
+        elif cfg.head_pool == "keypoints":
+            kp = [d0.amax(dim=(2, 3, 4)).float(),
+                  spatial_softmax_keypoints(pf, self.patch_coords), out_tok.amax(dim=1).float(),
+                  spatial_softmax_keypoints(u, self.voxel_coords), pooled.float()]
+            pooled = torch.cat(kp, dim=-1).to(u.dtype)
         hidden = self.head_mlp(pooled)
         return {
             "trans": trans,
@@ -415,6 +450,12 @@ class PerceiverActor(nn.Module):
 # ----------------------------------------------------------------------------------------------
 # Size and cost without allocating
 # ----------------------------------------------------------------------------------------------
+
+def head_pool_dim(cfg: PerceiverConfig) -> int:
+    """Width of the pooled feature vector the global heads read (see ``head_pool``)."""
+    c, d = cfg.voxel_channels, cfg.token_dim
+    return {"voxel": c, "voxel+patch": c + d, "keypoints": c + 4 * d + 4 * c}[cfg.head_pool]
+
 
 def count_parameters(cfg: PerceiverConfig) -> int:
     """Exact number of trainable parameters, built on the meta device (nothing is allocated)."""
@@ -450,7 +491,7 @@ def estimate_macs(cfg: PerceiverConfig, lang_len: int | None = None) -> dict[str
                  + lang * cfg.lang_dim * d)
     full = (n3 * c * c * cfg.decoder_kernel ** 3 if cfg.decoder_kernel else 0) \
         + n3 * 2 * c * c * cfg.fuse_kernel ** 3 + n3 * c * cfg.trans_kernel ** 3
-    pool = c + (d if cfg.head_pool == "voxel+patch" else 0)
+    pool = head_pool_dim(cfg)
     hid = cfg.head_hidden or pool
     heads = (pool * cfg.head_hidden if cfg.head_hidden else 0) + \
         hid * (3 * cfg.rotation_bins + cfg.grip_classes + cfg.collide_classes)
@@ -474,5 +515,5 @@ def flop_split_text(cfg: PerceiverConfig) -> str:
 
 
 __all__ = ["PerceiverConfig", "PerceiverActor", "count_parameters", "estimate_macs",
-           "flop_split_text", "HEAD_POOLS"]
+           "flop_split_text", "HEAD_POOLS", "grid_coordinates", "spatial_softmax_keypoints", "head_pool_dim"]
 

@@ -12,14 +12,18 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
     fusion and translation head (1x1x1). **33,036,829 parameters** (paper / reference ~33.2 M).
     ~623 GMAC per sample forward, 83 % of it in the dense 100^3 convs.
 ``reference`` — ``paper`` with the reference's kernel-3 fusion conv and translation head:
-    33,159,837 parameters (with the default global heads), ~838 GMAC per sample forward, 87.7 % in
+    33,251,485 parameters (with the default global heads), ~838 GMAC per sample forward, 87.7 % in
     the dense 100^3 convs (the field notes' 836 GMAC / 87 %).
 ``cpu``    — the default on a 2-core CPU: 40^3 grid with 4^3 patches (10^3 = 1000 voxel tokens),
     32-channel voxel features, 128 latents x 256, 2 layers (8 heads x 32), MiniLM language
     features (384-d), light decoder (kernel-3 conv on the patch grid, kernel-1 conv at full
-    resolution), no attention dropout. **3,359,229 parameters.** Train step at batch 4, 2 threads,
-    tcmalloc + channels_last_3d, fp32: 0.42-0.48 s on an Intel Xeon without native bf16 (0.52-0.58 s
-    inside ``make pipeline``, data included), 3.2x less than ``cpu_large`` there (1.33 s). The
+    resolution, kernel-3 translation head as the reference), no attention dropout, and the
+    reference's keypoint features for the global heads (``head_pool="keypoints"``).
+    **3,441,981 parameters.** Train step at batch 4, 2 threads, tcmalloc + channels_last_3d, fp32,
+    on an Intel Xeon without native bf16: 0.71-0.75 s with a kernel-1 translation head, median
+    0.90 s inside ``make pipeline`` with kernel 3 (0.82 s with kernel 1; data included, on a host
+    with ~30 % CPU steal). Until 2026-12-16 (``head_pool="voxel+patch"``, kernel-1 head) 0.42-0.48
+    s, 3.2x less than ``cpu_large`` there (1.33 s). The
     dense 40^3 convolutions dominate an fp32 step on such a CPU: 64 -> 32 voxel channels alone cut
     it 1.33 -> 0.86 s, 4 -> 2 layers 1.33 -> 1.09 s, 256 -> 128 latents 1.33 -> 1.18 s.
     Choices that differ from the paper's constants, all measured (docs/stages.md, "Where we
@@ -30,6 +34,16 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
       predictions in free space (pre-grasp, above-button poses) snapped to patch centres. 4^3
       patches cost the same step time here (0.45 s vs 0.46 s, 1 thread) and gave lower training
       loss at equal steps.
+    * keypoint heads: max-pools are blind to *where* things are, so the rotation head could not
+      tell a cabinet's yaw or a block's push direction; with them pitch went from 0.72 to 1.00
+      exact on training batches (together with the centred rotation bins, which may explain
+      it alone; not measured apart). The spatial softmax over the 40^3 features costs ~0.25 s a step;
+      the encoder features' keypoints (d0, the reference's fourth set) are left out for that
+      reason (another ~0.1 s).
+    * kernel-3 translation head (paper text 1, reference 3): the Q of a voxel in free space (a
+      pre-grasp) otherwise sees only its own features and the smooth upsampled patch features;
+      +6 % of the forward MACs, training-batch translation within 1 voxel 0.40 -> 0.52 at steps
+      1750-2000 of the default pipeline.
     * dropout 0 (paper 0.1): with dropout, ``scaled_dot_product_attention`` on CPU falls back to
       the unfused path and draws a Bernoulli mask, 27 % of the step (0.345 s vs 0.251 s at
       2 threads); at this budget the model underfits, so the regulariser buys nothing.
@@ -70,8 +84,8 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
         num_latents=128, latent_dim=256, num_layers=2, num_heads=8, head_dim=32,
         cross_heads=1, cross_head_dim=64, ff_mult=4,
         lang_dim=384, lang_tokens=77, rotation_bins=72, dropout=0.0,
-        decoder_patch_kernel=3, decoder_kernel=1, fuse_kernel=1, trans_kernel=1,
-        head_pool="voxel+patch", head_hidden=256,
+        decoder_patch_kernel=3, decoder_kernel=1, fuse_kernel=1, trans_kernel=3,
+        head_pool="keypoints", head_hidden=256,
     ),
     "smoke": PerceiverConfig(
         voxel_size=20, patch_size=5, voxel_channels=16,
@@ -84,7 +98,8 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
 }
 
 # The cpu preset before 2026-12-16: wider voxel features, more latents and layers.
-MODEL_PRESETS["cpu_large"] = MODEL_PRESETS["cpu"].replace(voxel_channels=64, num_latents=256, num_layers=4)
+MODEL_PRESETS["cpu_large"] = MODEL_PRESETS["cpu"].replace(voxel_channels=64, num_latents=256, num_layers=4, trans_kernel=1,
+                                                        head_pool="voxel+patch")
 
 DEFAULT_PRESET = "cpu"
 

@@ -49,6 +49,10 @@ class PipelinePreset:
     lr: float = 5e-4
     """LAMB learning rate (the paper's code: 5e-4 at batch 16)."""
     checkpoint_every: int = 500
+    augment_translation: float = 0.125
+    """Training augmentation: +- metres per axis (paper 0.125)."""
+    augment_yaw_degrees: float = 45.0
+    """Training augmentation: +- degrees of yaw (paper 45)."""
     bf16: bool | None = None
     """bfloat16 autocast in training (CPU); ``None`` = where the CPU has native bfloat16
     (``stages.train.cpu_has_native_bf16``): 2x faster there, 2x slower elsewhere."""
@@ -140,7 +144,8 @@ def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bo
 
     train_config = TrainConfig(preset=preset.model_preset, iterations=preset.iterations,
                                batch_size=preset.batch_size, lr=preset.lr, checkpoint_every=preset.checkpoint_every,
-                               seed=preset.seed,
+                               seed=preset.seed, augment_translation=preset.augment_translation,
+                               augment_yaw_degrees=preset.augment_yaw_degrees,
                                bf16=cpu_has_native_bf16() if preset.bf16 is None else preset.bf16)
     train_key = _key(asdict(train_config), read_manifest(vox)["content_id"])
 

@@ -47,7 +47,11 @@ class TrainConfig:
     """Steps between checkpoints; the last step is always checkpointed."""
     seed: int = 0
     augment: bool = True
-    """On-the-fly SE(3) augmentation (±0.125 m, ±45° yaw in 5° steps)."""
+    """On-the-fly SE(3) augmentation (``peract_data.augmentation``)."""
+    augment_translation: float = 0.125
+    """± metres per axis of the augmentation's translation (paper 0.125)."""
+    augment_yaw_degrees: float = 45.0
+    """± degrees of the augmentation's yaw about world z, in 5° steps (paper 45; 0 = none)."""
     no_language: bool = False
     """Train with the language features zeroed and masked out (the paper's "w/o Lang" ablation)."""
     bf16: bool = False
@@ -66,6 +70,9 @@ class TrainConfig:
                 raise ArtifactError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0:
             raise ArtifactError(f"--lr must be > 0, got {self.lr}")
+        if self.augment_translation < 0 or self.augment_yaw_degrees < 0:
+            raise ArtifactError(f"--augment-translation and --augment-yaw must be >= 0, got "
+                                f"{self.augment_translation} and {self.augment_yaw_degrees}")
         return self
 
 
@@ -131,7 +138,9 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
         last = resolve_checkpoint(run)
         meta = read_checkpoint_meta(last)
         check_contract(meta["data_contract"], contract, f"shards {shards_path}")
-        saved = {k: v for k, v in meta["train_config"].items() if k != "iterations"}
+        # fields added since the checkpoint was written count as their defaults
+        saved = {**asdict(TrainConfig()), **meta["train_config"]}
+        saved = {k: v for k, v in saved.items() if k != "iterations"}
         now = {k: v for k, v in asdict(config).items() if k != "iterations"}
         if saved != now:
             diff = sorted(k for k in now if saved.get(k) != now[k])
@@ -170,7 +179,8 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
 
         net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     sampler = TaskUniformSampler(shards.task_ids, config.batch_size, seed=config.seed)
-    augment = AugmentConfig() if config.augment else None
+    augment = AugmentConfig(translation=config.augment_translation,
+                            yaw_degrees=config.augment_yaw_degrees) if config.augment else None
     meta_base = {"model_config": model_cfg.to_dict(), "data_contract": contract, "train_config": asdict(config),
                  "shards": {"path": str(shards_path), "content_id": shards.content_id}, "world_size": world}
     if rank == 0:

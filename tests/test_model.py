@@ -119,6 +119,7 @@ def test_gradient_reaches_every_parameter():
 
 @pytest.mark.parametrize("changes", [
     dict(head_pool="voxel", head_hidden=0, decoder_kernel=0),
+    dict(head_pool="keypoints"),
     dict(decoder_kernel=3, fuse_kernel=3, trans_kernel=3, num_layers=0, proprio_dim=0),
 ])
 def test_variants_run_and_use_all_parameters(changes):
@@ -128,6 +129,38 @@ def test_variants_run_and_use_all_parameters(changes):
     v, p, l, mask = _batch(cfg)
     peract_loss(m(v, p, l, mask), _targets(cfg))["loss"].backward()
     assert all(q.grad is not None for q in m.parameters())
+
+
+def test_spatial_softmax_keypoints_find_the_peak():
+    from peract_model.perceiver import grid_coordinates, spatial_softmax_keypoints
+
+    n = 9
+    coords = grid_coordinates(n)
+    x = torch.zeros(2, 3, n, n, n)
+    x[0, 0, 1, 4, 8] = 1.0                  # one sharp peak per channel ...
+    x[0, 1, 8, 0, 2] = 1.0
+    x[1, 2, 4, 4, 4] = 1.0
+    kp = spatial_softmax_keypoints(x, coords).view(2, 3, 3)
+    step = 2.0 / (n - 1)
+    torch.testing.assert_close(kp[0, 0], torch.tensor([1, 4, 8]) * step - 1, atol=1e-3, rtol=0)
+    torch.testing.assert_close(kp[0, 1], torch.tensor([8, 0, 2]) * step - 1, atol=1e-3, rtol=0)
+    torch.testing.assert_close(kp[1, 2], torch.zeros(3), atol=1e-3, rtol=0)
+    # ... and a channel with no peak reads as the grid centre (uniform softmax)
+    torch.testing.assert_close(kp[0, 2], torch.zeros(3), atol=1e-6, rtol=0)
+    # it moves with the peak: the head can tell where things are, which a max-pool cannot
+    assert x[0, 0].amax() == x[0, 1].amax() and not torch.allclose(kp[0, 0], kp[0, 1])
+
+
+def test_keypoint_grids_are_not_saved_and_reload_exactly():
+    cfg = SMOKE.replace(head_pool="keypoints")
+    torch.manual_seed(0)
+    m = PerceiverActor(cfg).eval()
+    assert not any("coords" in k for k in m.state_dict())   # derived from the config, not weights
+    m2 = PerceiverActor(cfg).eval()
+    m2.load_state_dict(m.state_dict())
+    v, p, l, mask = _batch(cfg)
+    with torch.no_grad():
+        torch.testing.assert_close(m(v, p, l, mask)["rot"], m2(v, p, l, mask)["rot"], atol=0, rtol=0)
 
 
 def test_channels_last_matches(model):

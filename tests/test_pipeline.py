@@ -5,6 +5,20 @@ import os
 from click.testing import CliRunner
 
 from peract_cli.main import cli
+from peract_model.presets import MODEL_PRESETS
+from stages.pipeline import load_preset, preset_names
+from stages.train import TrainConfig
+
+
+def test_every_shipped_preset_loads_and_names_known_parts():
+    names = preset_names()
+    assert {"default", "smoke"} <= set(names)
+    for name in names:
+        p = load_preset(name)
+        assert p.model_preset in MODEL_PRESETS, name
+        TrainConfig(preset=p.model_preset, iterations=p.iterations, batch_size=p.batch_size, lr=p.lr,
+                    augment_translation=p.augment_translation,
+                    augment_yaw_degrees=p.augment_yaw_degrees).validated()
 
 
 def test_smoke_pipeline_end_to_end_and_rerun_skips(tmp_path):
@@ -19,6 +33,11 @@ def test_smoke_pipeline_end_to_end_and_rerun_skips(tmp_path):
     res = json.loads((run / "eval/test/results.json").read_text())
     assert res["per_task"]["slide_block_to_color_target"]["episodes"] == 2
     assert json.loads((run / "eval/test-nolang/results.json").read_text())["config"]["no_language"] is True
+    # the preset's training fields reach the run (the augmentation ranges included)
+    preset = load_preset("smoke")
+    trained = json.loads((run / "train_config.json").read_text())["train_config"]
+    assert (trained["augment_yaw_degrees"], trained["augment_translation"], trained["iterations"]) == \
+        (preset.augment_yaw_degrees, preset.augment_translation, preset.iterations)
     stamp = (run / "checkpoints/last/model.safetensors").stat().st_mtime_ns
     r = CliRunner().invoke(cli, ["pipeline", "--preset", "smoke", "--out", str(out), "--no-progress"])
     assert r.exit_code == 0, r.output

@@ -90,6 +90,31 @@ def test_bad_input_is_refused(shards, tmp_path):
         train(shards, tmp_path / "run", TrainConfig(iterations=4, **{**SMOKE, "lr": 1e-3}), resume=True, progress=False)
     r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "y"), "--preset", "nope"])
     assert r.exit_code != 0 and "unknown model preset" in r.output and len(r.output.strip().splitlines()) == 1
+    r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "z"), "--preset", "smoke",
+                                 "--augment-yaw", "-1"])
+    assert r.exit_code != 0 and "--augment-yaw must be >= 0" in r.output and len(r.output.strip().splitlines()) == 1
+    assert not (tmp_path / "z" / "checkpoints").exists()
+
+
+def test_augmentation_ranges_are_config_and_old_checkpoints_resume(shards, tmp_path):
+    with pytest.raises(ArtifactError, match="--augment-translation and --augment-yaw must be >= 0"):
+        train(shards, tmp_path / "bad", TrainConfig(iterations=1, augment_yaw_degrees=-5, **SMOKE), progress=False)
+    # a different yaw range trains differently (the option reaches the augmentation)
+    train(shards, tmp_path / "a", TrainConfig(iterations=3, **SMOKE), progress=False)
+    train(shards, tmp_path / "b", TrainConfig(iterations=3, augment_yaw_degrees=0.0, **SMOKE), progress=False)
+    la = [r["loss"] for r in read_metrics(tmp_path / "a/metrics.jsonl")]
+    lb = [r["loss"] for r in read_metrics(tmp_path / "b/metrics.jsonl")]
+    assert la != lb
+    # a checkpoint written before the fields existed resumes as if it had the defaults
+    ckpt = tmp_path / "a/checkpoints/step-0000003/checkpoint.json"
+    meta = json.loads(ckpt.read_text())
+    del meta["train_config"]["augment_yaw_degrees"], meta["train_config"]["augment_translation"]
+    ckpt.write_text(json.dumps(meta))
+    train(shards, tmp_path / "a", TrainConfig(iterations=4, **SMOKE), resume=True, progress=False)
+    assert len(read_metrics(tmp_path / "a/metrics.jsonl")) == 4
+    with pytest.raises(ArtifactError, match="different config \\(augment_yaw_degrees\\)"):
+        train(shards, tmp_path / "a", TrainConfig(iterations=5, augment_yaw_degrees=10.0, **SMOKE), resume=True,
+              progress=False)
 
 
 def test_voxels_with_floored_rotation_bins_are_refused(shards, tmp_path):
