@@ -127,7 +127,8 @@ class PerceiverConfig:
     the Perceiver's patch output features, C + 2C) or "keypoints" (close to the reference: spatial
     softmax keypoints - the expected grid position of each channel, 3 numbers - and max-pools of
     the patch output features and of the decoded features u, plus the max-pool of the encoded
-    voxels d0, C + 4*2C + 4C; the reference also takes d0's keypoints, ~0.1 s a step on CPU).
+    voxels d0, C + 4*2C + 4C; the reference also takes d0's keypoints: one
+    40^3 keypoint call with its backward took 0.05-0.09 s on the 2-core CPU).
     Max-pools say *what* is in the scene, not *where*; an orientation such as the yaw of a
     cabinet or the direction from a block to its target needs the where."""
     head_hidden: int = 256

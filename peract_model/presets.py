@@ -35,11 +35,12 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
       patches cost the same step time here (0.45 s vs 0.46 s, 1 thread) and gave lower training
       loss at equal steps.
     * keypoint heads: max-pools are blind to *where* things are, so the rotation head could not
-      tell a cabinet's yaw or a block's push direction; with them pitch went from 0.72 to 1.00
+      tell a cabinet's yaw or a block's push direction; with them pitch went from 0.73 to 1.00
       exact on training batches (together with the centred rotation bins, which may explain
       it alone; not measured apart). The spatial softmax over the 40^3 features costs ~0.25 s a step;
-      the encoder features' keypoints (d0, the reference's fourth set) are left out for that
-      reason (another ~0.1 s).
+      the encoder features' keypoints (d0, the reference's fourth set) are left out
+      (one 40^3 keypoint call with its backward: 0.05-0.09 s; in the whole step the difference
+      was within the noise).
     * kernel-3 translation head (paper text 1, reference 3): the Q of a voxel in free space (a
       pre-grasp) otherwise sees only its own features and the smooth upsampled patch features;
       +6 % of the forward MACs, training-batch translation within 1 voxel 0.40 -> 0.52 at steps
