@@ -41,6 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from peract_data.errors import ArtifactError
 from peract_data.sim.world import SCENE_BOUNDS
 from peract_data.voxels import point_to_voxel_index, voxel_center
 
@@ -56,10 +57,11 @@ LEGACY_ROTATION_CONVENTION = "euler-xyz-floor"
 
 
 def check_rotation_convention(found: str | None, what: str, fix: str) -> None:
-    """Raise ValueError when ``found`` (None = legacy) is not this code's :data:`ROTATION_CONVENTION`."""
+    """Raise ArtifactError (a ValueError) naming ``fix`` when ``found`` (None = legacy) is not this
+    code's :data:`ROTATION_CONVENTION`."""
     found = found or LEGACY_ROTATION_CONVENTION
     if found != ROTATION_CONVENTION:
-        raise ValueError(f"{what} uses rotation bins {found!r}, this peract uses {ROTATION_CONVENTION!r}: {fix}")
+        raise ArtifactError(f"{what} uses rotation bins {found!r}, this peract uses {ROTATION_CONVENTION!r}: {fix}")
 
 
 @dataclass(frozen=True)

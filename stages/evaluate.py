@@ -222,11 +222,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, pr
     ckpt = resolve_checkpoint(checkpoint)
     meta = read_checkpoint_meta(ckpt)
     contract = meta["data_contract"]
-    try:
-        check_rotation_convention(contract.get("rotation_convention"), f"checkpoint {ckpt}",
-                                  "retrain it on voxels from this peract")
-    except ValueError as e:
-        raise ArtifactError(str(e)) from None
+    check_rotation_convention(contract.get("rotation_convention"), f"checkpoint {ckpt}",
+                              "retrain it on voxels from this peract")
     tasks = tuple(config.tasks) or tuple(contract["tasks"])
     unknown = [t for t in tasks if t not in TASKS]
     if unknown:

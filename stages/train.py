@@ -121,11 +121,8 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
     run = Path(run)
     shards = VoxelShards(shards_path)
     contract = data_contract(shards)
-    try:
-        check_rotation_convention(contract["rotation_convention"], f"voxels {shards_path}",
-                                  "rerun peract voxelize on its demos")
-    except ValueError as e:
-        raise ArtifactError(str(e)) from None
+    check_rotation_convention(contract["rotation_convention"], f"voxels {shards_path}",
+                              "rerun peract voxelize on its demos")
     model_cfg = get_preset(config.preset)
     if model_cfg.voxel_size != contract["voxel_size"]:
         raise ArtifactError(f"preset {config.preset!r} expects {model_cfg.voxel_size}^3 voxels but the shards have "
