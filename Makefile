@@ -35,6 +35,7 @@ bench: $(STAMP)
 	$(WITH_TCMALLOC) $(PY) bench/generate.py
 	$(WITH_TCMALLOC) $(PY) bench/voxelize.py
 	$(WITH_TCMALLOC) $(PY) bench/train_step.py
+	$(WITH_TCMALLOC) $(PY) bench/translation_head.py
 
 clean:
 	rm -rf $(VENV) runs

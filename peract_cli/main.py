@@ -135,6 +135,8 @@ def keyframe(demos, out, velocity_threshold, refractory_frames, every_n, augment
 @click.option("--iterations", type=int, default=2000, show_default=True, help="Total optimiser steps.")
 @click.option("--batch-size", type=int, default=4, show_default=True, help="Samples per step (per process).")
 @click.option("--lr", type=float, default=5e-4, show_default=True, help="LAMB learning rate.")
+@click.option("--lr-schedule", default="constant", show_default=True,
+              help="constant (the paper's code) or cosine (decays to 0 at the last step).")
 @click.option("--checkpoint-every", type=int, default=500, show_default=True, help="Steps between checkpoints.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--augment/--no-augment", default=True, show_default=True, help="On-the-fly SE(3) augmentation.")
@@ -146,13 +148,13 @@ def keyframe(demos, out, velocity_threshold, refractory_frames, every_n, augment
 @click.option("--resume", is_flag=True, help="Continue from RUN/checkpoints/last, bit for bit.")
 @click.option("--overwrite", is_flag=True, help="Discard the run's checkpoints and metrics and start over.")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
-def train_command(shards, out, preset, iterations, batch_size, lr, checkpoint_every, seed, augment,
+def train_command(shards, out, preset, iterations, batch_size, lr, lr_schedule, checkpoint_every, seed, augment,
                   augment_translation, augment_yaw, no_language, bf16, threads, resume, overwrite, progress) -> None:
     """Train the PerAct agent on a voxels artifact (DDP: launch with torchrun)."""
     from stages.train import TrainConfig, train  # noqa: PLC0415
 
     try:
-        row = train(shards, out, TrainConfig(preset=preset, iterations=iterations, batch_size=batch_size, lr=lr,
+        row = train(shards, out, TrainConfig(preset=preset, iterations=iterations, batch_size=batch_size, lr=lr, lr_schedule=lr_schedule,
                                              checkpoint_every=checkpoint_every, seed=seed, augment=augment,
                                              augment_translation=augment_translation,
                                              augment_yaw_degrees=augment_yaw, no_language=no_language, bf16=bf16, threads=threads),

@@ -22,10 +22,11 @@ Data flow (``C = voxel_channels`` = 64, ``P = patch_size`` = 5, ``G = voxel_size
         --conv (fuse_kernel) + ReLU--> u (B, C, N, N, N)  = per-voxel features
 
     heads
-        translation: conv (trans_kernel) u -> Q_trans (B, 1, N, N, N)
+        translation: conv (trans_kernel) u -> Q_trans (B, 1, N, N, N)  (SingleOutputConv3d)
         global: max-pool of u over the grid (C)  [+ max-pool of the patch features (D) when
                 head_pool = "voxel+patch"; + spatial-softmax keypoints of the patch features
-                and of u and the max-pool of d0 when "keypoints"] -> (optional MLP of head_hidden, ReLU) ->
+                and of u and the max-pool of d0 when "keypoints"; + max-pool and keypoints of
+                the patch features when "patch-keypoints"] -> (optional MLP of head_hidden, ReLU) ->
                 independent linear layers: rotation (3 x rotation_bins), gripper (2), collide (2)
 
 Every block of the transformer is pre-LayerNorm with a residual connection; the MLPs are GEGLU
@@ -64,7 +65,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-HEAD_POOLS = ("voxel", "voxel+patch", "keypoints")
+HEAD_POOLS = ("voxel", "voxel+patch", "keypoints", "patch-keypoints")
 KEYPOINT_TEMPERATURE = 0.01
 """Softmax temperature of the spatial keypoints (the reference's ``SpatialSoftmax3D``: 0.01)."""
 
@@ -128,7 +129,10 @@ class PerceiverConfig:
     softmax keypoints - the expected grid position of each channel, 3 numbers - and max-pools of
     the patch output features and of the decoded features u, plus the max-pool of the encoded
     voxels d0, C + 4*2C + 4C; the reference also takes d0's keypoints: one
-    40^3 keypoint call with its backward took 0.05-0.09 s on the 2-core CPU).
+    40^3 keypoint call with its backward took 0.05-0.09 s on the 2-core CPU) or
+    "patch-keypoints" (the keypoints and max-pool of the patch output features and the max-pool
+    of u, C + 4*2C: the keypoints on the coarse patch grid only, which cost almost nothing, where
+    those of u at full resolution cost ~0.2 s of a 0.75 s train step on the Xeon).
     Max-pools say *what* is in the scene, not *where*; an orientation such as the yaw of a
     cabinet or the direction from a block to its target needs the where."""
     head_hidden: int = 256
@@ -288,6 +292,79 @@ def _conv(cin: int, cout: int, k: int, stride: int = 1, padding: int | None = No
     return nn.Conv3d(cin, cout, k, stride=stride, padding=k // 2 if padding is None else padding)
 
 
+def _shift_ranges(d: int, n: int) -> tuple[slice, slice]:
+    """Output positions x in the first slice read input position x + d (the second slice); the
+    rest of the input lies in the zero padding."""
+    return slice(max(0, -d), n - max(0, d)), slice(max(0, d), n - max(0, -d))
+
+
+def _kernel_offsets(k: int):
+    """(tap index, ranges along x, y, z) of every tap of a cubic kernel, row-major as in a
+    Conv3d weight, for an n^3 grid."""
+    r = k // 2
+    offsets = [(i - r, j - r, l - r) for i in range(k) for j in range(k) for l in range(k)]
+    return list(enumerate(offsets))
+
+
+class _SingleOutputConv3dFunction(torch.autograd.Function):
+    """Zero-padded 'same' Conv3d with one output channel, as one GEMM to the k^3 taps followed by
+    k^3 shifted adds. oneDNN has no good kernel for a single output channel (on the Xeon here the
+    32 -> 1 kernel-3 translation head took 0.14 s of a 0.65 s train step); this is the same sum
+    in another order, 2x faster. Weight shape and result are those of ``nn.Conv3d``."""
+
+    @staticmethod
+    def forward(ctx, u: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        b, c, n = u.shape[0], u.shape[1], u.shape[-1]
+        k = weight.shape[-1]
+        taps = weight.reshape(c, k ** 3).t().to(u.dtype)              # (k^3, C)
+        flat = u.permute(0, 2, 3, 4, 1).reshape(b * n ** 3, c)          # a view for channels_last u
+        per_tap = torch.mm(taps, flat.t()).view(k ** 3, b, n, n, n)
+        out = per_tap.new_zeros(b, n, n, n)
+        for t, (dx, dy, dz) in _kernel_offsets(k):
+            (ox, ix), (oy, iy), (oz, iz) = _shift_ranges(dx, n), _shift_ranges(dy, n), _shift_ranges(dz, n)
+            out[:, ox, oy, oz] += per_tap[t, :, ix, iy, iz]
+        if bias is not None:
+            out += bias.to(out.dtype)
+        ctx.save_for_backward(flat, taps)
+        ctx.meta = (u.shape, u.dtype, weight.shape, weight.dtype, bias is not None, k,
+                    u.is_contiguous(memory_format=torch.channels_last_3d) and not u.is_contiguous())
+        return out.unsqueeze(1)
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        flat, taps = ctx.saved_tensors
+        u_shape, u_dtype, w_shape, w_dtype, has_bias, k, channels_last = ctx.meta
+        b, c, n = u_shape[0], u_shape[1], u_shape[-1]
+        g = grad_out[:, 0].to(flat.dtype)
+        grad_taps = g.new_zeros(k ** 3, b, n, n, n)
+        for t, (dx, dy, dz) in _kernel_offsets(k):
+            (ox, ix), (oy, iy), (oz, iz) = _shift_ranges(dx, n), _shift_ranges(dy, n), _shift_ranges(dz, n)
+            grad_taps[t, :, ix, iy, iz] = g[:, ox, oy, oz]
+        grad_taps = grad_taps.view(k ** 3, -1)
+        grad_u = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_u = torch.mm(grad_taps.t(), taps).view(b, n, n, n, c).permute(0, 4, 1, 2, 3)
+            grad_u = grad_u.to(u_dtype) if channels_last else grad_u.contiguous().to(u_dtype)
+        if ctx.needs_input_grad[1]:
+            grad_w = torch.mm(grad_taps, flat).t().reshape(w_shape).to(w_dtype)
+        if has_bias and ctx.needs_input_grad[2]:
+            grad_b = g.sum().reshape(1).to(w_dtype)
+        return grad_u, grad_w, grad_b
+
+
+class SingleOutputConv3d(nn.Conv3d):
+    """``nn.Conv3d(cin, 1, k, padding=k // 2)`` (same parameters, same state dict) computed by
+    :class:`_SingleOutputConv3dFunction` when k > 1: the translation head."""
+
+    def __init__(self, cin: int, k: int):
+        super().__init__(cin, 1, k, padding=k // 2)
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        if self.kernel_size[0] == 1 or u.shape[-1] != u.shape[-2] or u.shape[-1] != u.shape[-3]:
+            return super().forward(u)
+        return _SingleOutputConv3dFunction.apply(u, self.weight, self.bias)
+
+
 # ----------------------------------------------------------------------------------------------
 # The network
 # ----------------------------------------------------------------------------------------------
@@ -333,11 +410,11 @@ class PerceiverActor(nn.Module):
         self.up_conv = _conv(d, c, cfg.decoder_patch_kernel)
         self.full_conv = _conv(c, c, cfg.decoder_kernel) if cfg.decoder_kernel > 0 else None
         self.fuse = _conv(2 * c, c, cfg.fuse_kernel)
-        self.trans_head = _conv(c, 1, cfg.trans_kernel)
+        self.trans_head = SingleOutputConv3d(c, cfg.trans_kernel)
 
         # global heads
         pool_dim = head_pool_dim(cfg)
-        if cfg.head_pool == "keypoints":
+        if cfg.head_pool in ("keypoints", "patch-keypoints"):
             # not persistent: derived from the config, so checkpoints stay the same set of tensors
             self.register_buffer("voxel_coords", grid_coordinates(cfg.voxel_size), persistent=False)
             self.register_buffer("patch_coords", grid_coordinates(g), persistent=False)
@@ -439,6 +516,9 @@ class PerceiverActor(nn.Module):
                   spatial_softmax_keypoints(pf, self.patch_coords), out_tok.amax(dim=1).float(),
                   spatial_softmax_keypoints(u, self.voxel_coords), pooled.float()]
             pooled = torch.cat(kp, dim=-1).to(u.dtype)
+        elif cfg.head_pool == "patch-keypoints":
+            kp = [spatial_softmax_keypoints(pf, self.patch_coords), out_tok.amax(dim=1).float(), pooled.float()]
+            pooled = torch.cat(kp, dim=-1).to(u.dtype)
         hidden = self.head_mlp(pooled)
         return {
             "trans": trans,
@@ -455,7 +535,8 @@ class PerceiverActor(nn.Module):
 def head_pool_dim(cfg: PerceiverConfig) -> int:
     """Width of the pooled feature vector the global heads read (see ``head_pool``)."""
     c, d = cfg.voxel_channels, cfg.token_dim
-    return {"voxel": c, "voxel+patch": c + d, "keypoints": c + 4 * d + 4 * c}[cfg.head_pool]
+    return {"voxel": c, "voxel+patch": c + d, "keypoints": c + 4 * d + 4 * c,
+            "patch-keypoints": c + 4 * d}[cfg.head_pool]
 
 
 def count_parameters(cfg: PerceiverConfig) -> int:

@@ -86,7 +86,7 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
         cross_heads=1, cross_head_dim=64, ff_mult=4,
         lang_dim=384, lang_tokens=77, rotation_bins=72, dropout=0.0,
         decoder_patch_kernel=3, decoder_kernel=1, fuse_kernel=1, trans_kernel=3,
-        head_pool="keypoints", head_hidden=256,
+        head_pool="patch-keypoints", head_hidden=256,
     ),
     "smoke": PerceiverConfig(
         voxel_size=20, patch_size=5, voxel_channels=16,

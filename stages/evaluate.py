@@ -88,7 +88,6 @@ class AgentPolicy:
     def __init__(self, checkpoint: str | os.PathLike, no_language: bool = False):
         import torch
 
-        from peract_data.language import get_encoder
         from peract_model.agent import PerActAgent
         from peract_model.checkpoint import load_model
 
@@ -96,16 +95,28 @@ class AgentPolicy:
         self.model, self.meta = load_model(checkpoint)
         self.contract = self.meta["data_contract"]
         self.agent = PerActAgent(self.model)
-        self.encoder = get_encoder(self.contract["language_encoder"])
+        self._encoder = None
         self.no_language = no_language
         self._lang: dict[str, tuple] = {}
         self._grid = None
 
-    def language(self, goal: str):
+    @property
+    def encoder(self):
+        """The contract's language encoder, loaded on first use: workers that are handed the goal
+        features (:func:`encode_goals`) never load it (MiniLM: ~7 s a process)."""
+        if self._encoder is None:
+            from peract_data.language import get_encoder
+
+            self._encoder = get_encoder(self.contract["language_encoder"])
+        return self._encoder
+
+    def language(self, goal: str, features: tuple | None = None):
+        """(tokens (1, L, D), mask (1, L)) of ``goal``; ``features`` = the encoder's (tokens, mask)
+        for it when already computed."""
         import torch
 
         if goal not in self._lang:
-            tokens, mask, _ = self.encoder.encode([goal])
+            tokens, mask = features if features is not None else self.encoder.encode([goal])[:2]
             tokens, mask = torch.from_numpy(np.asarray(tokens, np.float32)), torch.from_numpy(np.asarray(mask, bool))
             if self.no_language:
                 tokens, mask = torch.zeros_like(tokens), torch.zeros_like(mask)
@@ -159,7 +170,7 @@ def run_episode(policy: AgentPolicy, task: str, episode: int, seed: int, config:
         executor = MotionExecutor(world, seed=seed)
         cameras = CameraRig(world.client, image_size=world.config.image_size)
         for step in range(config.max_steps):
-            images = cameras.render(world.link_pose(HAND_LINK))
+            images = cameras.render(world.link_pose(HAND_LINK), with_mask=False)
             voxels, proprio, sparse = policy.observe(images, world.gripper_open, world.finger_positions(), step)
             out = policy.act(voxels, proprio, goal)
             pos, quat = out["position"][0], out["quaternion"][0]
@@ -204,7 +215,27 @@ def _episode_job(job: dict) -> dict:
         _POLICY.clear()
         _POLICY[key] = AgentPolicy(job["checkpoint"], no_language=job["config"]["no_language"])
     cfg = EvalConfig(**{**job["config"], "tasks": tuple(job["config"]["tasks"]), "shard": tuple(job["config"]["shard"])})
+    if "goal" in job:
+        _POLICY[key].language(job["goal"], job["goal_features"])
     return asdict(run_episode(_POLICY[key], job["task"], job["episode"], job["seed"], cfg))
+
+
+def encode_goals(jobs: list[dict], encoder_name: str) -> None:
+    """Adds each job's goal and its language features (tokens, mask), encoded once here for all
+    jobs, so that worker processes need not load the encoder."""
+    from peract_data.language import get_encoder
+    from peract_data.sim.recorder import make_task, variation_for_seed
+
+    for j in jobs:
+        task = make_task(j["task"])
+        j["goal"] = task.goal(variation_for_seed(type(task), j["seed"])[0])
+    goals = sorted({j["goal"] for j in jobs})
+    if not goals:
+        return
+    tokens, mask, _ = get_encoder(encoder_name).encode(goals)
+    features = {g: (np.asarray(tokens[i:i + 1], np.float32), np.asarray(mask[i:i + 1], bool)) for i, g in enumerate(goals)}
+    for j in jobs:
+        j["goal_features"] = features[j["goal"]]
 
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, progress: bool = True,
@@ -241,6 +272,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, pr
     desc = f"eval {ckpt.name} {config.split}"
     header = {"checkpoint": str(ckpt), "step": meta["step"], "config": cfg_dict, "data_contract": contract}
     if record is None:
+        if config.workers > 1:
+            encode_goals(jobs, contract["language_encoder"])
         return summarize(_map(jobs, config.workers, progress, desc=desc), tasks, header)
     results, rrd = _map_recorded(jobs, ckpt, config, record, record_top_k, progress, desc)
     return {**summarize(results, tasks, header), "recording": rrd}

@@ -48,6 +48,8 @@ class PipelinePreset:
     batch_size: int = 4
     lr: float = 5e-4
     """LAMB learning rate (the paper's code: 5e-4 at batch 16)."""
+    lr_schedule: str = "constant"
+    """``TrainConfig.lr_schedule``: "constant" (the paper's code) or "cosine"."""
     checkpoint_every: int = 500
     augment_translation: float = 0.125
     """Training augmentation: +- metres per axis (paper 0.125)."""
@@ -143,7 +145,8 @@ def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bo
     timed("voxelize", voxelize)
 
     train_config = TrainConfig(preset=preset.model_preset, iterations=preset.iterations,
-                               batch_size=preset.batch_size, lr=preset.lr, checkpoint_every=preset.checkpoint_every,
+                               batch_size=preset.batch_size, lr=preset.lr, lr_schedule=preset.lr_schedule,
+                               checkpoint_every=preset.checkpoint_every,
                                seed=preset.seed, augment_translation=preset.augment_translation,
                                augment_yaw_degrees=preset.augment_yaw_degrees,
                                bf16=cpu_has_native_bf16() if preset.bf16 is None else preset.bf16)

@@ -2,7 +2,7 @@
 
 - Batches are task-uniform (the paper's: draw a task, then a sample of it), optionally with
   on-the-fly SE(3) augmentation; LAMB (pytorch-optimizer) with the reference's lr 5e-4 and weight
-  decay 1e-6, no schedule.
+  decay 1e-6, constant by default (the reference's) or cosine-decayed to 0 over ``iterations``.
 - Every random draw of step ``s`` on rank ``r`` comes from generators seeded with
   ``(seed, r, s)``: the batch, the augmentation and dropout. A resumed run therefore continues
   bit for bit without saving any RNG state, and DDP ranks draw different batches.
@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import time
@@ -30,6 +31,14 @@ from peract_model.checkpoint import (CONTRACT_FIELDS, check_contract, load_optim
                                      read_checkpoint_meta, resolve_checkpoint, save_checkpoint)
 
 RUN_CONFIG = "train_config.json"
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def learning_rate(config: "TrainConfig", step: int) -> float:
+    """The learning rate of 0-based ``step``."""
+    if config.lr_schedule == "cosine":
+        return config.lr * 0.5 * (1.0 + math.cos(math.pi * step / config.iterations))
+    return config.lr
 
 
 @dataclass(frozen=True)
@@ -42,6 +51,10 @@ class TrainConfig:
     """Samples per step and per rank."""
     lr: float = 5e-4
     """LAMB learning rate (the reference's)."""
+    lr_schedule: str = "constant"
+    """"constant" (the reference's) or "cosine": ``lr * (1 + cos(pi * step / iterations)) / 2``,
+    which ends at 0 on the last step; a short run then settles into its minimum instead of stopping
+    mid-stride. The schedule is a function of the step, so ``--resume`` stays bit-exact."""
     weight_decay: float = 1e-6
     checkpoint_every: int = 500
     """Steps between checkpoints; the last step is always checkpointed."""
@@ -70,6 +83,8 @@ class TrainConfig:
                 raise ArtifactError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0:
             raise ArtifactError(f"--lr must be > 0, got {self.lr}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ArtifactError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
         if self.augment_translation < 0 or self.augment_yaw_degrees < 0:
             raise ArtifactError(f"--augment-translation and --augment-yaw must be >= 0, got "
                                 f"{self.augment_translation} and {self.augment_yaw_degrees}")
@@ -137,8 +152,10 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
         check_contract(meta["data_contract"], contract, f"shards {shards_path}")
         # fields added since the checkpoint was written count as their defaults
         saved = {**asdict(TrainConfig()), **meta["train_config"]}
-        saved = {k: v for k, v in saved.items() if k != "iterations"}
-        now = {k: v for k, v in asdict(config).items() if k != "iterations"}
+        # a constant lr can run longer on resume; a cosine schedule is tied to its length
+        free = {"iterations"} if config.lr_schedule == "constant" else set()
+        saved = {k: v for k, v in saved.items() if k not in free}
+        now = {k: v for k, v in asdict(config).items() if k not in free}
         if saved != now:
             diff = sorted(k for k in now if saved.get(k) != now[k])
             raise ArtifactError(f"--resume with a different config ({', '.join(diff)}); use the original options")
@@ -202,6 +219,9 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
                 mask[:, 0] = True  # one neutral token so attention has something to attend to
             t1 = time.perf_counter()
             torch.manual_seed(_step_seed(config.seed, rank, step, 2))
+            lr = learning_rate(config, step)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
             voxels = batch["voxels"].to(device)
             if config.channels_last:
                 voxels = voxels.contiguous(memory_format=torch.channels_last_3d)
@@ -216,7 +236,7 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
             loss.backward()
             optimizer.step()
             t2 = time.perf_counter()
-            row = {"step": step + 1, **{k: float(v.detach()) for k, v in losses.items()}, "lr": config.lr,
+            row = {"step": step + 1, **{k: float(v.detach()) for k, v in losses.items()}, "lr": lr,
                    "step_time": t2 - t1, "data_time": t1 - t0}
             if rank == 0:
                 metrics_file.write(json.dumps(row) + "\n")
@@ -288,4 +308,4 @@ def plot_loss_curve(metrics_path: Path, png: Path) -> None:
     os.replace(tmp, png)
 
 
-__all__ = ["TrainConfig", "train", "data_contract", "read_metrics", "CONTRACT_FIELDS"]
+__all__ = ["TrainConfig", "train", "learning_rate", "LR_SCHEDULES", "data_contract", "read_metrics", "CONTRACT_FIELDS"]

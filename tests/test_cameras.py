@@ -31,6 +31,16 @@ def test_four_paper_cameras(scene):
         assert np.allclose(im.extrinsics[:3, :3] @ im.extrinsics[:3, :3].T, np.eye(3), atol=1e-6)
 
 
+def test_render_without_mask_gives_the_same_images(scene):
+    world, _, images = scene
+    rig = CameraRig(world.client, image_size=128)
+    bare = rig.render(world.link_pose(HAND_LINK), with_mask=False)
+    for name, im in images.items():
+        assert bare[name].mask is None
+        np.testing.assert_array_equal(bare[name].rgb, im.rgb)
+        np.testing.assert_array_equal(bare[name].depth, im.depth)
+
+
 @pytest.mark.parametrize("camera", CAMERA_NAMES)
 def test_box_top_reprojects_to_true_height(scene, camera):
     """Points on the box's top face land at its true height within 5 mm: this fails with the

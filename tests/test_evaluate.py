@@ -107,6 +107,29 @@ def test_test_split_writes_results_like_lerobot(run, tmp_path):
     assert res["aggregated"]["episodes"] == 2
 
 
+def test_workers_get_the_goal_features_and_give_the_same_episodes(run):
+    from stages.evaluate import encode_goals
+
+    ckpt = run / "checkpoints/last"
+    jobs = [{"task": TASK, "seed": s} for s in episode_seeds(EvalConfig(split="val", episodes=2))]
+    encode_goals(jobs, "hash")
+    policy = AgentPolicy(ckpt)
+    for j in jobs:
+        tokens, mask = policy.language(j["goal"])          # the policy's own encoder
+        assert j["goal_features"][0].shape == tuple(tokens.shape)
+        np.testing.assert_array_equal(j["goal_features"][0], tokens.numpy())
+        np.testing.assert_array_equal(j["goal_features"][1], mask.numpy())
+    assert policy._encoder is not None
+    handed = AgentPolicy(ckpt)
+    handed.language(jobs[0]["goal"], jobs[0]["goal_features"])
+    assert handed._encoder is None                          # handed features: no encoder loaded
+    from stages.evaluate import evaluate_checkpoint
+
+    one = evaluate_checkpoint(ckpt, EvalConfig(split="val", episodes=2, max_steps=2, workers=1), progress=False)
+    two = evaluate_checkpoint(ckpt, EvalConfig(split="val", episodes=2, max_steps=2, workers=2), progress=False)
+    assert one["per_episode"] == two["per_episode"] and len(two["per_episode"]) == 2
+
+
 def test_no_language_changes_the_inputs(run):
     with_lang, without = AgentPolicy(run / "checkpoints/last"), AgentPolicy(run / "checkpoints/last", no_language=True)
     a, am = with_lang.language("slide the block to red target")

@@ -120,6 +120,7 @@ def test_gradient_reaches_every_parameter():
 @pytest.mark.parametrize("changes", [
     dict(head_pool="voxel", head_hidden=0, decoder_kernel=0),
     dict(head_pool="keypoints"),
+    dict(head_pool="patch-keypoints"),
     dict(decoder_kernel=3, fuse_kernel=3, trans_kernel=3, num_layers=0, proprio_dim=0),
 ])
 def test_variants_run_and_use_all_parameters(changes):
@@ -129,6 +130,39 @@ def test_variants_run_and_use_all_parameters(changes):
     v, p, l, mask = _batch(cfg)
     peract_loss(m(v, p, l, mask), _targets(cfg))["loss"].backward()
     assert all(q.grad is not None for q in m.parameters())
+
+
+@pytest.mark.parametrize("memory_format", [torch.contiguous_format, torch.channels_last_3d])
+@pytest.mark.parametrize("k", [3, 5])
+def test_single_output_conv_equals_conv3d(memory_format, k):
+    from peract_model.perceiver import SingleOutputConv3d
+
+    torch.manual_seed(0)
+    head = SingleOutputConv3d(6, k)
+    assert set(head.state_dict()) == {"weight", "bias"} and head.weight.shape == (1, 6, k, k, k)
+    x = torch.randn(2, 6, 7, 7, 7).contiguous(memory_format=memory_format).requires_grad_(True)
+    out = head(x)
+    g = torch.randn_like(out)
+    out.backward(g)
+    grads = (x.grad.clone(), head.weight.grad.clone(), head.bias.grad.clone())
+    x.grad, head.weight.grad, head.bias.grad = None, None, None
+    ref = torch.nn.functional.conv3d(x, head.weight, head.bias, padding=k // 2)
+    ref.backward(g)
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+    for mine, theirs in zip(grads, (x.grad, head.weight.grad, head.bias.grad)):
+        torch.testing.assert_close(mine, theirs, atol=1e-4, rtol=1e-4)
+    assert grads[0].is_contiguous(memory_format=memory_format)   # the next layer's layout is kept
+    assert not torch.allclose(ref, torch.nn.functional.conv3d(x, head.weight.flip(-1), head.bias, padding=k // 2))
+
+
+def test_single_output_conv_gradients_are_exact_in_float64():
+    from peract_model.perceiver import _SingleOutputConv3dFunction
+
+    torch.manual_seed(0)
+    x = torch.randn(2, 3, 5, 5, 5, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(1, 3, 3, 3, 3, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(1, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(_SingleOutputConv3dFunction.apply, (x, w, b))
 
 
 def test_spatial_softmax_keypoints_find_the_peak():

@@ -2,6 +2,7 @@
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -115,6 +116,37 @@ def test_augmentation_ranges_are_config_and_old_checkpoints_resume(shards, tmp_p
     with pytest.raises(ArtifactError, match="different config \\(augment_yaw_degrees\\)"):
         train(shards, tmp_path / "a", TrainConfig(iterations=5, augment_yaw_degrees=10.0, **SMOKE), resume=True,
               progress=False)
+
+
+def test_cosine_schedule_decays_to_zero_and_resumes_bit_for_bit(shards, tmp_path):
+    from stages.train import learning_rate
+
+    cfg = TrainConfig(iterations=8, lr=1e-3, lr_schedule="cosine", **SMOKE)
+    lrs = [learning_rate(cfg, s) for s in range(8)]
+    assert lrs[0] == 1e-3 and all(a > b for a, b in zip(lrs, lrs[1:])) and 0 < lrs[-1] < 1e-4
+    assert {learning_rate(TrainConfig(lr=1e-3), s) for s in range(8)} == {1e-3}
+    train(shards, tmp_path / "straight", cfg, progress=False)
+    rows = read_metrics(tmp_path / "straight/metrics.jsonl")
+    assert [r["lr"] for r in rows] == lrs                        # the optimiser really used them
+    # a crash after step 4: only that checkpoint and its metrics are left
+    shutil.copytree(tmp_path / "straight", tmp_path / "resumed", symlinks=True)
+    ckpts = tmp_path / "resumed/checkpoints"
+    shutil.rmtree(ckpts / "step-0000008")
+    (ckpts / "last").unlink()
+    os.symlink("step-0000004", ckpts / "last")
+    metrics = tmp_path / "resumed/metrics.jsonl"
+    metrics.write_text("".join(metrics.read_text().splitlines(keepends=True)[:4]))
+    train(shards, tmp_path / "resumed", cfg, resume=True, progress=False)
+    assert _weights_digest(ckpts / "step-0000008") == _weights_digest(tmp_path / "straight/checkpoints/step-0000008")
+    assert [r["lr"] for r in read_metrics(metrics)] == lrs
+    # a cosine run is tied to its length: a longer resume would change the schedule
+    with pytest.raises(ArtifactError, match="different config \\(iterations\\)"):
+        train(shards, tmp_path / "straight", TrainConfig(iterations=12, lr=1e-3, lr_schedule="cosine", **SMOKE),
+              resume=True, progress=False)
+    r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "z"), "--preset", "smoke",
+                                 "--lr-schedule", "linear"])
+    assert r.exit_code != 0 and "--lr-schedule must be one of constant, cosine" in r.output
+    assert not (tmp_path / "z" / "checkpoints").exists()
 
 
 def test_voxels_with_floored_rotation_bins_are_refused(shards, tmp_path):
