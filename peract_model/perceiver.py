@@ -309,8 +309,8 @@ def _kernel_offsets(k: int):
 class _SingleOutputConv3dFunction(torch.autograd.Function):
     """Zero-padded 'same' Conv3d with one output channel, as one GEMM to the k^3 taps followed by
     k^3 shifted adds. oneDNN has no good kernel for a single output channel (on the Xeon here the
-    32 -> 1 kernel-3 translation head took 0.14 s of a 0.65 s train step); this is the same sum
-    in another order, 2x faster. Weight shape and result are those of ``nn.Conv3d``."""
+    32 -> 1 kernel-3 translation head took 0.15 s of a 0.65 s train step); this is the same sum
+    in another order, 3.3x faster at batch 4 (``bench/translation_head.py``). Weight shape and result are those of ``nn.Conv3d``."""
 
     @staticmethod
     def forward(ctx, u: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:

@@ -17,13 +17,16 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
 ``cpu``    — the default on a 2-core CPU: 40^3 grid with 4^3 patches (10^3 = 1000 voxel tokens),
     32-channel voxel features, 128 latents x 256, 2 layers (8 heads x 32), MiniLM language
     features (384-d), light decoder (kernel-3 conv on the patch grid, kernel-1 conv at full
-    resolution, kernel-3 translation head as the reference), no attention dropout, and the
-    reference's keypoint features for the global heads (``head_pool="keypoints"``).
-    **3,441,981 parameters.** Train step at batch 4, 2 threads, tcmalloc + channels_last_3d, fp32,
-    on an Intel Xeon without native bf16: 0.71-0.75 s with a kernel-1 translation head, median
-    0.90 s inside ``make pipeline`` with kernel 3 (0.82 s with kernel 1; data included, on a host
-    with ~30 % CPU steal). Until 2026-12-16 (``head_pool="voxel+patch"``, kernel-1 head) 0.42-0.48
-    s, 3.2x less than ``cpu_large`` there (1.33 s). The
+    resolution, kernel-3 translation head as the reference), no attention dropout, and keypoint
+    features of the patch grid for the global heads (``head_pool="patch-keypoints"``).
+    **3,409,213 parameters.** Train step at batch 4, 2 threads, tcmalloc + channels_last_3d, fp32,
+    on an Intel Xeon without native bf16: 0.55-0.60 s (median inside ``make pipeline``, data
+    excluded; up to 0.85 s while the host was loaded). Earlier on 2026-12-16 (``head_pool="keypoints"``
+    with the keypoints of the full-resolution features, and the translation head through oneDNN)
+    0.72-0.90 s; the full-resolution keypoints cost ~0.2 s of that and oneDNN's 32 -> 1 kernel-3
+    conv 0.15 s forward + backward (``SingleOutputConv3d``: 0.046 s, ``bench/translation_head.py``). Until 2026-12-16
+    (``head_pool="voxel+patch"``, kernel-1 head) 0.42-0.48 s, 3.2x less than ``cpu_large`` there
+    (1.33 s). The
     dense 40^3 convolutions dominate an fp32 step on such a CPU: 64 -> 32 voxel channels alone cut
     it 1.33 -> 0.86 s, 4 -> 2 layers 1.33 -> 1.09 s, 256 -> 128 latents 1.33 -> 1.18 s.
     Choices that differ from the paper's constants, all measured (docs/stages.md, "Where we
@@ -35,12 +38,13 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
       patches cost the same step time here (0.45 s vs 0.46 s, 1 thread) and gave lower training
       loss at equal steps.
     * keypoint heads: max-pools are blind to *where* things are, so the rotation head could not
-      tell a cabinet's yaw or a block's push direction; with them pitch went from 0.73 to 1.00
-      exact on training batches (together with the centred rotation bins, which may explain
-      it alone; not measured apart). The spatial softmax over the 40^3 features costs ~0.25 s a step;
-      the encoder features' keypoints (d0, the reference's fourth set) are left out
-      (one 40^3 keypoint call with its backward: 0.05-0.09 s; in the whole step the difference
-      was within the noise).
+      tell a cabinet's yaw or a block's push direction. With the reference's keypoints of the
+      full-resolution features too (``"keypoints"``; together with the centred rotation bins,
+      which may explain it alone) pitch went from 0.73 to 1.00 exact on training batches. The
+      ``cpu`` preset keeps only the patch grid's keypoints: the 40^3 spatial softmax cost ~0.2 s
+      a step, and over steps 251-500 of the default pipeline the training-batch accuracies of
+      the two matched (translation within 1 voxel 0.135 vs 0.128, yaw exact 0.463 vs 0.466; the
+      patch-grid run had a cosine lr there, 0.9x to 0.63x of the other's).
     * kernel-3 translation head (paper text 1, reference 3): the Q of a voxel in free space (a
       pre-grasp) otherwise sees only its own features and the smooth upsampled patch features;
       +6 % of the forward MACs, training-batch translation within 1 voxel 0.40 -> 0.52 at steps
