@@ -53,8 +53,9 @@ class TrainConfig:
     """LAMB learning rate (the reference's)."""
     lr_schedule: str = "constant"
     """"constant" (the reference's) or "cosine": ``lr * (1 + cos(pi * step / iterations)) / 2``,
-    which ends at 0 on the last step; a short run then settles into its minimum instead of stopping
-    mid-stride. The schedule is a function of the step, so ``--resume`` stays bit-exact."""
+    which ends at 0 on the last step. The schedule is a function of the step, so ``--resume`` stays
+    bit-exact. On the default pipeline (1200 steps) the decay slowed learning: the model is far
+    from converged at that budget, and the preset keeps a constant, higher rate."""
     weight_decay: float = 1e-6
     checkpoint_every: int = 500
     """Steps between checkpoints; the last step is always checkpointed."""
