@@ -46,7 +46,8 @@ Deviations from the reference implementation (peract ``perceiver_lang_io.py``), 
   independent linear layers. The reference concatenates spatial-softmax keypoints and max-pools of
   three feature maps and runs a 2-layer MLP. Here: max-pool of the decoded voxel features, plus by
   default (``head_pool="voxel+patch"``) the max-pool of the Perceiver's patch output features,
-  or five of the reference's six features (``head_pool="keypoints"``); one hidden layer (``head_hidden``,
+  or five of the reference's six features (``head_pool="keypoints"``), or those of the patch grid
+  only (``head_pool="patch-keypoints"``); one hidden layer (``head_hidden``,
   0 = none) and three independent linear layers.
 * Convolutions use zero padding (the reference uses replicate padding, an extra copy of every
   full-resolution tensor on CPU).
@@ -298,19 +299,23 @@ def _shift_ranges(d: int, n: int) -> tuple[slice, slice]:
     return slice(max(0, -d), n - max(0, d)), slice(max(0, d), n - max(0, -d))
 
 
-def _kernel_offsets(k: int):
-    """(tap index, ranges along x, y, z) of every tap of a cubic kernel, row-major as in a
-    Conv3d weight, for an n^3 grid."""
+def _tap_slices(k: int, n: int) -> list[tuple[int, tuple[slice, ...], tuple[slice, ...]]]:
+    """For every tap of a cubic 'same' kernel (row-major, as in a Conv3d weight) on an n^3 grid:
+    (tap index, output slices along x, y, z, the input slices they read)."""
     r = k // 2
-    offsets = [(i - r, j - r, l - r) for i in range(k) for j in range(k) for l in range(k)]
-    return list(enumerate(offsets))
+    taps = []
+    for t, offset in enumerate((i - r, j - r, l - r) for i in range(k) for j in range(k) for l in range(k)):
+        ranges = [_shift_ranges(d, n) for d in offset]
+        taps.append((t, tuple(o for o, _ in ranges), tuple(i for _, i in ranges)))
+    return taps
 
 
 class _SingleOutputConv3dFunction(torch.autograd.Function):
     """Zero-padded 'same' Conv3d with one output channel, as one GEMM to the k^3 taps followed by
     k^3 shifted adds. oneDNN has no good kernel for a single output channel (on the Xeon here the
     32 -> 1 kernel-3 translation head took 0.15 s of a 0.65 s train step); this is the same sum
-    in another order, 3.3x faster at batch 4 (``bench/translation_head.py``). Weight shape and result are those of ``nn.Conv3d``."""
+    in another order, 3.3x faster at batch 4 (``bench/translation_head.py``). Weight shape and
+    result are those of ``nn.Conv3d``."""
 
     @staticmethod
     def forward(ctx, u: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
@@ -320,8 +325,7 @@ class _SingleOutputConv3dFunction(torch.autograd.Function):
         flat = u.permute(0, 2, 3, 4, 1).reshape(b * n ** 3, c)          # a view for channels_last u
         per_tap = torch.mm(taps, flat.t()).view(k ** 3, b, n, n, n)
         out = per_tap.new_zeros(b, n, n, n)
-        for t, (dx, dy, dz) in _kernel_offsets(k):
-            (ox, ix), (oy, iy), (oz, iz) = _shift_ranges(dx, n), _shift_ranges(dy, n), _shift_ranges(dz, n)
+        for t, (ox, oy, oz), (ix, iy, iz) in _tap_slices(k, n):
             out[:, ox, oy, oz] += per_tap[t, :, ix, iy, iz]
         if bias is not None:
             out += bias.to(out.dtype)
@@ -337,8 +341,7 @@ class _SingleOutputConv3dFunction(torch.autograd.Function):
         b, c, n = u_shape[0], u_shape[1], u_shape[-1]
         g = grad_out[:, 0].to(flat.dtype)
         grad_taps = g.new_zeros(k ** 3, b, n, n, n)
-        for t, (dx, dy, dz) in _kernel_offsets(k):
-            (ox, ix), (oy, iy), (oz, iz) = _shift_ranges(dx, n), _shift_ranges(dy, n), _shift_ranges(dz, n)
+        for t, (ox, oy, oz), (ix, iy, iz) in _tap_slices(k, n):
             grad_taps[t, :, ix, iy, iz] = g[:, ox, oy, oz]
         grad_taps = grad_taps.view(k ** 3, -1)
         grad_u = grad_w = grad_b = None
@@ -414,9 +417,10 @@ class PerceiverActor(nn.Module):
 
         # global heads
         pool_dim = head_pool_dim(cfg)
-        if cfg.head_pool in ("keypoints", "patch-keypoints"):
-            # not persistent: derived from the config, so checkpoints stay the same set of tensors
+        # not persistent: derived from the config, so checkpoints stay the same set of tensors
+        if cfg.head_pool == "keypoints":
             self.register_buffer("voxel_coords", grid_coordinates(cfg.voxel_size), persistent=False)
+        if cfg.head_pool in ("keypoints", "patch-keypoints"):
             self.register_buffer("patch_coords", grid_coordinates(g), persistent=False)
         if cfg.head_hidden > 0:
             self.head_mlp = nn.Sequential(nn.Linear(pool_dim, cfg.head_hidden), nn.ReLU())

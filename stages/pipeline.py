@@ -67,6 +67,17 @@ class PipelinePreset:
     description: str = ""
 
 
+def train_config_of(preset: PipelinePreset) -> "TrainConfig":
+    """The train stage's config for ``preset`` (validated)."""
+    from stages.train import TrainConfig, cpu_has_native_bf16
+
+    return TrainConfig(preset=preset.model_preset, iterations=preset.iterations, batch_size=preset.batch_size,
+                       lr=preset.lr, lr_schedule=preset.lr_schedule, checkpoint_every=preset.checkpoint_every,
+                       seed=preset.seed, augment_translation=preset.augment_translation,
+                       augment_yaw_degrees=preset.augment_yaw_degrees,
+                       bf16=cpu_has_native_bf16() if preset.bf16 is None else preset.bf16).validated()
+
+
 def preset_names() -> list[str]:
     return sorted(p.stem for p in PRESET_DIR.glob("*.json"))
 
@@ -105,7 +116,7 @@ def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bo
     from stages.evaluate import EvalConfig, evaluate_test_split, validate_run
     from stages.generate import GenerateConfig, generate_demos
     from stages.keyframe import KeyframeStageConfig, extract_keyframes
-    from stages.train import TrainConfig, cpu_has_native_bf16, train
+    from stages.train import train
     from stages.voxelize import VoxelizeConfig, voxelize_demos
 
     out = Path(out)
@@ -144,12 +155,7 @@ def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bo
             _mark(out, "voxelize", vox_key)
     timed("voxelize", voxelize)
 
-    train_config = TrainConfig(preset=preset.model_preset, iterations=preset.iterations,
-                               batch_size=preset.batch_size, lr=preset.lr, lr_schedule=preset.lr_schedule,
-                               checkpoint_every=preset.checkpoint_every,
-                               seed=preset.seed, augment_translation=preset.augment_translation,
-                               augment_yaw_degrees=preset.augment_yaw_degrees,
-                               bf16=cpu_has_native_bf16() if preset.bf16 is None else preset.bf16)
+    train_config = train_config_of(preset)
     train_key = _key(asdict(train_config), read_manifest(vox)["content_id"])
 
     def training():

@@ -6,8 +6,7 @@ from click.testing import CliRunner
 
 from peract_cli.main import cli
 from peract_model.presets import MODEL_PRESETS
-from stages.pipeline import load_preset, preset_names
-from stages.train import TrainConfig
+from stages.pipeline import load_preset, preset_names, train_config_of
 
 
 def test_every_shipped_preset_loads_and_names_known_parts():
@@ -16,9 +15,7 @@ def test_every_shipped_preset_loads_and_names_known_parts():
     for name in names:
         p = load_preset(name)
         assert p.model_preset in MODEL_PRESETS, name
-        TrainConfig(preset=p.model_preset, iterations=p.iterations, batch_size=p.batch_size, lr=p.lr,
-                    augment_translation=p.augment_translation,
-                    augment_yaw_degrees=p.augment_yaw_degrees).validated()
+        train_config_of(p)   # validated: a bad lr, schedule or augmentation range raises
 
 
 def test_smoke_pipeline_end_to_end_and_rerun_skips(tmp_path):
