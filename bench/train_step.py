@@ -239,18 +239,18 @@ def run_split(spec: dict) -> dict:
             elif mod is not None:
                 hooks(group, name, mod, group in bwd)
 
-    # the trilinear upsampling is a function, not a module: time it by wrapping F.interpolate
-    import torch.nn.functional as F
+    # the trilinear upsampling is a function, not a module: time it by wrapping the model's
+    import peract_model.perceiver as perceiver
     fwd["upsample"] = 0.0
-    interpolate = F.interpolate
+    upsample = perceiver.upsample_trilinear
 
-    def timed_interpolate(*a, **k):
+    def timed_upsample(*a, **k):
         t = time.perf_counter()
-        y = interpolate(*a, **k)
+        y = upsample(*a, **k)
         fwd["upsample"] += time.perf_counter() - t
         return y
 
-    F.interpolate = timed_interpolate
+    perceiver.upsample_trilinear = timed_upsample
     model.train()
     ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if bf16 else None
     result = None

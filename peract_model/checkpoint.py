@@ -29,8 +29,8 @@ OPTIMIZER = "optimizer.pt"
 LAST = "last"
 
 # Fields of the data contract: what a model was trained on and what its inputs must look like.
-CONTRACT_FIELDS = ("voxel_size", "scene_bounds", "rotation_bins", "rotation_convention", "cameras", "image_size", "language_encoder",
-                   "language_dim", "episode_length", "tasks")
+CONTRACT_FIELDS = ("voxel_size", "scene_bounds", "rotation_bins", "rotation_convention", "cameras", "image_size",
+                   "robot_visual_meshes", "language_encoder", "language_dim", "episode_length", "tasks")
 
 
 def step_name(step: int) -> str:

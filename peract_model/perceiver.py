@@ -310,6 +310,46 @@ def _tap_slices(k: int, n: int) -> list[tuple[int, tuple[slice, ...], tuple[slic
     return taps
 
 
+def _linear_upsample_matrix(g: int, scale: int, dtype: torch.dtype, device) -> torch.Tensor:
+    """(g * scale, g) matrix of 1-D linear interpolation with ``align_corners=False`` (PyTorch's
+    rule: source = (i + 0.5) / scale - 0.5, clamped at the first cell; the last clamps by index)."""
+    dst = torch.arange(g * scale, dtype=torch.float64)
+    src = ((dst + 0.5) / scale - 0.5).clamp(min=0.0)
+    i0 = src.floor().long().clamp(max=g - 1)
+    i1 = (i0 + 1).clamp(max=g - 1)
+    w1 = src - i0
+    m = torch.zeros(g * scale, g, dtype=torch.float64)
+    rows = torch.arange(g * scale)
+    m.index_put_((rows, i0), 1.0 - w1, accumulate=True)
+    m.index_put_((rows, i1), w1, accumulate=True)
+    return m.to(dtype=dtype, device=device)
+
+
+def upsample_trilinear(u: torch.Tensor, scale: int) -> torch.Tensor:
+    """``F.interpolate(u, scale_factor=scale, mode="trilinear", align_corners=False)`` for a cubic
+    (B, C, G, G, G) grid, as three 1-D interpolations done by matmul, in u's memory layout.
+
+    Same weights, so the same result up to float rounding. PyTorch's CPU kernel is slow for a
+    channels-first input (single-thread inference: 42 ms at batch 1, 90 ms forward at batch 4)
+    and its backward is a scatter; the matmuls take 4-9 ms and their backward is matmuls too
+    (train step, batch 4, channels_last: 28 -> 13 ms forward + backward)."""
+    b, c, g = u.shape[0], u.shape[1], u.shape[2]
+    if tuple(u.shape[2:]) != (g, g, g):
+        raise ValueError(f"upsample_trilinear needs a cubic grid, got {tuple(u.shape)}")
+    n = g * scale
+    m = _linear_upsample_matrix(g, scale, u.dtype, u.device)
+    if u.is_contiguous(memory_format=torch.channels_last_3d) and not u.is_contiguous():
+        x = u.permute(0, 2, 3, 4, 1)                                   # (B, G, G, G, C), a view
+        x = torch.matmul(m, x.reshape(b, g, g * g * c))                # along x: (B, N, G*G*C)
+        x = torch.matmul(m, x.reshape(b * n, g, g * c))                # along y: (B*N, N, G*C)
+        x = torch.matmul(m, x.reshape(b * n * n, g, c))                # along z: (B*N*N, N, C)
+        return x.view(b, n, n, n, c).permute(0, 4, 1, 2, 3)            # channels_last_3d
+    x = u.reshape(b * c * g * g, g) @ m.t()                            # along z: (B*C*G*G, N)
+    x = torch.matmul(m, x.view(b * c * g, g, n))                       # along y: (B*C*G, N, N)
+    x = torch.matmul(m, x.view(b * c, g, n * n))                       # along x: (B*C, N, N*N)
+    return x.view(b, c, n, n, n)
+
+
 class _SingleOutputConv3dFunction(torch.autograd.Function):
     """Zero-padded 'same' Conv3d with one output channel, as one GEMM to the k^3 taps followed by
     k^3 shifted adds. oneDNN has no good kernel for a single output channel (on the Xeon here the
@@ -368,6 +408,28 @@ class SingleOutputConv3d(nn.Conv3d):
         return _SingleOutputConv3dFunction.apply(u, self.weight, self.bias)
 
 
+class ConcatConv3d(nn.Conv3d):
+    """``nn.Conv3d(sum of the parts' channels, cout, k, padding=k // 2)`` applied to
+    ``torch.cat(parts, dim=1)`` (same parameters, same state dict), computed as the sum of one conv
+    per part with its slice of the weight: the concatenation at full resolution is never written,
+    nor split again in backward (the 2 x 32 -> 32 fusion conv at 40^3, batch 4: 68 -> 56 ms
+    forward + backward)."""
+
+    def __init__(self, cin: int, cout: int, k: int):
+        super().__init__(cin, cout, k, padding=k // 2)
+
+    def forward(self, *parts: torch.Tensor) -> torch.Tensor:
+        if sum(x.shape[1] for x in parts) != self.in_channels:
+            raise ValueError(f"the parts have {[x.shape[1] for x in parts]} channels, the conv takes {self.in_channels}")
+        out, start = None, 0
+        for i, x in enumerate(parts):
+            w = self.weight[:, start:start + x.shape[1]]
+            y = F.conv3d(x, w, self.bias if i == 0 else None, padding=self.padding)
+            out = y if out is None else out + y
+            start += x.shape[1]
+        return out
+
+
 # ----------------------------------------------------------------------------------------------
 # The network
 # ----------------------------------------------------------------------------------------------
@@ -412,7 +474,7 @@ class PerceiverActor(nn.Module):
         # decoder
         self.up_conv = _conv(d, c, cfg.decoder_patch_kernel)
         self.full_conv = _conv(c, c, cfg.decoder_kernel) if cfg.decoder_kernel > 0 else None
-        self.fuse = _conv(2 * c, c, cfg.fuse_kernel)
+        self.fuse = ConcatConv3d(2 * c, c, cfg.fuse_kernel)
         self.trans_head = SingleOutputConv3d(c, cfg.trans_kernel)
 
         # global heads
@@ -505,10 +567,10 @@ class PerceiverActor(nn.Module):
         # --- decoder -------------------------------------------------------------------------
         pf = out_tok.view(b, g, g, g, -1).permute(0, 4, 1, 2, 3).contiguous(memory_format=fmt)
         u = F.relu(self.up_conv(pf))                                   # (B, C, G, G, G)
-        u = F.interpolate(u, scale_factor=cfg.patch_size, mode="trilinear", align_corners=False)
+        u = upsample_trilinear(u, cfg.patch_size)                      # (B, C, N, N, N)
         if self.full_conv is not None:
             u = F.relu(self.full_conv(u))                              # (B, C, N, N, N)
-        u = F.relu(self.fuse(torch.cat([d0, u.to(d0.dtype)], dim=1)))  # (B, C, N, N, N)
+        u = F.relu(self.fuse(d0, u.to(d0.dtype)))                       # conv of cat([d0, u]): (B, C, N, N, N)
 
         # --- heads ---------------------------------------------------------------------------
         trans = self.trans_head(u)                                     # (B, 1, N, N, N)

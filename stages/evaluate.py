@@ -15,6 +15,7 @@ highest mean success over tasks; the test split is then run on ``RUN/best`` only
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from dataclasses import asdict, dataclass, field
@@ -24,7 +25,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from peract_data.errors import ArtifactError, MotionError
-from peract_data.parallel import imap_spawn
+from peract_data.parallel import SpawnPool, imap_spawn
 from peract_data.seeds import SPLIT_SEED_RANGES, check_split
 from peract_data.storage import canonical_json, write_json_atomic
 
@@ -151,18 +152,28 @@ class AgentPolicy:
         return self.agent.act_continuous(voxels, proprio, tokens, mask, bounds=self.contract["scene_bounds"])
 
 
+def sim_config_of(contract: dict):
+    """The simulator settings under which a checkpoint sees what its training demos showed: their
+    image size and their way of drawing the robot (a contract without ``robot_visual_meshes``
+    predates the low-poly robot: its demos drew the detailed meshes)."""
+    from peract_data.sim.world import SimConfig
+
+    return SimConfig(image_size=int(contract.get("image_size", 128)),
+                     robot_visual_meshes=contract.get("robot_visual_meshes", "visual"))
+
+
 def run_episode(policy: AgentPolicy, task: str, episode: int, seed: int, config: EvalConfig,
                 recorder=None) -> EpisodeResult:
     """One closed-loop episode; deterministic given the checkpoint and the seed."""
     from peract_data.sim.cameras import CameraRig
     from peract_data.sim.executor import MotionExecutor
     from peract_data.sim.recorder import make_task, variation_for_seed
-    from peract_data.sim.world import HAND_LINK, SimConfig, World
+    from peract_data.sim.world import HAND_LINK, World
 
     t = make_task(task)
     variation, rng = variation_for_seed(type(t), seed)
     goal = t.goal(variation)
-    world = World(SimConfig(image_size=int(policy.contract.get("image_size", 128))))
+    world = World(sim_config_of(policy.contract))
     result = EpisodeResult(task, episode, seed, variation, goal, False, 0, None)
     try:
         t.reset(world, variation, rng)
@@ -239,13 +250,16 @@ def encode_goals(jobs: list[dict], encoder_name: str) -> None:
 
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, progress: bool = True,
-                        record: str | os.PathLike | None = None, record_top_k: int = 1000) -> dict:
+                        record: str | os.PathLike | None = None, record_top_k: int = 1000,
+                        pool: SpawnPool | None = None) -> dict:
     """Evaluate one checkpoint on ``config.episodes`` episodes per task; returns the results dict.
 
     ``record``: also write a Rerun recording of every step of every episode to this .rrd file
     (``stages.view.EvalRecording``; entity paths in docs/stages.md), with the ``record_top_k`` most
     probable voxels of each translation Q-map. Recording runs the episodes in this process, so it
-    needs ``config.workers == 1``; the results are the same as without it."""
+    needs ``config.workers == 1``; the results are the same as without it. ``pool``: run the
+    episodes in these worker processes (kept across calls) instead of starting ``config.workers``
+    new ones; the results are the same."""
     from peract_data.tasks import TASKS
     from peract_data.actions import check_rotation_convention
     from peract_model.checkpoint import check_contract, read_checkpoint_meta, resolve_checkpoint
@@ -274,7 +288,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, pr
     if record is None:
         if config.workers > 1:
             encode_goals(jobs, contract["language_encoder"])
-        return summarize(_map(jobs, config.workers, progress, desc=desc), tasks, header)
+        return summarize(_map(jobs, config.workers, progress, desc=desc, pool=pool), tasks, header)
     results, rrd = _map_recorded(jobs, ckpt, config, record, record_top_k, progress, desc)
     return {**summarize(results, tasks, header), "recording": rrd}
 
@@ -303,12 +317,12 @@ def _map_recorded(jobs: list[dict], ckpt: Path, config: EvalConfig, record, top_
                  "steps": recording.eval_step}
 
 
-def _map(jobs: list[dict], workers: int, progress: bool, desc: str) -> list[dict]:
+def _map(jobs: list[dict], workers: int, progress: bool, desc: str, pool: SpawnPool | None = None) -> list[dict]:
     from tqdm import tqdm
 
     bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress)
     out = []
-    for r in imap_spawn(_episode_job, jobs, workers):
+    for r in imap_spawn(_episode_job, jobs, workers, pool=pool):
         out.append(r)
         bar.update(1)
     bar.close()
@@ -339,9 +353,10 @@ def summarize(episodes: list[dict], tasks: Sequence[str], header: dict) -> dict:
 # The paper's workflow: validate every checkpoint, test the best
 # ------------------------------------------------------------------------------------------------
 
-def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool = True) -> dict:
-    """Evaluate every checkpoint of ``run`` on ``config.split``; mark the best as ``RUN/best``.
-    Returns {step: mean success}."""
+def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool = True,
+                 pool: SpawnPool | None = None) -> dict:
+    """Evaluate every checkpoint of ``run`` on ``config.split`` (in ``pool`` when given); mark the
+    best as ``RUN/best``. Returns {step: mean success}."""
     run = Path(run)
     ckpt_root = run / "checkpoints"
     if not ckpt_root.is_dir():
@@ -352,18 +367,19 @@ def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool =
     out_dir = run / "eval" / config.split
     out_dir.mkdir(parents=True, exist_ok=True)
     scores = {}
-    for ckpt in steps:
-        path = out_dir / f"{ckpt.name}.json"
-        identity = canonical_json(config.identity())
-        if path.exists():
-            prev = json.loads(path.read_text())
-            if prev.get("identity") == identity:
-                scores[ckpt.name] = prev["aggregated"]["mean_success_rate"]
-                continue
-        res = evaluate_checkpoint(ckpt, config, progress=progress)
-        res["identity"] = identity
-        write_json_atomic(path, res)
-        scores[ckpt.name] = res["aggregated"]["mean_success_rate"]
+    with SpawnPool(config.workers) if pool is None else contextlib.nullcontext(pool) as pool:  # one for all
+        for ckpt in steps:
+            path = out_dir / f"{ckpt.name}.json"
+            identity = canonical_json(config.identity())
+            if path.exists():
+                prev = json.loads(path.read_text())
+                if prev.get("identity") == identity:
+                    scores[ckpt.name] = prev["aggregated"]["mean_success_rate"]
+                    continue
+            res = evaluate_checkpoint(ckpt, config, progress=progress, pool=pool)
+            res["identity"] = identity
+            write_json_atomic(path, res)
+            scores[ckpt.name] = res["aggregated"]["mean_success_rate"]
     # Highest mean success; among equals the later (longer-trained) checkpoint.
     best = max(scores, key=lambda name: (scores[name], name))
     link_tmp = run / f".best.tmp-{os.getpid()}"
@@ -409,10 +425,11 @@ def results_table(results: dict, name: str = "PerAct (peract)", *more: tuple[str
 
 def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: str | os.PathLike, *,
                     progress: bool = True, name: str = "PerAct (peract)", record: str | os.PathLike | None = None,
-                    record_top_k: int = 1000) -> dict:
+                    record_top_k: int = 1000, pool: SpawnPool | None = None) -> dict:
     """Evaluate one checkpoint (usually RUN/best) and write results.json + results.md into ``out``;
     ``record``: also a Rerun recording of every step (see :func:`evaluate_checkpoint`)."""
-    res = evaluate_checkpoint(checkpoint, config, progress=progress, record=record, record_top_k=record_top_k)
+    res = evaluate_checkpoint(checkpoint, config, progress=progress, record=record, record_top_k=record_top_k,
+                              pool=pool)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "results.json", res)

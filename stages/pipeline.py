@@ -113,6 +113,7 @@ def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bo
     """Run every stage of ``preset`` into ``out``; returns {"timings": {stage: s}, "test": results,
     "test_no_language": results}."""
     from peract_model.presets import get_preset
+    from peract_data.parallel import SpawnPool
     from stages.evaluate import EvalConfig, evaluate_test_split, validate_run
     from stages.generate import GenerateConfig, generate_demos
     from stages.keyframe import KeyframeStageConfig, extract_keyframes
@@ -171,20 +172,23 @@ def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bo
     timed("train", training)
 
     common = dict(max_steps=preset.max_steps, seed=preset.seed, workers=preset.workers)
-    timed("eval_val", lambda: validate_run(run, EvalConfig(split="val", episodes=preset.val_episodes, **common),
-                                           progress=progress))
     results = {}
-    for stage, no_lang in (("eval_test", False), ("eval_test_no_language", True)):
-        config = EvalConfig(split="test", episodes=preset.test_episodes, no_language=no_lang, **common)
-        folder = run / "eval" / ("test-nolang" if no_lang else "test")
-        best = os.path.realpath(run / "best")
-        key = _key(config.identity(), best, train_key)
+    # One set of evaluation workers for validation and both test runs: each worker imports torch
+    # (~4 s here) once instead of once per checkpoint and per test run.
+    with SpawnPool(preset.workers) as pool:
+        timed("eval_val", lambda: validate_run(run, EvalConfig(split="val", episodes=preset.val_episodes, **common),
+                                               progress=progress, pool=pool))
+        for stage, no_lang in (("eval_test", False), ("eval_test_no_language", True)):
+            config = EvalConfig(split="test", episodes=preset.test_episodes, no_language=no_lang, **common)
+            folder = run / "eval" / ("test-nolang" if no_lang else "test")
+            best = os.path.realpath(run / "best")
+            key = _key(config.identity(), best, train_key)
 
-        def test(config=config, folder=folder, key=key, stage=stage, no_lang=no_lang):
-            if not _done(out, stage, key):
-                evaluate_test_split(run / "best", config, folder, progress=progress,
-                                name="PerAct w/o Lang" if no_lang else "PerAct (peract)")
-                _mark(out, stage, key)
-            results[stage] = json.loads((folder / "results.json").read_text())
-        timed(stage, test)
+            def test(config=config, folder=folder, key=key, stage=stage, no_lang=no_lang):
+                if not _done(out, stage, key):
+                    evaluate_test_split(run / "best", config, folder, progress=progress, pool=pool,
+                                        name="PerAct w/o Lang" if no_lang else "PerAct (peract)")
+                    _mark(out, stage, key)
+                results[stage] = json.loads((folder / "results.json").read_text())
+            timed(stage, test)
     return {"timings": timings, "test": results["eval_test"], "test_no_language": results["eval_test_no_language"]}

@@ -107,6 +107,7 @@ def data_contract(shards) -> dict:
             "rotation_convention": a.get("rotation_convention", LEGACY_ROTATION_CONVENTION),
             "cameras": list(a.get("cameras", [])),
             "image_size": int(a.get("image_size", 128)), "episode_length": int(a.get("episode_length", 25)),
+            "robot_visual_meshes": a.get("robot_visual_meshes", "visual"),
             "language_encoder": a["language_encoder"], "language_dim": int(a["language_dim"]),
             "tasks": list(a["tasks"])}
 

@@ -403,6 +403,12 @@ def _results(jobs: list[dict], config: VoxelizeConfig, progress: bool) -> Iterab
         bar.close()
 
 
+def robot_visual_meshes_of(demos_manifest: dict) -> str:
+    """How the demos' cameras drew the robot (``SimConfig.robot_visual_meshes``): evaluation must
+    render it the same way. Demos made before the field existed drew the detailed meshes."""
+    return demos_manifest["config"].get("sim", {}).get("robot_visual_meshes", "visual")
+
+
 def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: str | os.PathLike,
                    config: VoxelizeConfig = VoxelizeConfig(), *, overwrite: bool = False,
                    progress: bool = False) -> dict:
@@ -436,7 +442,9 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals), encoder)
     V = config.voxel_size
     resolved = config.to_dict()
+    robot_meshes = robot_visual_meshes_of(demos_manifest)
     resolved.update({"scene_bounds": list(SCENE_BOUNDS), "cameras": list(reader.cameras),
+                     "robot_visual_meshes": robot_meshes,
                      "rotation_bins": ROTATION_BINS, "rotation_convention": ROTATION_CONVENTION,
                      "language_dim": int(encoder.dim),
                      "proprio": list(PROPRIO_FIELDS)})
@@ -497,7 +505,7 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
         g.update_attributes({
             "format": FORMAT, "schema_version": SCHEMA_VERSION, "voxel_size": V,
             "scene_bounds": list(SCENE_BOUNDS), "tasks": list(reader.tasks), "cameras": list(reader.cameras),
-            "image_size": int(reader.image_size), "goals": list(goals), "language_encoder": encoder.name, "language_dim": int(encoder.dim),
+            "image_size": int(reader.image_size), "robot_visual_meshes": robot_meshes, "goals": list(goals), "language_encoder": encoder.name, "language_dim": int(encoder.dim),
             "max_tokens": int(encoder.max_tokens), "rotation_bins": ROTATION_BINS,
             "rotation_convention": ROTATION_CONVENTION,
             "proprio": list(PROPRIO_FIELDS), "episode_length": config.episode_length,

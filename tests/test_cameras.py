@@ -1,10 +1,11 @@
 """Cameras: the stored K and T reproject depth to true world geometry."""
 import numpy as np
+import pybullet as p
 import pytest
 
 from peract_data.demos import CAMERA_NAMES
 from peract_data.sim.cameras import CameraRig, depth_to_points
-from peract_data.sim.world import HAND_LINK, World
+from peract_data.sim.world import HAND_LINK, SimConfig, World
 
 BOX_HALF = (0.06, 0.06, 0.04)
 BOX_CENTER = (0.5, 0.05, 0.04)
@@ -69,3 +70,33 @@ def test_table_points_lie_on_table_plane(scene):
     table = im.mask.reshape(-1) == world.table
     assert table.sum() > 1000
     assert np.median(np.abs(pts[table, 2])) < 0.005
+
+
+def _robot_view(meshes: str):
+    world = World(SimConfig(robot_visual_meshes=meshes))
+    try:
+        shapes = {s[4].decode() for s in p.getVisualShapeData(world.robot, physicsClientId=world.client)}
+        images = CameraRig(world.client, image_size=128).render(world.link_pose(HAND_LINK))
+        return shapes, {name: (im.mask == world.robot, im.depth) for name, im in images.items()}
+    finally:
+        world.close()
+
+
+def test_low_poly_robot_is_drawn_where_the_detailed_one_is():
+    low_shapes, low = _robot_view("collision")
+    detailed_shapes, detailed = _robot_view("visual")
+    assert all("/meshes/collision/" in s for s in low_shapes)
+    assert any("/meshes/visual/" in s for s in detailed_shapes)
+    for name in CAMERA_NAMES:
+        (mask_low, depth_low), (mask_detailed, depth_detailed) = low[name], detailed[name]
+        if mask_detailed.sum() < 20:
+            continue  # this camera barely sees the arm
+        iou = (mask_low & mask_detailed).sum() / (mask_low | mask_detailed).sum()
+        assert iou > 0.8, f"{name}: the low-poly arm covers other pixels (IoU {iou:.2f})"
+        both = mask_low & mask_detailed
+        assert np.median(np.abs(depth_low[both] - depth_detailed[both])) < 0.01
+
+
+def test_unknown_robot_meshes_is_refused():
+    with pytest.raises(ValueError, match="robot_visual_meshes"):
+        SimConfig(robot_visual_meshes="fancy")

@@ -8,6 +8,7 @@ from click.testing import CliRunner
 
 from peract_cli.main import cli
 from peract_data.errors import ArtifactError
+from peract_data.parallel import SpawnPool
 from stages.evaluate import (AgentPolicy, EvalConfig, episode_seeds, run_episode, evaluate_test_split,
                              validate_run)
 from stages.train import TrainConfig, train
@@ -128,6 +129,26 @@ def test_workers_get_the_goal_features_and_give_the_same_episodes(run):
     one = evaluate_checkpoint(ckpt, EvalConfig(split="val", episodes=2, max_steps=2, workers=1), progress=False)
     two = evaluate_checkpoint(ckpt, EvalConfig(split="val", episodes=2, max_steps=2, workers=2), progress=False)
     assert one["per_episode"] == two["per_episode"] and len(two["per_episode"]) == 2
+    with SpawnPool(2) as pool:                              # kept across calls, as the pipeline does
+        no_lang = evaluate_checkpoint(ckpt, EvalConfig(split="val", episodes=2, max_steps=2, workers=2,
+                                                       no_language=True), progress=False, pool=pool)
+        processes = pool._pool
+        pooled = evaluate_checkpoint(ckpt, EvalConfig(split="val", episodes=2, max_steps=2, workers=2),
+                                     progress=False, pool=pool)
+        assert pool._pool is processes
+    assert pooled["per_episode"] == one["per_episode"]      # the worker's no-language policy was replaced
+    assert no_lang["config"]["no_language"] and not pooled["config"]["no_language"]
+
+
+def test_evaluation_draws_the_robot_as_the_training_demos_did(run):
+    from stages.evaluate import sim_config_of
+
+    contract = AgentPolicy(run / "checkpoints/last").contract
+    assert contract["robot_visual_meshes"] == "collision"       # from the demos, through the voxels
+    assert sim_config_of(contract).robot_visual_meshes == "collision"
+    assert sim_config_of(contract).image_size == contract["image_size"] == 32
+    older = {k: v for k, v in contract.items() if k != "robot_visual_meshes"}
+    assert sim_config_of(older).robot_visual_meshes == "visual"  # trained before the low-poly robot
 
 
 def test_no_language_changes_the_inputs(run):

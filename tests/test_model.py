@@ -288,3 +288,43 @@ def test_agent_act_continuous(model):
     assert res["position"].shape == (2, 3) and res["quaternion"].shape == (2, 4)
     with pytest.raises(ValueError, match="does not match"):
         agent.act_continuous(v, p, l, m, space=actions.ActionSpace(voxel_size=100))
+
+
+@pytest.mark.parametrize("memory_format", [torch.contiguous_format, torch.channels_last_3d])
+@pytest.mark.parametrize("scale", [2, 4, 5])
+def test_upsample_trilinear_equals_interpolate(memory_format, scale):
+    from peract_model.perceiver import upsample_trilinear
+
+    torch.manual_seed(0)
+    u = torch.randn(2, 5, 4, 4, 4).contiguous(memory_format=memory_format).requires_grad_(True)
+    out = upsample_trilinear(u, scale)
+    ref = torch.nn.functional.interpolate(u, scale_factor=scale, mode="trilinear", align_corners=False)
+    torch.testing.assert_close(out, ref, atol=1e-6, rtol=1e-6)
+    assert out.is_contiguous(memory_format=memory_format)
+    g = torch.randn_like(ref)
+    mine, = torch.autograd.grad(out, u, g)
+    theirs, = torch.autograd.grad(ref, u, g)
+    torch.testing.assert_close(mine, theirs, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="cubic"):
+        upsample_trilinear(torch.zeros(1, 1, 2, 3, 3), scale)
+
+
+def test_concat_conv_equals_conv_of_the_concatenation():
+    from peract_model.perceiver import ConcatConv3d
+
+    torch.manual_seed(0)
+    conv = ConcatConv3d(7, 4, 3)
+    assert set(conv.state_dict()) == {"weight", "bias"} and conv.weight.shape == (4, 7, 3, 3, 3)
+    a = torch.randn(2, 3, 6, 6, 6, requires_grad=True)
+    b = torch.randn(2, 4, 6, 6, 6, requires_grad=True)
+    out = conv(a, b)
+    ref = torch.nn.functional.conv3d(torch.cat([a, b], 1), conv.weight, conv.bias, padding=1)
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+    g = torch.randn_like(out)
+    mine = torch.autograd.grad(out, (a, b, conv.weight, conv.bias), g)
+    theirs = torch.autograd.grad(ref, (a, b, conv.weight, conv.bias), g)
+    for x, y in zip(mine, theirs):
+        torch.testing.assert_close(x, y, atol=1e-4, rtol=1e-4)
+    assert not torch.allclose(out, conv(b[:, :3], torch.cat([a, b[:, 3:]], 1)))  # the order of the parts matters
+    with pytest.raises(ValueError, match="channels"):
+        conv(a, a)

@@ -65,6 +65,10 @@ def test_manifest_and_layout(inputs, voxels):
     assert m["kind"] == "voxels"
     assert m["inputs"] == {"demos": read_manifest(demos)["content_id"], "keyframes": read_manifest(kf)["content_id"]}
     assert m["config"]["scene_bounds"] == list(SCENE_BOUNDS) and m["config"]["voxel_size"] == V
+    # how the demos drew the robot travels on, so that evaluation can draw it the same way
+    assert read_manifest(demos)["config"]["sim"]["robot_visual_meshes"] == "collision"
+    assert m["config"]["robot_visual_meshes"] == "collision"
+    assert open_group(out / "shards.zarr").attrs["robot_visual_meshes"] == "collision"
     ks = open_keyframes(kf)
     S = len(ks.samples["episode"])
     s = m["summary"]

@@ -14,21 +14,14 @@ Quaternions are xyzw (PyBullet's order) throughout.
 """
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pinocchio as pin
+
+from peract_data.sim.urdf import panda_urdf_path
 
 ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 TOOL_FRAME = "panda_grasptarget"
 FINGER_HOLD = 0.04  # metres; irrelevant to the tool frame, any value in [0, 0.04] would do
-
-
-def panda_urdf_path() -> str:
-    """Path of ``franka_panda/panda.urdf`` shipped inside ``pybullet_data``."""
-    import pybullet_data
-
-    return os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
 
 
 def joint_distance(a: np.ndarray, b: np.ndarray) -> float:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import tempfile
 from dataclasses import dataclass, field
 
@@ -110,7 +111,12 @@ def urdf_text(name: str, links: list[Link], joints: list[Joint]) -> str:
 
 def write_urdf(name: str, links: list[Link], joints: list[Joint], directory: str | None = None) -> str:
     """Write the URDF under a content-addressed name (so identical objects share one file)."""
-    text = urdf_text(name, links, joints)
+    return write_urdf_text(name, urdf_text(name, links, joints), directory)
+
+
+def write_urdf_text(name: str, text: str, directory: str | None = None) -> str:
+    """Write ``text`` to ``<directory>/<name>-<sha256 prefix>.urdf`` unless it is there already; the
+    rename makes the write atomic, so processes that race on the same file all see a complete one."""
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
     directory = directory or os.path.join(tempfile.gettempdir(), "peract_urdf")
     os.makedirs(directory, exist_ok=True)
@@ -121,3 +127,28 @@ def write_urdf(name: str, links: list[Link], joints: list[Joint], directory: str
             f.write(text)
         os.replace(tmp, path)
     return path
+
+
+def panda_urdf_path() -> str:
+    """Path of ``franka_panda/panda.urdf`` shipped inside ``pybullet_data``."""
+    import pybullet_data
+
+    return os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
+
+
+def low_poly_panda_urdf(panda_urdf: str) -> str:
+    """PyBullet's Panda with its collision meshes drawn in place of the visual ones.
+
+    The visual meshes have ~101k triangles, the collision ones ~3.5k; TinyRenderer's cost is mostly
+    the robot's triangles, so the four 128^2 cameras render ~3.7x faster (0.21 s -> 0.056 s). Links,
+    joints, inertias and collision geometry are unchanged: only what the cameras see differs (a
+    smoother, untextured white arm)."""
+    with open(panda_urdf) as f:
+        text = f.read()
+    mesh_dir = os.path.join(os.path.dirname(os.path.abspath(panda_urdf)), "meshes", "collision")
+    # Absolute paths: the written file lives in a temporary folder, not beside the meshes.
+    text, n = re.subn(r"package://meshes/(?:visual|collision)/(\w+)\.obj",
+                      lambda m: os.path.join(mesh_dir, f"{m.group(1)}.obj"), text)
+    if n == 0:
+        raise ValueError(f"{panda_urdf} has no package://meshes/ mesh to replace")
+    return write_urdf_text("panda_low_poly", text)

@@ -15,6 +15,8 @@ import numpy as np
 import pybullet as p
 import pybullet_data
 
+from peract_data.sim.urdf import low_poly_panda_urdf, panda_urdf_path
+
 # The 1 m^3 workspace box in the world (= robot base) frame: x, y, z min then x, y, z max, metres.
 # It covers the table top in front of the robot from 15 cm below its surface (so that the ±12.5 cm
 # z augmentation keeps the table in the grid; RLBench's bounds also leave ~15 cm), up to 85 cm
@@ -28,6 +30,7 @@ HAND_LINK = 8
 TOOL_LINK = 11  # panda_grasptarget: the point between the fingertips' pads
 ARM_FORCES = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 FINGER_OPEN = 0.04
+ROBOT_VISUAL_MESHES = ("collision", "visual")
 # A ready pose with the gripper pointing down above the table.
 HOME_JOINTS = (0.0, -0.35, 0.0, -2.3, 0.0, 1.95, 0.785)
 
@@ -56,6 +59,15 @@ class SimConfig:
     """Weld a grasped object to the hand with a fixed constraint. Off: grasps hold by friction alone."""
     lateral_friction: float = 1.0
     """Friction of the fingers and of task objects unless a task says otherwise."""
+    robot_visual_meshes: str = "collision"
+    """What the cameras see of the Panda: ``"collision"`` draws its low-poly collision meshes (3.7x
+    faster rendering, which dominates generation and a third of an evaluation step), ``"visual"``
+    the detailed meshes of ``pybullet_data``. Physics is the same either way."""
+
+    def __post_init__(self):
+        if self.robot_visual_meshes not in ROBOT_VISUAL_MESHES:
+            raise ValueError(f"robot_visual_meshes must be one of {ROBOT_VISUAL_MESHES}, "
+                             f"got {self.robot_visual_meshes!r}")
 
 
 @dataclass
@@ -95,7 +107,9 @@ class World:
 
     def _build_robot(self) -> None:
         c = self.client
-        self.robot = p.loadURDF("franka_panda/panda.urdf", basePosition=(0, 0, 0), useFixedBase=True,
+        visual = self.config.robot_visual_meshes == "visual"
+        urdf = panda_urdf_path() if visual else low_poly_panda_urdf(panda_urdf_path())
+        self.robot = p.loadURDF(urdf, basePosition=(0, 0, 0), useFixedBase=True,
                                 flags=p.URDF_USE_SELF_COLLISION * 0, physicsClientId=c)
         # PyBullet ignores <mimic>: a gear constraint makes the two fingers one parallel gripper.
         gear = p.createConstraint(self.robot, FINGER_JOINTS[0], self.robot, FINGER_JOINTS[1], p.JOINT_GEAR,
