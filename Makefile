@@ -36,6 +36,7 @@ bench: $(STAMP)
 	$(WITH_TCMALLOC) $(PY) bench/voxelize.py
 	$(WITH_TCMALLOC) $(PY) bench/train_step.py
 	$(WITH_TCMALLOC) $(PY) bench/translation_head.py
+	$(WITH_TCMALLOC) $(PY) bench/decoder.py
 
 clean:
 	rm -rf $(VENV) runs

@@ -204,7 +204,9 @@ def run_split(spec: dict) -> dict:
     groups = {
         "voxel_encoder": ["voxel_encoder"], "patchify": ["patchify"],
         "perceiver": ["encoder_cross", "layers", "decoder_cross"],
-        "decoder_patch": ["up_conv"], "decoder_full_res": ["full_conv", "fuse", "trans_head"],
+        # a kernel-1 post-upsampling conv runs on the patch grid (peract_model/perceiver.py)
+        "decoder_patch": ["up_conv"] + (["full_conv"] if cfg.decoder_kernel == 1 else []),
+        "decoder_full_res": (["full_conv"] if cfg.decoder_kernel > 1 else []) + ["fuse", "trans_head"],
         "heads": ["head_mlp", "rot_head", "grip_head", "collide_head"],
     }
     fwd = {k: 0.0 for k in groups}

@@ -17,7 +17,7 @@ Data flow (``C = voxel_channels`` = 64, ``P = patch_size`` = 5, ``G = voxel_size
     decoder                                                                                    |
         patch features (B, D, G, G, G) --conv (decoder_patch_kernel) + ReLU--> (B, C, G, G, G) |
         --trilinear upsampling x P--> (B, C, N, N, N)                                          |
-        --conv (decoder_kernel, full resolution) + ReLU--> u0 (B, C, N, N, N)                  |
+        --conv (decoder_kernel, full resolution; kernel 1: before the upsampling) + ReLU--> u0 |
         concat [d0, u0] (B, 2C, N, N, N) <---------------------------------------------------+
         --conv (fuse_kernel) + ReLU--> u (B, C, N, N, N)  = per-voxel features
 
@@ -54,7 +54,10 @@ Deviations from the reference implementation (peract ``perceiver_lang_io.py``), 
 * The decoder's full-resolution convolution kernel is configurable (``decoder_kernel``): the
   reference uses a kernel-5 conv after the upsampling and kernel-3 convs for the fusion and the
   translation head; at 100^3 those two dense full-resolution convs are ~87 % of its compute. The
-  paper's text says 1x1x1 for the fusion and the translation head. See ``presets.py``.
+  paper's text says 1x1x1 for the fusion and the translation head. See ``presets.py``. With
+  ``decoder_kernel=1`` that conv runs before the upsampling, on the patch grid: a 1x1x1 conv only
+  mixes channels and the trilinear weights of every output voxel sum to 1, so conv and upsampling
+  commute (the same function, P^3 = 64x fewer multiply-adds for the ``cpu`` preset).
 """
 from __future__ import annotations
 
@@ -474,6 +477,10 @@ class PerceiverActor(nn.Module):
         # decoder
         self.up_conv = _conv(d, c, cfg.decoder_patch_kernel)
         self.full_conv = _conv(c, c, cfg.decoder_kernel) if cfg.decoder_kernel > 0 else None
+        # A kernel-1 post-upsampling conv commutes with the upsampling (module docstring): run it on
+        # the patch grid. False runs it at full resolution as the reference does (same function;
+        # the tests and bench/decoder.py compare the two).
+        self.conv_before_upsample = cfg.decoder_kernel == 1
         self.fuse = ConcatConv3d(2 * c, c, cfg.fuse_kernel)
         self.trans_head = SingleOutputConv3d(c, cfg.trans_kernel)
 
@@ -567,9 +574,12 @@ class PerceiverActor(nn.Module):
         # --- decoder -------------------------------------------------------------------------
         pf = out_tok.view(b, g, g, g, -1).permute(0, 4, 1, 2, 3).contiguous(memory_format=fmt)
         u = F.relu(self.up_conv(pf))                                   # (B, C, G, G, G)
-        u = upsample_trilinear(u, cfg.patch_size)                      # (B, C, N, N, N)
-        if self.full_conv is not None:
-            u = F.relu(self.full_conv(u))                              # (B, C, N, N, N)
+        if self.conv_before_upsample:
+            u = F.relu(upsample_trilinear(self.full_conv(u), cfg.patch_size))  # = conv of the upsampled u
+        else:
+            u = upsample_trilinear(u, cfg.patch_size)                  # (B, C, N, N, N)
+            if self.full_conv is not None:
+                u = F.relu(self.full_conv(u))                          # (B, C, N, N, N)
         u = F.relu(self.fuse(d0, u.to(d0.dtype)))                       # conv of cat([d0, u]): (B, C, N, N, N)
 
         # --- heads ---------------------------------------------------------------------------
@@ -618,8 +628,9 @@ def estimate_macs(cfg: PerceiverConfig, lang_len: int | None = None) -> dict[str
     out). Backward costs about twice the forward for every component, so the split carries over.
 
     Keys: ``voxel_encoder``, ``patchify``, ``perceiver`` (all attention + MLPs), ``decoder_patch``
-    (conv on the patch grid), ``decoder_full_res`` (the dense full-resolution convs: post-upsampling
-    conv + fusion conv + translation head), ``heads``, ``total``.
+    (convs on the patch grid, the kernel-1 post-upsampling conv among them), ``decoder_full_res``
+    (the dense full-resolution convs: post-upsampling conv when its kernel is > 1 + fusion conv +
+    translation head), ``heads``, ``total``.
     """
     cfg.validate()
     c, d, n3, p3 = cfg.voxel_channels, cfg.token_dim, cfg.voxel_size ** 3, cfg.num_patches
@@ -637,8 +648,10 @@ def estimate_macs(cfg: PerceiverConfig, lang_len: int | None = None) -> dict[str
                  + cfg.num_layers * (attn(nl, nl, dl, dl, cfg.num_heads, cfg.head_dim) + ff(nl, dl))
                  + attn(p3, nl, d, dl, cfg.cross_heads, cfg.cross_head_dim) + ff(p3, d)
                  + lang * cfg.lang_dim * d)
-    full = (n3 * c * c * cfg.decoder_kernel ** 3 if cfg.decoder_kernel else 0) \
-        + n3 * 2 * c * c * cfg.fuse_kernel ** 3 + n3 * c * cfg.trans_kernel ** 3
+    # a kernel-1 post-upsampling conv runs on the patch grid (see the module docstring)
+    post_up = (p3 if cfg.decoder_kernel == 1 else n3) * c * c * cfg.decoder_kernel ** 3
+    full = (post_up if cfg.decoder_kernel > 1 else 0) + n3 * 2 * c * c * cfg.fuse_kernel ** 3 \
+        + n3 * c * cfg.trans_kernel ** 3
     pool = head_pool_dim(cfg)
     hid = cfg.head_hidden or pool
     heads = (pool * cfg.head_hidden if cfg.head_hidden else 0) + \
@@ -647,7 +660,7 @@ def estimate_macs(cfg: PerceiverConfig, lang_len: int | None = None) -> dict[str
         "voxel_encoder": n3 * cfg.in_channels * c,
         "patchify": p3 * c * c * cfg.patch_size ** 3,
         "perceiver": perceiver,
-        "decoder_patch": p3 * d * c * cfg.decoder_patch_kernel ** 3,
+        "decoder_patch": p3 * d * c * cfg.decoder_patch_kernel ** 3 + (post_up if cfg.decoder_kernel == 1 else 0),
         "decoder_full_res": full,
         "heads": heads,
     }

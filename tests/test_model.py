@@ -328,3 +328,24 @@ def test_concat_conv_equals_conv_of_the_concatenation():
     assert not torch.allclose(out, conv(b[:, :3], torch.cat([a, b[:, 3:]], 1)))  # the order of the parts matters
     with pytest.raises(ValueError, match="channels"):
         conv(a, a)
+
+
+def test_kernel_one_conv_before_the_upsampling_is_the_same_function():
+    torch.manual_seed(0)
+    cfg = SMOKE.replace(decoder_kernel=1)
+    model = PerceiverActor(cfg).eval()
+    assert model.conv_before_upsample
+    inputs = _batch(cfg, 2)
+    with torch.no_grad():
+        early = model(*inputs)
+        model.conv_before_upsample = False                     # the reference's order
+        late = model(*inputs)
+        model.full_conv.bias.add_(1.0)                         # the bias commutes too
+        late_b = model(*inputs)
+        model.conv_before_upsample = True
+        early_b = model(*inputs)
+    for k in early:
+        torch.testing.assert_close(early[k], late[k], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(early_b[k], late_b[k], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(early["trans"], early_b["trans"])
+    assert not PerceiverActor(SMOKE.replace(decoder_kernel=3)).conv_before_upsample
