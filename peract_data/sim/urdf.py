@@ -140,7 +140,7 @@ def low_poly_panda_urdf(panda_urdf: str) -> str:
     """PyBullet's Panda with its collision meshes drawn in place of the visual ones.
 
     The visual meshes have ~101k triangles, the collision ones ~3.5k; TinyRenderer's cost is mostly
-    the robot's triangles, so the four 128^2 cameras render ~3.7x faster (0.21 s -> 0.056 s). Links,
+    the robot's triangles, so the four 128^2 cameras render ~5x faster (0.24 s -> 0.047 s a frame, ``bench/generate.py``). Links,
     joints, inertias and collision geometry are unchanged: only what the cameras see differs (a
     smoother, untextured white arm)."""
     with open(panda_urdf) as f:

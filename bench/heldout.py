@@ -1,0 +1,108 @@
+"""Held-out keyframe accuracy of trained runs, per task: a lower-variance look at a policy than 10
+closed-loop episodes a task (a script, not a timed test).
+
+    python bench/heldout.py runs/final/run runs/r3/run --demos 8
+
+For every run it evaluates each checkpoint on the keyframes (the paper's heuristic, no demo
+augmentation) of ``--demos`` new demos per task from the *val* seed range, rendered the way the
+run's training demos were (data contract ``robot_visual_meshes``) and voxelized like its training
+voxels: translation within one voxel, all three rotation bins exact, gripper state. The held-out
+artifacts are made once per rendering under ``--out`` and reused.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def _record(task: str, seed: int, image_size: int, meshes: str):
+    from peract_data.sim.recorder import record_demo
+    from peract_data.sim.world import SimConfig
+
+    return record_demo(task, seed, image_size, sim_config=SimConfig(image_size=image_size, robot_visual_meshes=meshes))
+
+
+def record_collision(task: str, seed: int, image_size: int):
+    return _record(task, seed, image_size, "collision")
+
+
+def record_visual(task: str, seed: int, image_size: int):
+    return _record(task, seed, image_size, "visual")
+
+
+def heldout_voxels(out: Path, contract: dict, demos: int, workers: int) -> Path:
+    from stages.generate import GenerateConfig, generate_demos
+    from stages.keyframe import KeyframeStageConfig, extract_keyframes
+    from stages.voxelize import VoxelizeConfig, voxelize_demos
+
+    meshes = contract.get("robot_visual_meshes", "visual")
+    folder = out / f"{meshes}-{contract['voxel_size']}-{contract['language_encoder']}-{demos}"
+    if not (folder / "voxels").exists():
+        generate_demos(GenerateConfig(tasks=tuple(contract["tasks"]), episodes=demos, split="val", workers=workers,
+                                      image_size=int(contract["image_size"])),
+                       folder / "demos", recorder=f"heldout:record_{meshes}", resume=True, progress=False)
+        extract_keyframes(folder / "demos", folder / "keyframes", KeyframeStageConfig(every_n=0), overwrite=True)
+        voxelize_demos(folder / "demos", folder / "keyframes", folder / "voxels",
+                       VoxelizeConfig(voxel_size=int(contract["voxel_size"]), language_encoder=contract["language_encoder"],
+                                      episode_length=int(contract.get("episode_length", 25)), workers=workers), overwrite=True)
+    return folder / "voxels"
+
+
+def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[str, dict]:
+    from peract_data.dataset import VoxelShards
+    from peract_model.checkpoint import load_model
+
+    model, _ = load_model(checkpoint)
+    model.eval()
+    ds = VoxelShards(voxels)
+    n = int(ds.attrs["voxel_size"])
+    out = {}
+    for t, task in enumerate(ds.attrs["tasks"]):
+        idx = np.flatnonzero(ds.columns["task"] == t)
+        hits = {"trans_1vox": 0, "rot_exact": 0, "grip": 0}
+        for start in range(0, len(idx), batch):
+            b = ds.batch(idx[start:start + batch])
+            with torch.no_grad():
+                q = model(b["voxels"], b["proprio"], b["lang_tokens"], b["lang_mask"])
+            flat = q["trans"][:, 0].flatten(1).argmax(1)
+            pred = torch.stack([flat // (n * n), flat // n % n, flat % n], 1)
+            hits["trans_1vox"] += int(((pred - b["translation"]).abs().amax(1) <= 1).sum())
+            hits["rot_exact"] += int((q["rot"].argmax(-1) == b["rotation"]).all(1).sum())
+            hits["grip"] += int((q["grip"].argmax(-1) == b["gripper_open"]).sum())
+        out[task] = {k: v / len(idx) for k, v in hits.items()} | {"keyframes": int(len(idx))}
+    return out
+
+
+def main() -> None:
+    from peract_model.checkpoint import read_checkpoint_meta
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", help="RUN folders (each with checkpoints/)")
+    ap.add_argument("--demos", type=int, default=8, help="held-out demos per task")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default="runs/heldout")
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    print(f"{'run':24s} {'step':>5}  task: translation within 1 voxel / rotation exact / gripper (keyframes)")
+    for run in map(Path, args.runs):
+        for ckpt in sorted((run / "checkpoints").glob("step-*")):
+            contract = read_checkpoint_meta(ckpt)["data_contract"]
+            voxels = heldout_voxels(Path(args.out), contract, args.demos, args.workers)
+            acc = per_task_accuracy(ckpt, voxels)
+            cells = "  ".join(f"{t[:12]} {a['trans_1vox']:.2f}/{a['rot_exact']:.2f}/{a['grip']:.2f} ({a['keyframes']})"
+                              for t, a in acc.items())
+            mean = np.mean([a["trans_1vox"] for a in acc.values()])
+            print(f"{str(run):24s} {int(ckpt.name.split('-')[1]):5d}  {cells}  mean translation {mean:.2f}")
+            print(json.dumps({"run": str(run), "checkpoint": ckpt.name, "per_task": acc}), file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
