@@ -6,8 +6,11 @@ closed-loop episodes a task (a script, not a timed test).
 For every run it evaluates each checkpoint on the keyframes (the paper's heuristic, no demo
 augmentation) of ``--demos`` new demos per task from the *val* seed range, rendered the way the
 run's training demos were (data contract ``robot_visual_meshes``) and voxelized like its training
-voxels: translation within one voxel, all three rotation bins exact, gripper state. The held-out
-artifacts are made once per rendering under ``--out`` and reused.
+voxels: translation within one voxel, all three rotation bins exact, gripper state; and the
+translation again with the goal's features zeroed (as ``--no-language``) and with the goal of
+another variation of the same task, to see whether the model reads the goal at all and whether it
+reads more of it than the task. The held-out artifacts are made once per rendering under ``--out``
+and reused.
 """
 from __future__ import annotations
 
@@ -56,6 +59,11 @@ def heldout_voxels(out: Path, contract: dict, demos: int, workers: int) -> Path:
     return folder / "voxels"
 
 
+def _other_goal(lang_index: np.ndarray, task_goals: np.ndarray) -> np.ndarray:
+    """For each sample's goal, the next goal of its task (another variation), cyclically."""
+    return task_goals[(np.searchsorted(task_goals, lang_index) + 1) % len(task_goals)]
+
+
 def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[str, dict]:
     from peract_data.dataset import VoxelShards
     from peract_model.checkpoint import load_model
@@ -67,17 +75,24 @@ def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[st
     out = {}
     for t, task in enumerate(ds.attrs["tasks"]):
         idx = np.flatnonzero(ds.columns["task"] == t)
-        hits = {"trans_1vox": 0, "rot_exact": 0, "grip": 0}
+        task_goals = np.unique(ds.columns["lang_index"][idx])
+        hits = {"trans_1vox": 0, "rot_exact": 0, "grip": 0, "trans_1vox_no_goal": 0, "trans_1vox_other_goal": 0}
         for start in range(0, len(idx), batch):
             b = ds.batch(idx[start:start + batch])
-            with torch.no_grad():
-                q = model(b["voxels"], b["proprio"], b["lang_tokens"], b["lang_mask"])
-            flat = q["trans"][:, 0].flatten(1).argmax(1)
-            pred = torch.stack([flat // (n * n), flat // n % n, flat % n], 1)
-            hits["trans_1vox"] += int(((pred - b["translation"]).abs().amax(1) <= 1).sum())
-            hits["rot_exact"] += int((q["rot"].argmax(-1) == b["rotation"]).all(1).sum())
-            hits["grip"] += int((q["grip"].argmax(-1) == b["gripper_open"]).sum())
-        out[task] = {k: v / len(idx) for k, v in hits.items()} | {"keyframes": int(len(idx))}
+            other = torch.from_numpy(_other_goal(b["lang_index"].numpy(), task_goals))
+            none_tokens, none_mask = torch.zeros_like(b["lang_tokens"]), torch.zeros_like(b["lang_mask"])
+            none_mask[:, 0] = True                            # as training and evaluation with --no-language
+            for key, tokens, mask in (("", b["lang_tokens"], b["lang_mask"]), ("_no_goal", none_tokens, none_mask),
+                                      ("_other_goal", ds.lang_tokens[other], ds.lang_mask[other])):
+                with torch.no_grad():
+                    q = model(b["voxels"], b["proprio"], tokens, mask)
+                flat = q["trans"][:, 0].flatten(1).argmax(1)
+                pred = torch.stack([flat // (n * n), flat // n % n, flat % n], 1)
+                hits["trans_1vox" + key] += int(((pred - b["translation"]).abs().amax(1) <= 1).sum())
+                if not key:
+                    hits["rot_exact"] += int((q["rot"].argmax(-1) == b["rotation"]).all(1).sum())
+                    hits["grip"] += int((q["grip"].argmax(-1) == b["gripper_open"]).sum())
+        out[task] = {k: v / len(idx) for k, v in hits.items()} | {"keyframes": int(len(idx)), "goals": int(len(task_goals))}
     return out
 
 
@@ -91,13 +106,15 @@ def main() -> None:
     ap.add_argument("--out", default="runs/heldout")
     args = ap.parse_args()
     torch.set_num_threads(2)
-    print(f"{'run':24s} {'step':>5}  task: translation within 1 voxel / rotation exact / gripper (keyframes)")
+    print(f"{'run':24s} {'step':>5}  task: translation within 1 voxel / rotation exact / gripper (keyframes); "
+          f"translation with no goal / another variation's goal")
     for run in map(Path, args.runs):
         for ckpt in sorted((run / "checkpoints").glob("step-*")):
             contract = read_checkpoint_meta(ckpt)["data_contract"]
             voxels = heldout_voxels(Path(args.out), contract, args.demos, args.workers)
             acc = per_task_accuracy(ckpt, voxels)
-            cells = "  ".join(f"{t[:12]} {a['trans_1vox']:.2f}/{a['rot_exact']:.2f}/{a['grip']:.2f} ({a['keyframes']})"
+            cells = "  ".join(f"{t[:12]} {a['trans_1vox']:.2f}/{a['rot_exact']:.2f}/{a['grip']:.2f} ({a['keyframes']}); "
+                              f"{a['trans_1vox_no_goal']:.2f}/{a['trans_1vox_other_goal']:.2f}"
                               for t, a in acc.items())
             mean = np.mean([a["trans_1vox"] for a in acc.values()])
             print(f"{str(run):24s} {int(ckpt.name.split('-')[1]):5d}  {cells}  mean translation {mean:.2f}")
