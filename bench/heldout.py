@@ -42,11 +42,12 @@ def record_visual(task: str, seed: int, image_size: int):
 
 
 def heldout_voxels(out: Path, contract: dict, demos: int, workers: int) -> Path:
+    from stages.evaluate import sim_config_of
     from stages.generate import GenerateConfig, generate_demos
     from stages.keyframe import KeyframeStageConfig, extract_keyframes
     from stages.voxelize import VoxelizeConfig, voxelize_demos
 
-    meshes = contract.get("robot_visual_meshes", "visual")
+    meshes = sim_config_of(contract).robot_visual_meshes
     folder = out / f"{meshes}-{contract['voxel_size']}-{contract['language_encoder']}-{demos}"
     if not (folder / "voxels").exists():
         generate_demos(GenerateConfig(tasks=tuple(contract["tasks"]), episodes=demos, split="val", workers=workers,

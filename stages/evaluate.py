@@ -156,10 +156,10 @@ def sim_config_of(contract: dict):
     """The simulator settings under which a checkpoint sees what its training demos showed: their
     image size and their way of drawing the robot (a contract without ``robot_visual_meshes``
     predates the low-poly robot: its demos drew the detailed meshes)."""
-    from peract_data.sim.world import SimConfig
+    from peract_data.sim.world import LEGACY_ROBOT_VISUAL_MESHES, SimConfig
 
     return SimConfig(image_size=int(contract.get("image_size", 128)),
-                     robot_visual_meshes=contract.get("robot_visual_meshes", "visual"))
+                     robot_visual_meshes=contract.get("robot_visual_meshes", LEGACY_ROBOT_VISUAL_MESHES))
 
 
 def run_episode(policy: AgentPolicy, task: str, episode: int, seed: int, config: EvalConfig,
@@ -234,19 +234,17 @@ def _episode_job(job: dict) -> dict:
 def encode_goals(jobs: list[dict], encoder_name: str) -> None:
     """Adds each job's goal and its language features (tokens, mask), encoded once here for all
     jobs, so that worker processes need not load the encoder."""
-    from peract_data.language import get_encoder
+    from peract_data.language import encode_unique, get_encoder
     from peract_data.sim.recorder import make_task, variation_for_seed
 
+    if not jobs:
+        return
     for j in jobs:
         task = make_task(j["task"])
         j["goal"] = task.goal(variation_for_seed(type(task), j["seed"])[0])
-    goals = sorted({j["goal"] for j in jobs})
-    if not goals:
-        return
-    tokens, mask, _ = get_encoder(encoder_name).encode(goals)
-    features = {g: (np.asarray(tokens[i:i + 1], np.float32), np.asarray(mask[i:i + 1], bool)) for i, g in enumerate(goals)}
-    for j in jobs:
-        j["goal_features"] = features[j["goal"]]
+    _, tokens, mask, _, index = encode_unique([j["goal"] for j in jobs], get_encoder(encoder_name))
+    for j, i in zip(jobs, index):
+        j["goal_features"] = (np.asarray(tokens[i:i + 1], np.float32), np.asarray(mask[i:i + 1], bool))
 
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, progress: bool = True,

@@ -101,13 +101,15 @@ def cpu_has_native_bf16() -> bool:
 
 
 def data_contract(shards) -> dict:
+    from peract_data.sim.world import LEGACY_ROBOT_VISUAL_MESHES
+
     a = shards.attrs
     return {"voxel_size": int(a["voxel_size"]), "scene_bounds": [float(b) for b in a["scene_bounds"]],
             "rotation_bins": int(a.get("rotation_bins", 72)),
             "rotation_convention": a.get("rotation_convention", LEGACY_ROTATION_CONVENTION),
             "cameras": list(a.get("cameras", [])),
             "image_size": int(a.get("image_size", 128)), "episode_length": int(a.get("episode_length", 25)),
-            "robot_visual_meshes": a.get("robot_visual_meshes", "visual"),
+            "robot_visual_meshes": a.get("robot_visual_meshes", LEGACY_ROBOT_VISUAL_MESHES),
             "language_encoder": a["language_encoder"], "language_dim": int(a["language_dim"]),
             "tasks": list(a["tasks"])}
 

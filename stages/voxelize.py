@@ -47,7 +47,7 @@ from peract_data.actions import ROTATION_CONVENTION
 from peract_data.augmentation import AugmentConfig
 from peract_data.errors import ArtifactError
 from peract_data.parallel import imap_spawn
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.sim.world import LEGACY_ROBOT_VISUAL_MESHES, SCENE_BOUNDS
 from peract_data.storage import (
     atomic_artifact, check_output, code_version, create_array, disk_bytes, make_manifest, open_group,
     read_manifest, verify_store, write_manifest,
@@ -406,7 +406,7 @@ def _results(jobs: list[dict], config: VoxelizeConfig, progress: bool) -> Iterab
 def robot_visual_meshes_of(demos_manifest: dict) -> str:
     """How the demos' cameras drew the robot (``SimConfig.robot_visual_meshes``): evaluation must
     render it the same way. Demos made before the field existed drew the detailed meshes."""
-    return demos_manifest["config"].get("sim", {}).get("robot_visual_meshes", "visual")
+    return demos_manifest["config"].get("sim", {}).get("robot_visual_meshes", LEGACY_ROBOT_VISUAL_MESHES)
 
 
 def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: str | os.PathLike,

@@ -31,6 +31,8 @@ TOOL_LINK = 11  # panda_grasptarget: the point between the fingertips' pads
 ARM_FORCES = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 FINGER_OPEN = 0.04
 ROBOT_VISUAL_MESHES = ("collision", "visual")
+# What demos, voxels and checkpoints made before ``SimConfig.robot_visual_meshes`` existed were drawn with.
+LEGACY_ROBOT_VISUAL_MESHES = "visual"
 # A ready pose with the gripper pointing down above the table.
 HOME_JOINTS = (0.0, -0.35, 0.0, -2.3, 0.0, 1.95, 0.785)
 
