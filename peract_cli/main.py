@@ -33,13 +33,15 @@ def cli() -> None:
 @click.option("--max-attempts", "max_attempts", type=int, default=10, show_default=True,
               help="Seeds tried per episode before failing.")
 @click.option("--image-size", "image_size", type=int, default=128, show_default=True, help="Camera image size (pixels).")
+@click.option("--variations", type=click.Choice(["seeded", "balanced"]), default="seeded", show_default=True,
+              help="seeded: each episode's variation from its seed; balanced: every variation, dealt out evenly.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing --out (only once the new one is complete).")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run of the same command.")
 @click.option("--recorder", default=None, hidden=True,
               help="module:function recording one demo (default peract_data.sim.recorder:record_demo).")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
-def generate(tasks, episodes, split, seed, out, workers, shard, max_attempts, image_size, overwrite, resume,
-             recorder, progress) -> None:
+def generate(tasks, episodes, split, seed, out, workers, shard, max_attempts, image_size, variations, overwrite,
+             resume, recorder, progress) -> None:
     """Record oracle demonstrations into a demos artifact."""
     from stages.generate import (  # noqa: PLC0415 - keep `peract --help` fast
         GenerateConfig, format_summary, generate_demos, parse_shard, tasks_from_spec,
@@ -48,7 +50,8 @@ def generate(tasks, episodes, split, seed, out, workers, shard, max_attempts, im
         shard_t = parse_shard(shard)
         task_list = tasks_from_spec(tasks, recorder)
         config = GenerateConfig(tasks=task_list, episodes=episodes, split=split, seed=seed, workers=workers,
-                                shard=shard_t, max_attempts_per_episode=max_attempts, image_size=image_size)
+                                shard=shard_t, max_attempts_per_episode=max_attempts, image_size=image_size,
+                                variations=variations)
         manifest = generate_demos(config, out, overwrite=overwrite, resume=resume, recorder=recorder, progress=progress)
     except ArtifactError as e:
         raise _fail(e) from None
@@ -142,6 +145,10 @@ def keyframe(demos, out, velocity_threshold, refractory_frames, every_n, augment
 @click.option("--augment/--no-augment", default=True, show_default=True, help="On-the-fly SE(3) augmentation.")
 @click.option("--augment-translation", type=float, default=0.125, show_default=True, help="Augmentation: +- metres per axis.")
 @click.option("--augment-yaw", type=float, default=45.0, show_default=True, help="Augmentation: +- degrees of yaw (5-degree steps).")
+@click.option("--trans-label-sigma", type=float, default=0.0, show_default=True,
+              help="Gaussian translation target, std in voxels (0 = one-hot, the paper's).")
+@click.option("--rot-label-sigma", type=float, default=0.0, show_default=True,
+              help="Circular Gaussian rotation target, std in bins (0 = one-hot, the paper's).")
 @click.option("--no-language", is_flag=True, help="Zero the language features (the w/o-language ablation).")
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU: 2x faster where the CPU has native bf16 (AVX512-BF16, AMX), 2x slower elsewhere.")
 @click.option("--threads", type=int, default=0, help="torch threads (0 = torch's default).")
@@ -149,7 +156,8 @@ def keyframe(demos, out, velocity_threshold, refractory_frames, every_n, augment
 @click.option("--overwrite", is_flag=True, help="Discard the run's checkpoints and metrics and start over.")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
 def train_command(shards, out, preset, iterations, batch_size, lr, lr_schedule, checkpoint_every, seed, augment,
-                  augment_translation, augment_yaw, no_language, bf16, threads, resume, overwrite, progress) -> None:
+                  augment_translation, augment_yaw, trans_label_sigma, rot_label_sigma, no_language, bf16, threads,
+                  resume, overwrite, progress) -> None:
     """Train the PerAct agent on a voxels artifact (DDP: launch with torchrun)."""
     from stages.train import TrainConfig, train  # noqa: PLC0415
 
@@ -157,7 +165,9 @@ def train_command(shards, out, preset, iterations, batch_size, lr, lr_schedule, 
         row = train(shards, out, TrainConfig(preset=preset, iterations=iterations, batch_size=batch_size, lr=lr, lr_schedule=lr_schedule,
                                              checkpoint_every=checkpoint_every, seed=seed, augment=augment,
                                              augment_translation=augment_translation,
-                                             augment_yaw_degrees=augment_yaw, no_language=no_language, bf16=bf16, threads=threads),
+                                             augment_yaw_degrees=augment_yaw, trans_label_sigma=trans_label_sigma,
+                                             rot_label_sigma=rot_label_sigma, no_language=no_language, bf16=bf16,
+                                             threads=threads),
                     resume=resume, overwrite=overwrite, progress=progress)
     except ArtifactError as e:
         raise _fail(e) from None

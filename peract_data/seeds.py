@@ -41,6 +41,29 @@ def _check_ranges_disjoint() -> None:
 _check_ranges_disjoint()
 
 
+VARIATION_MODES: tuple[str, ...] = ("seeded", "balanced")
+"""How demos pick their variation: ``seeded`` draws it from the episode's seed (as an evaluation
+episode does), ``balanced`` deals the variations out in shuffled rounds (:func:`balanced_variation`)."""
+
+
+def balanced_variation(num_variations: int, base_seed: int, task: str, episode_index: int) -> int:
+    """The variation of episode ``episode_index`` of ``task`` when variations are dealt out evenly:
+    each round of ``num_variations`` consecutive episodes holds every variation once, in an order
+    shuffled per round from (base seed, task, round). So 10 demos of a 4-variation task hold each
+    variation 2 or 3 times, where 10 seeded draws leave one out 22 % of the time, and 10 demos of a
+    50-variation task hold 10 different ones. Depends on these numbers only (not on shards,
+    workers or retries: a retried episode keeps its variation)."""
+    if num_variations < 1:
+        raise ArtifactError(f"num_variations must be >= 1, got {num_variations}")
+    import zlib
+
+    import numpy as np
+
+    rnd, pos = divmod(int(episode_index), int(num_variations))
+    rng = np.random.default_rng([int(base_seed), zlib.crc32(task.encode()), rnd])
+    return int(rng.permutation(num_variations)[pos])
+
+
 def check_split(split: str) -> None:
     if split not in SPLIT_SEED_RANGES:
         raise ArtifactError(f"unknown split {split!r}; use one of {', '.join(SPLITS)}")

@@ -28,6 +28,7 @@ Logits are cast to float32 before the softmax (safe under bf16 autocast).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -102,17 +103,61 @@ def rotation_loss(rot: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
     return F.cross_entropy(rot.reshape(b * axes, nb), bins.long().reshape(b * axes)) * axes
 
 
+def _gaussian_offsets(sigma: float, dims: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Integer offsets within 2 sigma (Chebyshev box) in ``dims`` dimensions and their unnormalised
+    Gaussian weights ``exp(-|o|^2 / (2 sigma^2))``."""
+    r = max(1, int(math.ceil(2 * sigma)))
+    axis = torch.arange(-r, r + 1)
+    offsets = torch.cartesian_prod(*([axis] * dims)).reshape(-1, dims)
+    return offsets, torch.exp(-(offsets.float() ** 2).sum(-1) / (2 * sigma ** 2))
+
+
+def soft_translation_loss(logits: torch.Tensor, target_flat: torch.Tensor, n: int, sigma: float) -> torch.Tensor:
+    """Cross-entropy of (B, N^3) logits against a Gaussian of std ``sigma`` voxels around each
+    target voxel (truncated at 2 sigma and to the grid, renormalised), mean over the batch.
+    Neighbouring voxels are then near-misses rather than as wrong as the far corner, which gives
+    every step a denser gradient than the one-hot target (the paper's; ``sigma=0``)."""
+    if sigma <= 0:
+        return F.cross_entropy(logits, target_flat)
+    offsets, w = _gaussian_offsets(sigma, 3)
+    offsets, w = offsets.to(logits.device), w.to(logits.device)
+    cells = unflatten_voxel_index(target_flat, n)[:, None, :] + offsets[None]   # (B, K, 3)
+    inside = ((cells >= 0) & (cells < n)).all(-1)
+    w = torch.where(inside, w[None], torch.zeros((), device=logits.device))
+    w = w / w.sum(-1, keepdim=True)
+    logp = logits.log_softmax(-1).gather(1, flat_voxel_index(cells.clamp(0, n - 1), n))
+    return -(w * logp).sum(-1).mean()
+
+
+def soft_rotation_loss(rot: torch.Tensor, bins: torch.Tensor, sigma: float) -> torch.Tensor:
+    """:func:`rotation_loss` against a circular Gaussian of std ``sigma`` bins around each target
+    bin (bin 0 and bin ``bins - 1`` are neighbours): a yaw between two seen in training then sits
+    between their learned peaks instead of being a class of its own (``sigma=0``: one-hot)."""
+    if sigma <= 0:
+        return rotation_loss(rot, bins)
+    rot = rot.float()
+    b, axes, nb = rot.shape
+    d = (torch.arange(nb, device=rot.device)[None, None] - bins.long()[..., None]) % nb
+    d = torch.minimum(d, nb - d).float()
+    target = torch.exp(-d ** 2 / (2 * sigma ** 2))
+    target = target / target.sum(-1, keepdim=True)
+    return -(target * rot.log_softmax(-1)).sum(-1).mean(0).sum()
+
+
 def peract_loss(outputs: dict, targets: dict, weights: LossWeights = LossWeights(),
-                with_metrics: bool = True) -> dict[str, torch.Tensor]:
+                with_metrics: bool = True, trans_sigma: float = 0.0,
+                rot_sigma: float = 0.0) -> dict[str, torch.Tensor]:
     """Total loss, per-head losses and (with ``with_metrics``) detached accuracies.
+    ``trans_sigma`` (voxels) and ``rot_sigma`` (bins) > 0 replace the one-hot translation and
+    rotation targets by Gaussians (:func:`soft_translation_loss`, :func:`soft_rotation_loss`).
 
     Returns ``loss`` (the weighted total, with grad), ``loss_trans``, ``loss_rot``, ``loss_grip``,
     ``loss_collide`` (with grad, unweighted) and the metrics of :func:`metrics`.
     """
     logits, n = _trans_logits(outputs["trans"])
     tflat = _target_flat(targets, n)
-    l_trans = F.cross_entropy(logits, tflat)
-    l_rot = rotation_loss(outputs["rot"], targets["rot_bins"])
+    l_trans = soft_translation_loss(logits, tflat, n, trans_sigma)
+    l_rot = soft_rotation_loss(outputs["rot"], targets["rot_bins"], rot_sigma)
     l_grip = F.cross_entropy(outputs["grip"].float(), targets["grip"].long().reshape(-1))
     l_coll = F.cross_entropy(outputs["collide"].float(), targets["collide"].long().reshape(-1))
     total = weights.trans * l_trans + weights.rot * l_rot + weights.grip * l_grip + weights.collide * l_coll
@@ -171,4 +216,5 @@ def uniform_loss_value(voxel_size: int, rotation_bins: int = 72, grip_classes: i
 
 
 __all__ = ["LossWeights", "peract_loss", "metrics", "translation_loss", "rotation_loss",
+           "soft_translation_loss", "soft_rotation_loss",
            "flat_voxel_index", "unflatten_voxel_index", "uniform_loss_value"]

@@ -2,7 +2,7 @@
 
 Data flow (``C = voxel_channels`` = 64, ``P = patch_size`` = 5, ``G = voxel_size / P``, ``D = 2C``)::
 
-    voxels (B, 10, N, N, N) --1x1x1 conv + ReLU--> d0 (B, C, N, N, N) ------------------ skip --+
+    voxels (B, 10, N, N, N) --1x1x1 conv [FiLM: goal] + ReLU--> d0 (B, C, N, N, N) --- skip --+
         --conv kernel = stride = P + ReLU--> (B, C, G, G, G) -> G^3 tokens of C               |
     proprio (B, 4) --linear + ReLU--> (B, C), tiled over the G^3 patch tokens, concatenated    |
         -> voxel tokens (B, G^3, D) + learned voxel positional embedding                       |
@@ -26,7 +26,8 @@ Data flow (``C = voxel_channels`` = 64, ``P = patch_size`` = 5, ``G = voxel_size
         global: max-pool of u over the grid (C)  [+ max-pool of the patch features (D) when
                 head_pool = "voxel+patch"; + spatial-softmax keypoints of the patch features
                 and of u and the max-pool of d0 when "keypoints"; + max-pool and keypoints of
-                the patch features when "patch-keypoints"] -> (optional MLP of head_hidden, ReLU) ->
+                the patch features when "patch-keypoints"] [+ proprio when head_proprio]
+                -> (optional MLP of head_hidden, ReLU) ->
                 independent linear layers: rotation (3 x rotation_bins), gripper (2), collide (2)
 
 Every block of the transformer is pre-LayerNorm with a residual connection; the MLPs are GEGLU
@@ -34,6 +35,9 @@ Every block of the transformer is pre-LayerNorm with a residual connection; the 
 ``torch.nn.functional.scaled_dot_product_attention`` with a boolean mask (True = attend).
 
 Deviations from the reference implementation (peract ``perceiver_lang_io.py``), all deliberate:
+
+* Optional (``lang_film``, ``head_proprio``; both on in the ``cpu`` preset, off in ``paper``):
+  the goal FiLMs the 1x1x1 voxel encoding, and the proprioception goes to the global heads too.
 
 * Learned positional embeddings for both the voxel tokens and the language tokens (the reference
   added them to the voxel grid only, a bug its author notes in the code).
@@ -142,6 +146,27 @@ class PerceiverConfig:
     head_hidden: int = 256
     """Hidden layer (ReLU) between the pooled features and the three linear heads; 0 = none
     (the paper's text)."""
+    head_proprio: bool = False
+    """Also feed the proprioception straight to the global heads (not in the paper, where it
+    reaches them only through the voxel tokens): the vector itself and the one-hot of the action
+    index it encodes (``time_steps`` classes). Whether to close the gripper at a pre-grasp pose is
+    mostly "open, and the second action", yet with the paper's wiring the gripper head of the
+    ``cpu`` model copied the current gripper state on every open-drawer grasp sample after 1600
+    steps, training samples included, and the policy hovered at the handle. The raw time alone
+    did not fix it: consecutive actions differ by 2 / (time_steps - 1) = 0.083 in it, a signal
+    that small linear weights need many steps to separate; the one-hot separates them at once."""
+    time_steps: int = 25
+    """Actions per episode that the proprio time is normalised by (the data contract's
+    ``episode_length``): time = (1 - t / (time_steps - 1)) * 2 - 1 for action index t."""
+    lang_film: bool = False
+    """Also condition the per-voxel features on the goal (not in the paper): the mean of the valid
+    language token features, through one linear layer, scales and shifts each channel of the 1x1x1
+    voxel encoding before its ReLU (FiLM, Perez et al. 2018; CLIPort fuses language into its
+    decoder features in the same spirit). In the paper's network the goal reaches the voxels only
+    through the latents, whose one cross-attention over ~8 word tokens and G^3 voxel tokens learns
+    to weight the words slowly; with FiLM the encoding a translation Q is read from can select,
+    say, red voxels for "red" from the first steps. Zero goal features (``--no-language``) give the
+    same scale and shift for every goal."""
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -170,6 +195,8 @@ class PerceiverConfig:
                      "ff_mult", "lang_dim", "lang_tokens", "rotation_bins", "grip_classes",
                      "collide_classes", "decoder_patch_kernel", "fuse_kernel", "trans_kernel"):
             positive(name)
+        if not isinstance(self.time_steps, int) or isinstance(self.time_steps, bool) or self.time_steps < 2:
+            raise ValueError(f"PerceiverConfig.time_steps must be an int >= 2, got {self.time_steps!r}")
         for name in ("num_layers", "proprio_dim", "decoder_kernel", "head_hidden"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
@@ -273,6 +300,32 @@ class Block(nn.Module):
     def forward(self, x, context=None, mask=None):
         x = x + self.attn(x, context, mask)
         return x + self.ff(x)
+
+
+def action_index_one_hot(proprio: torch.Tensor, time_steps: int) -> torch.Tensor:
+    """(B, proprio_dim) with the normalised time last -> (B, time_steps) one-hot of the action index
+    ``t`` (the inverse of time = (1 - t / (time_steps - 1)) * 2 - 1, rounded and clipped)."""
+    if proprio.shape[-1] == 0:
+        return proprio.new_zeros(proprio.shape[0], time_steps)
+    t = torch.round((1.0 - (proprio[:, -1].float() + 1.0) / 2.0) * (time_steps - 1))
+    return F.one_hot(t.clamp(0, time_steps - 1).long(), time_steps).float()
+
+
+def masked_mean(tokens: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """(B, L, D) token features, (B, L) bool mask (True = valid; None = all) -> (B, D) mean of the
+    valid tokens (zeros where a row has none)."""
+    if mask is None:
+        return tokens.mean(dim=1)
+    w = mask.to(tokens.dtype)[..., None]
+    return (tokens * w).sum(dim=1) / w.sum(dim=1).clamp(min=1.0)
+
+
+def film(x: torch.Tensor, scale_shift: torch.Tensor) -> torch.Tensor:
+    """Feature-wise affine modulation of (B, C, ...) features by (B, 2C) = [scale ; shift] as
+    ``x * (1 + scale) + shift`` (so zero parameters leave x unchanged)."""
+    b, c = x.shape[:2]
+    scale, shift = scale_shift.view(b, 2, c, *([1] * (x.dim() - 2))).unbind(1)
+    return torch.addcmul(shift, x, 1 + scale)
 
 
 def grid_coordinates(n: int) -> torch.Tensor:
@@ -455,6 +508,7 @@ class PerceiverActor(nn.Module):
 
         # preprocessing
         self.voxel_encoder = _conv(cfg.in_channels, c, 1)
+        self.lang_film = nn.Linear(cfg.lang_dim, 2 * c) if cfg.lang_film else None
         self.patchify = _conv(c, c, cfg.patch_size, stride=cfg.patch_size, padding=0)
         self.proprio_encoder = nn.Linear(cfg.proprio_dim, c) if cfg.proprio_dim > 0 else None
         if self.proprio_encoder is None:
@@ -548,7 +602,10 @@ class PerceiverActor(nn.Module):
         fmt = torch.channels_last_3d if channels_last else torch.contiguous_format
 
         # --- preprocessing -----------------------------------------------------------------
-        d0 = F.relu(self.voxel_encoder(voxels))                        # (B, C, N, N, N)
+        d0 = self.voxel_encoder(voxels)                                # (B, C, N, N, N)
+        if self.lang_film is not None:
+            d0 = film(d0, self.lang_film(masked_mean(lang_tokens, lang_mask)).to(d0.dtype))
+        d0 = F.relu(d0)
         patches = F.relu(self.patchify(d0))                            # (B, C, G, G, G)
         vox_tok = patches.flatten(2).transpose(1, 2)                   # (B, G^3, C)
         if self.proprio_encoder is not None:
@@ -595,6 +652,9 @@ class PerceiverActor(nn.Module):
         elif cfg.head_pool == "patch-keypoints":
             kp = [spatial_softmax_keypoints(pf, self.patch_coords), out_tok.amax(dim=1).float(), pooled.float()]
             pooled = torch.cat(kp, dim=-1).to(u.dtype)
+        if cfg.head_proprio:
+            pooled = torch.cat([pooled, proprio.to(pooled.dtype),
+                                action_index_one_hot(proprio, cfg.time_steps).to(pooled.dtype)], dim=-1)
         hidden = self.head_mlp(pooled)
         return {
             "trans": trans,
@@ -611,8 +671,9 @@ class PerceiverActor(nn.Module):
 def head_pool_dim(cfg: PerceiverConfig) -> int:
     """Width of the pooled feature vector the global heads read (see ``head_pool``)."""
     c, d = cfg.voxel_channels, cfg.token_dim
-    return {"voxel": c, "voxel+patch": c + d, "keypoints": c + 4 * d + 4 * c,
-            "patch-keypoints": c + 4 * d}[cfg.head_pool]
+    pooled = {"voxel": c, "voxel+patch": c + d, "keypoints": c + 4 * d + 4 * c,
+              "patch-keypoints": c + 4 * d}[cfg.head_pool]
+    return pooled + (cfg.proprio_dim + cfg.time_steps if cfg.head_proprio else 0)
 
 
 def count_parameters(cfg: PerceiverConfig) -> int:
@@ -657,7 +718,7 @@ def estimate_macs(cfg: PerceiverConfig, lang_len: int | None = None) -> dict[str
     heads = (pool * cfg.head_hidden if cfg.head_hidden else 0) + \
         hid * (3 * cfg.rotation_bins + cfg.grip_classes + cfg.collide_classes)
     out = {
-        "voxel_encoder": n3 * cfg.in_channels * c,
+        "voxel_encoder": n3 * cfg.in_channels * c + (cfg.lang_dim * 2 * c if cfg.lang_film else 0),
         "patchify": p3 * c * c * cfg.patch_size ** 3,
         "perceiver": perceiver,
         "decoder_patch": p3 * d * c * cfg.decoder_patch_kernel ** 3 + (post_up if cfg.decoder_kernel == 1 else 0),

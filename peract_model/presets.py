@@ -17,9 +17,10 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
 ``cpu``    — the default on a 2-core CPU: 40^3 grid with 4^3 patches (10^3 = 1000 voxel tokens),
     32-channel voxel features, 128 latents x 256, 2 layers (8 heads x 32), MiniLM language
     features (384-d), light decoder (kernel-3 conv on the patch grid, kernel-1 conv at full
-    resolution, kernel-3 translation head as the reference), no attention dropout, and keypoint
-    features of the patch grid for the global heads (``head_pool="patch-keypoints"``).
-    **3,409,213 parameters.** Train step at batch 4, 2 threads, tcmalloc + channels_last_3d, fp32,
+    resolution, kernel-3 translation head as the reference), no attention dropout, keypoint
+    features of the patch grid for the global heads (``head_pool="patch-keypoints"``) plus the
+    proprioception (``head_proprio``), and the goal FiLMing the voxel encoding (``lang_film``; the
+    last two since 2026-12-16, 3,409,213 parameters before). **3,441,277 parameters.** Train step at batch 4, 2 threads, tcmalloc + channels_last_3d, fp32,
     on an Intel Xeon without native bf16: 0.55-0.60 s (median inside ``make pipeline``, data
     excluded; up to 0.85 s while the host was loaded); since the decoder's upsampling became three
     matmuls, its kernel-1 conv moved before the upsampling and the fusion conv lost its
@@ -51,6 +52,16 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
       pre-grasp) otherwise sees only its own features and the smooth upsampled patch features;
       +6 % of the forward MACs, training-batch translation within 1 voxel 0.40 -> 0.52 at steps
       1750-2000 of the default pipeline.
+    * ``lang_film``: in the paper's wiring the goal reaches the voxels only through the latents,
+      and at this budget the model read it as the task's name (another variation's goal left
+      held-out translation unchanged on push buttons and slide block). FiLM of the voxel encoding
+      by the mean goal token: training-batch translation within 1 voxel over steps 451-500 0.40
+      where the model without it had 0.25 (0.36 over steps 751-800), same voxels, same seed.
+    * ``head_proprio``: the gripper head with the proprio only inside the voxel tokens answered the
+      current gripper state on every open-drawer grasp sample (p(open) 0.81 for a "close" label,
+      training samples included, after 1600 steps); the heads now read it directly too, with the
+      one-hot of the action index (the raw vector alone: still 0.69 at step 800; with the one-hot
+      0.29 at step 400).
     * dropout 0 (paper 0.1): with dropout, ``scaled_dot_product_attention`` on CPU falls back to
       the unfused path and draws a Bernoulli mask, 27 % of the step (0.345 s vs 0.251 s at
       2 threads); at this budget the model underfits, so the regulariser buys nothing.
@@ -92,7 +103,7 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
         cross_heads=1, cross_head_dim=64, ff_mult=4,
         lang_dim=384, lang_tokens=77, rotation_bins=72, dropout=0.0,
         decoder_patch_kernel=3, decoder_kernel=1, fuse_kernel=1, trans_kernel=3,
-        head_pool="patch-keypoints", head_hidden=256,
+        head_pool="patch-keypoints", head_hidden=256, lang_film=True, head_proprio=True,
     ),
     "smoke": PerceiverConfig(
         voxel_size=20, patch_size=5, voxel_channels=16,
@@ -106,7 +117,7 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
 
 # The cpu preset before 2026-12-16: wider voxel features, more latents and layers.
 MODEL_PRESETS["cpu_large"] = MODEL_PRESETS["cpu"].replace(voxel_channels=64, num_latents=256, num_layers=4, trans_kernel=1,
-                                                        head_pool="voxel+patch")
+                                                        head_pool="voxel+patch", lang_film=False, head_proprio=False)
 
 DEFAULT_PRESET = "cpu"
 

@@ -37,7 +37,7 @@ from peract_data.demo_store import DEMOS_KIND, SCHEMA_VERSION, ZARR_NAME, DemoRe
 from peract_data.demos import CAMERA_NAMES, EpisodeRecord
 from peract_data.errors import ArtifactError, DemoFailure
 from peract_data.parallel import imap_spawn
-from peract_data.seeds import check_split, episode_seed, last_seed
+from peract_data.seeds import VARIATION_MODES, balanced_variation, check_split, episode_seed, last_seed
 from peract_data.storage import (
     check_output, code_version, commit_folder, content_id, make_dirs, make_manifest, read_manifest,
     verify_store, write_json_atomic, write_manifest,
@@ -80,6 +80,11 @@ class GenerateConfig:
     """Seeds tried per episode before the run fails (default 10)."""
     image_size: int = 128
     """Camera image height = width in pixels (default 128)."""
+    variations: str = "seeded"
+    """``seeded``: each episode's variation comes from its seed (the paper's random draw);
+    ``balanced``: dealt out in shuffled rounds so every variation appears (as evenly as the
+    episode count allows; ``peract_data.seeds.balanced_variation``). Needs a recorder that takes a
+    ``variation`` keyword and knows its tasks' variation counts."""
 
     def validated(self, tasks_available: Sequence[str] | None = None) -> "GenerateConfig":
         """A normalised copy; raises ArtifactError (one line, naming the fix) for bad values."""
@@ -109,8 +114,11 @@ class GenerateConfig:
         attempts = option_int(self.max_attempts_per_episode, "--max-attempts", 1)
         size = option_int(self.image_size, "--image-size", 1)
         last_seed(self.split, seed, episodes, attempts)  # SeedRangeError if the run leaves its range
+        if self.variations not in VARIATION_MODES:
+            raise ArtifactError(f"--variations must be one of {', '.join(VARIATION_MODES)}, got {self.variations!r}")
         return GenerateConfig(tasks=tasks, episodes=episodes, split=self.split, seed=seed, workers=workers,
-                              shard=(k, n), max_attempts_per_episode=attempts, image_size=size)
+                              shard=(k, n), max_attempts_per_episode=attempts, image_size=size,
+                              variations=self.variations)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -233,6 +241,21 @@ def _check_importable(recorder: Recorder, ref: str) -> None:
 # One episode (runs in a worker process with the spawn start method, or in-process)
 # ---------------------------------------------------------------------------------------------
 
+def variation_counts(recorder: Recorder, tasks: Sequence[str]) -> dict[str, int]:
+    """Variations per task for ``--variations balanced``: the recorder's ``num_variations`` mapping
+    when it has one, else the suite's (``peract_data.tasks.TASKS``)."""
+    counts = getattr(recorder, "num_variations", None)
+    if counts is None:
+        from peract_data.tasks import TASKS
+
+        counts = {t: TASKS[t].num_variations for t in tasks if t in TASKS}
+    missing = [t for t in tasks if t not in counts]
+    if missing:
+        raise ArtifactError(f"--variations balanced: the recorder gives no variation count for {', '.join(missing)}; "
+                            f"use --variations seeded")
+    return {t: int(counts[t]) for t in tasks}
+
+
 def _episode_path(episodes_dir: Path, task: str, index: int) -> Path:
     return episodes_dir / task / f"{index:06d}.zarr"
 
@@ -247,7 +270,10 @@ def _record_episode(job: dict, recorder: Recorder | None = None) -> dict:
     for attempt in range(attempts):
         seed = episode_seed(job["split"], job["seed"], index, attempt, attempts)
         try:
-            ep = recorder(task, seed, job["image_size"])
+            if job.get("variation") is None:
+                ep = recorder(task, seed, job["image_size"])
+            else:
+                ep = recorder(task, seed, job["image_size"], variation=job["variation"])
         except DemoFailure as e:
             failures.append({"attempt": attempt, "seed": seed, "reason": str(getattr(e, "reason", "") or type(e).__name__),
                              "message": f"{type(e).__name__}: {e}"[:200]})
@@ -258,6 +284,9 @@ def _record_episode(job: dict, recorder: Recorder | None = None) -> dict:
         if ep.task != task or int(ep.seed) != seed:
             raise ArtifactError(f"recorder {job['recorder']} returned task {ep.task!r} seed {ep.seed} when asked "
                                 f"for task {task!r} seed {seed}; fix the recorder")
+        if job.get("variation") is not None and int(ep.variation) != job["variation"]:
+            raise ArtifactError(f"recorder {job['recorder']} returned variation {ep.variation} when asked for "
+                                f"{job['variation']} ({task!r} seed {seed}); fix the recorder")
         stats = {"task": task, "index": index, "seed": seed, "attempts": attempt + 1, "failures": failures,
                  "frames": ep.num_frames}
         final = _episode_path(Path(job["episodes_dir"]), task, index)
@@ -407,8 +436,10 @@ def _run_jobs(config: GenerateConfig, rec: Recorder, recorder_ref: str, episodes
               pending: list[tuple[str, int]], *, total: int, progress: bool) -> None:
     from tqdm import tqdm
 
+    counts = variation_counts(rec, config.tasks) if config.variations == "balanced" else {}
     payloads = [{
         "task": t, "index": i, "split": config.split, "seed": config.seed,
+        "variation": balanced_variation(counts[t], config.seed, t, i) if counts else None,
         "max_attempts": config.max_attempts_per_episode, "image_size": config.image_size,
         "cameras": list(CAMERA_NAMES), "recorder": recorder_ref, "episodes_dir": str(episodes_dir),
     } for t, i in pending]

@@ -31,6 +31,10 @@ class PipelinePreset:
     """Task names of the suite."""
     train_episodes: int = 10
     """Successful train demos per task."""
+    train_variations: str = "seeded"
+    """``GenerateConfig.variations`` of the train demos: "seeded" (the paper's random draw) or
+    "balanced" (every variation, dealt out evenly). Evaluation episodes always draw theirs from the
+    seed."""
     seed: int = 0
     """Base seed inside each split's range."""
     workers: int = 2
@@ -55,6 +59,10 @@ class PipelinePreset:
     """Training augmentation: +- metres per axis (paper 0.125)."""
     augment_yaw_degrees: float = 45.0
     """Training augmentation: +- degrees of yaw (paper 45)."""
+    trans_label_sigma: float = 0.0
+    """``TrainConfig.trans_label_sigma``: Gaussian translation target, std in voxels (0 = one-hot)."""
+    rot_label_sigma: float = 0.0
+    """``TrainConfig.rot_label_sigma``: circular Gaussian rotation target, std in bins (0 = one-hot)."""
     bf16: bool | None = None
     """bfloat16 autocast in training (CPU); ``None`` = where the CPU has native bfloat16
     (``stages.train.cpu_has_native_bf16``): 2x faster there, 2x slower elsewhere."""
@@ -75,6 +83,7 @@ def train_config_of(preset: PipelinePreset) -> "TrainConfig":
                        lr=preset.lr, lr_schedule=preset.lr_schedule, checkpoint_every=preset.checkpoint_every,
                        seed=preset.seed, augment_translation=preset.augment_translation,
                        augment_yaw_degrees=preset.augment_yaw_degrees,
+                       trans_label_sigma=preset.trans_label_sigma, rot_label_sigma=preset.rot_label_sigma,
                        bf16=cpu_has_native_bf16() if preset.bf16 is None else preset.bf16).validated()
 
 
@@ -132,7 +141,7 @@ def run_pipeline(preset: PipelinePreset, out: str | os.PathLike, *, progress: bo
 
     timed("generate", lambda: generate_demos(
         GenerateConfig(tasks=preset.tasks, episodes=preset.train_episodes, split="train", seed=preset.seed,
-                       workers=preset.workers, image_size=preset.image_size),
+                       workers=preset.workers, image_size=preset.image_size, variations=preset.train_variations),
         demos, resume=True, progress=progress))
     demos_id = read_manifest(demos)["content_id"]
 

@@ -66,6 +66,12 @@ class TrainConfig:
     """± metres per axis of the augmentation's translation (paper 0.125)."""
     augment_yaw_degrees: float = 45.0
     """± degrees of the augmentation's yaw about world z, in 5° steps (paper 45; 0 = none)."""
+    trans_label_sigma: float = 0.0
+    """Std in voxels of a Gaussian translation target (0 = the paper's one-hot voxel;
+    ``peract_model.losses.soft_translation_loss``)."""
+    rot_label_sigma: float = 0.0
+    """Std in bins of a circular Gaussian rotation target per Euler axis (0 = the paper's one-hot
+    bin; ``peract_model.losses.soft_rotation_loss``)."""
     no_language: bool = False
     """Train with the language features zeroed and masked out (the paper's "w/o Lang" ablation)."""
     bf16: bool = False
@@ -86,6 +92,9 @@ class TrainConfig:
             raise ArtifactError(f"--lr must be > 0, got {self.lr}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ArtifactError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        if self.trans_label_sigma < 0 or self.rot_label_sigma < 0:
+            raise ArtifactError(f"--trans-label-sigma and --rot-label-sigma must be >= 0, got "
+                                f"{self.trans_label_sigma} and {self.rot_label_sigma}")
         if self.augment_translation < 0 or self.augment_yaw_degrees < 0:
             raise ArtifactError(f"--augment-translation and --augment-yaw must be >= 0, got "
                                 f"{self.augment_translation} and {self.augment_yaw_degrees}")
@@ -146,7 +155,7 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
     if model_cfg.voxel_size != contract["voxel_size"]:
         raise ArtifactError(f"preset {config.preset!r} expects {model_cfg.voxel_size}^3 voxels but the shards have "
                             f"{contract['voxel_size']}^3; voxelize with --voxel-size {model_cfg.voxel_size}")
-    model_cfg = model_cfg.replace(lang_dim=contract["language_dim"])
+    model_cfg = model_cfg.replace(lang_dim=contract["language_dim"], time_steps=contract["episode_length"])
 
     ckpt_dir = run / "checkpoints"
     start_step = 0
@@ -231,7 +240,8 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
                 voxels = voxels.contiguous(memory_format=torch.channels_last_3d)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.bf16 and device.type == "cpu"):
                 out = net(voxels, batch["proprio"].to(device), lang.to(device), mask.to(device))
-            losses = peract_loss(out, {k: v.to(device) for k, v in loss_targets(batch).items()})
+            losses = peract_loss(out, {k: v.to(device) for k, v in loss_targets(batch).items()},
+                                 trans_sigma=config.trans_label_sigma, rot_sigma=config.rot_label_sigma)
             loss = losses["loss"]
             if not torch.isfinite(loss):
                 raise ArtifactError(f"loss became {loss.item()} at step {step}; training stopped, the last good "

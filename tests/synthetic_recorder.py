@@ -22,6 +22,7 @@ from peract_data.demos import CAMERA_NAMES, FRAME_ARRAYS, EpisodeRecord, Waypoin
 from peract_data.errors import DemoFailure
 
 TASKS = ("synth_reach", "synth_push", "synth_never", "synth_buggy")
+NUM_VARIATIONS = 3
 _calls = 0
 
 
@@ -38,7 +39,7 @@ def _array(rng: np.random.Generator, dtype: str, shape: tuple[int, ...]) -> np.n
     return rng.integers(-5, 50, size=shape).astype(dt)
 
 
-def record_demo(task: str, seed: int, image_size: int) -> EpisodeRecord:
+def record_demo(task: str, seed: int, image_size: int, variation: int | None = None) -> EpisodeRecord:
     delay = float(os.environ.get("PERACT_SYNTH_DELAY", "0") or 0)
     if delay:
         time.sleep(delay)
@@ -70,9 +71,11 @@ def record_demo(task: str, seed: int, image_size: int) -> EpisodeRecord:
     n_wp = int(rng.integers(0, 4))
     waypoints = [Waypoint(rng.standard_normal(3), (q := rng.standard_normal(4)) / np.linalg.norm(q),
                           bool(rng.random() > 0.5), bool(rng.random() > 0.5)) for _ in range(n_wp)]
-    variation = int(rng.integers(0, 3))
+    seeded = int(rng.integers(0, NUM_VARIATIONS))
+    variation = seeded if variation is None else int(variation)
     return EpisodeRecord(task=task, variation=variation, goal=f"{task.replace('_', ' ')} variation {variation}",
                          seed=seed, success=(seed % 5 != 3), waypoints=waypoints, frames=frames)
 
 
 record_demo.tasks = TASKS  # the task names this recorder accepts (generate validates --tasks against it)
+record_demo.num_variations = {t: NUM_VARIATIONS for t in TASKS}  # for --variations balanced

@@ -12,7 +12,7 @@ import pytest
 import synthetic_recorder as synth
 from peract_data.demo_store import DemoReader
 from peract_data.errors import ArtifactError
-from peract_data.seeds import SPLIT_SEED_RANGES, SeedRangeError, episode_seed, split_of_seed
+from peract_data.seeds import SPLIT_SEED_RANGES, SeedRangeError, balanced_variation, episode_seed, split_of_seed
 from peract_data.storage import read_manifest
 from stages.generate import GenerateConfig, generate_demos, merge_demos, parse_shard, partial_path
 
@@ -189,6 +189,49 @@ def test_config_validation():
     assert cfg().validated().jobs()[:2] == [("synth_reach", 0), ("synth_reach", 1)]
 
 
+# --- balanced variations -------------------------------------------------------------------------------
+
+def test_balanced_variation_deals_every_variation_once_per_round():
+    for v, n in ((4, 10), (3, 9), (50, 10)):
+        got = [balanced_variation(v, 0, "open_drawer", i) for i in range(n)]
+        for start in range(0, n, v):
+            rnd = got[start:start + v]
+            assert len(set(rnd)) == len(rnd) and all(0 <= x < v for x in rnd)   # no repeats within a round
+        if n >= v:
+            assert set(got) == set(range(v))
+    rounds = [[balanced_variation(4, s, t, i) for i in range(8)] for s in (0, 1) for t in ("a", "b")]
+    assert len({tuple(r) for r in rounds}) > 1                               # shuffled per seed and task
+    assert rounds[0] == [balanced_variation(4, 0, "a", i) for i in range(8)]  # a function of its inputs
+
+
+def test_generate_balanced_variations_with_retries_and_shards(tmp_path):
+    seeded = generate_demos(cfg(episodes=6), tmp_path / "seeded", recorder=REC, progress=False)
+    m = generate_demos(cfg(episodes=6, variations="balanced"), tmp_path / "bal", recorder=REC, progress=False)
+    assert m["config"]["variations"] == "balanced" and m["content_id"] != seeded["content_id"]
+    r = DemoReader(tmp_path / "bal")
+    for task in TASKS:
+        eps = [i for i in range(r.num_episodes) if r.episode(i).task == task]
+        variations = [r.episode(i).variation for i in eps]
+        assert sorted(variations) == [0, 0, 1, 1, 2, 2]
+        assert variations == [balanced_variation(synth.NUM_VARIATIONS, 3, task, k) for k in range(6)]
+    # some first attempts fail (the synthetic recorder's seed rules): their retries kept the variation
+    assert m["summary"]["failures"] > 0
+    for k in (0, 1):
+        generate_demos(cfg(episodes=6, variations="balanced", shard=(k, 2)), tmp_path / f"s{k}", recorder=REC,
+                       progress=False)
+    merge_demos([tmp_path / "s0", tmp_path / "s1"], tmp_path / "merged", progress=False)
+    assert_same_data(tmp_path / "merged", tmp_path / "bal")
+
+
+def test_balanced_variations_need_variation_counts(tmp_path, monkeypatch):
+    monkeypatch.delattr(synth.record_demo, "num_variations")
+    with pytest.raises(ArtifactError, match="no variation count for synth_reach"):
+        generate_demos(cfg(variations="balanced"), tmp_path / "x", recorder=REC, progress=False)
+    assert not (tmp_path / "x").exists()
+    with pytest.raises(ArtifactError, match="--variations must be one of"):
+        cfg(variations="uniform").validated()
+
+
 # --- the real simulator ------------------------------------------------------------------------------
 
 def test_real_recorder_generate_with_workers(tmp_path):
@@ -209,3 +252,20 @@ def test_real_recorder_generate_with_workers(tmp_path):
         assert ep.goal == ref.goal and ep.variation == ref.variation
         for k, v in ref.frames.items():
             assert ep.frames[k].tobytes() == np.asarray(v, ep.frames[k].dtype).tobytes(), k
+
+
+def test_real_recorder_takes_a_variation():
+    """An explicit variation replaces the seed's and only it: same scene draw, the other goal."""
+    from peract_data.sim.recorder import record_demo, variation_for_seed
+    from peract_data.tasks import TASKS
+
+    task = "slide_block_to_color_target"
+    seeded = variation_for_seed(TASKS[task], 5)[0]
+    other = (seeded + 1) % TASKS[task].num_variations
+    a = record_demo(task, 5, SIZE, render=False)
+    b = record_demo(task, 5, SIZE, render=False, variation=other)
+    assert a.variation == seeded and b.variation == other and b.goal == TASKS[task]().goal(other)
+    assert b.success
+    np.testing.assert_array_equal(a.frames["gripper_pose"][0], b.frames["gripper_pose"][0])
+    with pytest.raises(ValueError, match="out of range"):
+        record_demo(task, 5, SIZE, render=False, variation=4)

@@ -6,6 +6,7 @@ import torch
 
 from peract_model import (MODEL_PRESETS, LossWeights, PerceiverActor, flat_voxel_index, peract_loss,
                           uniform_loss_value, unflatten_voxel_index)
+from peract_model.losses import soft_rotation_loss, soft_translation_loss
 
 torch.set_num_threads(1)
 
@@ -136,3 +137,50 @@ def test_overfit_one_batch():
     assert res["acc_grip"] == 1 and res["acc_collide"] == 1
     again, _ = _overfit(steps=3)
     assert again == losses[:3]                                                      # deterministic
+
+
+def _dense_gaussian_ce(logits, target_index, n, sigma):
+    """The soft translation loss written out over the whole grid (the tested code gathers a box)."""
+    grid = torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    out = []
+    for row, t in zip(logits, target_index):
+        d = grid - t
+        w = torch.exp(-(d.float() ** 2).sum(-1) / (2 * sigma ** 2)) * (d.abs().amax(-1) <= math.ceil(2 * sigma))
+        out.append(-(w / w.sum() * row.log_softmax(-1)).sum())
+    return torch.stack(out).mean()
+
+
+@pytest.mark.parametrize("sigma", [0.6, 1.0, 1.5])
+def test_soft_translation_loss_is_the_gaussian_cross_entropy(sigma):
+    t = _targets(seed=3)
+    t["trans_index"][0] = torch.tensor([0, 0, N - 1])                        # a corner: truncated box
+    logits = torch.randn(B, N ** 3, generator=torch.Generator().manual_seed(0))
+    got = soft_translation_loss(logits, flat_voxel_index(t["trans_index"], N), N, sigma)
+    torch.testing.assert_close(got, _dense_gaussian_ce(logits, t["trans_index"], N, sigma))
+    assert soft_translation_loss(logits, flat_voxel_index(t["trans_index"], N), N, 0.0) == \
+        pytest.approx(torch.nn.functional.cross_entropy(logits, flat_voxel_index(t["trans_index"], N)).item())
+
+
+def test_soft_labels_prefer_near_misses():
+    t = _targets(seed=4)
+    t["trans_index"] = t["trans_index"].clamp(1, N - 3)
+    t["rot_bins"][0, 2] = 0                                                  # wraps to bin 71
+    far = peract_loss(_one_hot_outputs(t, scale=5.0, trans_shift=(2, 2, 2), rot_shift=5), t,
+                      trans_sigma=1.0, rot_sigma=1.5)
+    near = peract_loss(_one_hot_outputs(t, scale=5.0, trans_shift=(1, 0, 0), rot_shift=-1), t,
+                       trans_sigma=1.0, rot_sigma=1.5)
+    exact = peract_loss(_one_hot_outputs(t, scale=5.0), t, trans_sigma=1.0, rot_sigma=1.5)
+    assert exact["loss_trans"] < near["loss_trans"] < far["loss_trans"]
+    assert exact["loss_rot"] < near["loss_rot"] < far["loss_rot"]
+    hard_near = peract_loss(_one_hot_outputs(t, scale=5.0, trans_shift=(1, 0, 0), rot_shift=-1), t)
+    hard_far = peract_loss(_one_hot_outputs(t, scale=5.0, trans_shift=(2, 2, 2), rot_shift=5), t)
+    assert hard_near["loss_trans"] == pytest.approx(hard_far["loss_trans"].item())   # one-hot: all misses alike
+
+
+def test_soft_rotation_loss_is_circular():
+    rot = torch.randn(2, 3, BINS, generator=torch.Generator().manual_seed(1))
+    bins = torch.tensor([[0, 10, 71], [35, 1, 70]])
+    shifted = soft_rotation_loss(rot.roll(5, dims=-1), (bins + 5) % BINS, 1.5)
+    torch.testing.assert_close(shifted, soft_rotation_loss(rot, bins, 1.5))
+    from peract_model.losses import rotation_loss
+    torch.testing.assert_close(soft_rotation_loss(rot, bins, 0.0), rotation_loss(rot, bins))

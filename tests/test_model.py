@@ -1,6 +1,7 @@
 """PerceiverActor: shapes, language masking and positions, gradients, config validation, size."""
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
@@ -122,6 +123,8 @@ def test_gradient_reaches_every_parameter():
     dict(head_pool="keypoints"),
     dict(head_pool="patch-keypoints"),
     dict(decoder_kernel=3, fuse_kernel=3, trans_kernel=3, num_layers=0, proprio_dim=0),
+    dict(lang_film=True),
+    dict(head_proprio=True, head_hidden=0),
 ])
 def test_variants_run_and_use_all_parameters(changes):
     cfg = SMOKE.replace(**changes)
@@ -349,3 +352,77 @@ def test_kernel_one_conv_before_the_upsampling_is_the_same_function():
         torch.testing.assert_close(early_b[k], late_b[k], atol=1e-5, rtol=1e-5)
     assert not torch.allclose(early["trans"], early_b["trans"])
     assert not PerceiverActor(SMOKE.replace(decoder_kernel=3)).conv_before_upsample
+
+
+def test_lang_film_conditions_the_voxel_encoding_on_the_valid_goal_tokens():
+    cfg = SMOKE.replace(lang_film=True)
+    torch.manual_seed(0)
+    m = PerceiverActor(cfg).eval()
+    with torch.no_grad():
+        m.lang_film.weight.normal_(0, 0.5)
+        # cut the latents' path from the language: what still changes goes through the FiLM
+        m.lang_proj.weight.zero_()
+        m.lang_proj.bias.zero_()
+    v, p, l, mask = _batch(cfg)
+    with torch.no_grad():
+        ref = _flat(m(v, p, l, mask))
+        l2 = l.clone()
+        l2[~mask] = 100.0 * torch.randn(int((~mask).sum()), l.shape[-1])      # padding stays masked
+        padded = _flat(m(v, p, l2, mask))
+        l3 = l.clone()
+        l3[0, 1] += 1.0                                                        # one valid token
+        changed = _flat(m(v, p, l3, mask))
+        m.lang_film.weight.zero_()
+        m.lang_film.bias.zero_()
+        identity = _flat(m(v, p, l, mask))
+        plain = PerceiverActor(SMOKE).eval()
+        missing, unexpected = plain.load_state_dict(m.state_dict(), strict=False)
+        without = _flat(plain(v, p, l, mask))
+    torch.testing.assert_close(padded, ref, atol=1e-5, rtol=1e-5)
+    assert (changed[0] - ref[0]).abs().max() > 1e-4
+    torch.testing.assert_close(changed[1], ref[1])
+    assert not missing and unexpected == ["lang_film.weight", "lang_film.bias"]
+    torch.testing.assert_close(identity, without)                             # zero FiLM = no FiLM
+
+
+def test_film_and_masked_mean():
+    from peract_model.perceiver import film, masked_mean
+
+    x = torch.randn(2, 3, 4, 4, 4)
+    ss = torch.randn(2, 6)
+    want = x * (1 + ss[:, :3, None, None, None]) + ss[:, 3:, None, None, None]
+    torch.testing.assert_close(film(x, ss), want)
+    torch.testing.assert_close(film(x.contiguous(memory_format=torch.channels_last_3d), ss), want)
+    tok = torch.randn(2, 5, 7)
+    mask = torch.tensor([[1, 1, 0, 0, 0], [1, 1, 1, 1, 1]], dtype=torch.bool)
+    got = masked_mean(tok, mask)
+    torch.testing.assert_close(got[0], tok[0, :2].mean(0))
+    torch.testing.assert_close(got[1], tok[1].mean(0))
+    torch.testing.assert_close(masked_mean(tok, None), tok.mean(1))
+
+
+def test_head_proprio_reaches_the_global_heads_directly():
+    torch.manual_seed(0)
+    v, p, l, mask = _batch(SMOKE)
+    p2 = p.clone()
+    p2[:, 3] -= 0.1                                                          # the next action's time
+    for direct in (False, True):
+        m = PerceiverActor(SMOKE.replace(head_proprio=direct)).eval()
+        with torch.no_grad():
+            m.proprio_encoder.weight.zero_()                                 # cut the voxel-token path
+            m.proprio_encoder.bias.zero_()
+            a, b = m(v, p, l, mask), m(v, p2, l, mask)
+        moved = (a["grip"] - b["grip"]).abs().max().item()
+        assert (moved > 1e-6) == direct, (direct, moved)
+        torch.testing.assert_close(a["trans"], b["trans"])                  # translation reads it via tokens only
+
+
+def test_action_index_one_hot_inverts_the_proprio_time():
+    from peract_model.perceiver import action_index_one_hot
+    from stages.voxelize import proprio_vector
+
+    steps = [0, 1, 2, 12, 24, 30]                                            # 30: past the budget, clipped
+    proprio = torch.from_numpy(np.stack([proprio_vector(1, (0.04, 0.04), t, 25) for t in steps]))
+    got = action_index_one_hot(proprio, 25)
+    assert got.shape == (6, 25) and torch.equal(got.sum(1), torch.ones(6))
+    assert got.argmax(1).tolist() == [0, 1, 2, 12, 24, 24]
