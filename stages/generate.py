@@ -368,6 +368,8 @@ def generate_demos(config: GenerateConfig, out: str | os.PathLike, *, overwrite:
         config.validated(available_tasks(None))  # report unknown tasks before importing the simulator
     rec, recorder_ref = _resolve_recorder(recorder)
     config = config.validated(available_tasks(rec))
+    if config.variations == "balanced":
+        variation_counts(rec, config.tasks)  # refuse a recorder without counts before writing anything
     if config.workers > 1:
         _check_importable(rec, recorder_ref)
     resolved, identity = _resolved(config, recorder_ref)

@@ -227,7 +227,7 @@ def test_balanced_variations_need_variation_counts(tmp_path, monkeypatch):
     monkeypatch.delattr(synth.record_demo, "num_variations")
     with pytest.raises(ArtifactError, match="no variation count for synth_reach"):
         generate_demos(cfg(variations="balanced"), tmp_path / "x", recorder=REC, progress=False)
-    assert not (tmp_path / "x").exists()
+    assert not (tmp_path / "x").exists() and not partial_path(tmp_path / "x").exists()
     with pytest.raises(ArtifactError, match="--variations must be one of"):
         cfg(variations="uniform").validated()
 
