@@ -368,8 +368,8 @@ def generate_demos(config: GenerateConfig, out: str | os.PathLike, *, overwrite:
         config.validated(available_tasks(None))  # report unknown tasks before importing the simulator
     rec, recorder_ref = _resolve_recorder(recorder)
     config = config.validated(available_tasks(rec))
-    if config.variations == "balanced":
-        variation_counts(rec, config.tasks)  # refuse a recorder without counts before writing anything
+    # refuses a recorder without variation counts before anything is written
+    counts = variation_counts(rec, config.tasks) if config.variations == "balanced" else {}
     if config.workers > 1:
         _check_importable(rec, recorder_ref)
     resolved, identity = _resolved(config, recorder_ref)
@@ -420,7 +420,7 @@ def generate_demos(config: GenerateConfig, out: str | os.PathLike, *, overwrite:
             shutil.rmtree(stale, ignore_errors=True)
         jobs = config.jobs()
         pending = [(t, i) for t, i in jobs if not _episode_path(episodes_dir, t, i).exists()]
-        _run_jobs(config, rec, recorder_ref, episodes_dir, pending, total=len(jobs), progress=progress)
+        _run_jobs(config, rec, recorder_ref, episodes_dir, pending, counts, total=len(jobs), progress=progress)
         manifest = _assemble(config, resolved, identity, version, episodes_dir, jobs, partial / "final")
         commit_folder(partial / "final", out, overwrite=overwrite)
     shutil.rmtree(partial, ignore_errors=True)
@@ -435,10 +435,11 @@ def _read_partial_state(partial: Path) -> dict | None:
 
 
 def _run_jobs(config: GenerateConfig, rec: Recorder, recorder_ref: str, episodes_dir: Path,
-              pending: list[tuple[str, int]], *, total: int, progress: bool) -> None:
+              pending: list[tuple[str, int]], counts: dict[str, int], *, total: int, progress: bool) -> None:
+    """Record the pending (task, index) jobs; ``counts`` (variations per task) only with balanced
+    variations, else empty."""
     from tqdm import tqdm
 
-    counts = variation_counts(rec, config.tasks) if config.variations == "balanced" else {}
     payloads = [{
         "task": t, "index": i, "split": config.split, "seed": config.seed,
         "variation": balanced_variation(counts[t], config.seed, t, i) if counts else None,
