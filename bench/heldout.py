@@ -69,15 +69,20 @@ def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[st
     from peract_data.dataset import VoxelShards
     from peract_model.checkpoint import load_model
 
+    from peract_model.agent import PerActAgent
+
     model, _ = load_model(checkpoint)
     model.eval()
+    agent = PerActAgent(model)
     ds = VoxelShards(voxels)
     n = int(ds.attrs["voxel_size"])
+    lo, hi = np.asarray(ds.bounds[:3]), np.asarray(ds.bounds[3:])
     out = {}
     for t, task in enumerate(ds.attrs["tasks"]):
         idx = np.flatnonzero(ds.columns["task"] == t)
         task_goals = np.unique(ds.columns["lang_index"][idx])
         hits = {"trans_1vox": 0, "rot_exact": 0, "grip": 0, "trans_1vox_no_goal": 0, "trans_1vox_other_goal": 0}
+        errors = []                                    # metres from the acted position to the target
         for start in range(0, len(idx), batch):
             b = ds.batch(idx[start:start + batch])
             other = torch.from_numpy(_other_goal(b["lang_index"].numpy(), task_goals))
@@ -91,9 +96,15 @@ def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[st
                 pred = torch.stack([flat // (n * n), flat // n % n, flat % n], 1)
                 hits["trans_1vox" + key] += int(((pred - b["translation"]).abs().amax(1) <= 1).sum())
                 if not key:
+                    coord = agent.act(b["voxels"], b["proprio"], tokens, mask)["trans_coord"].double().numpy()
+                    acted = lo + (coord + 0.5) * (hi - lo) / n
+                    errors += np.linalg.norm(acted - b["target_pose"][:, :3].numpy(), axis=1).tolist()
                     hits["rot_exact"] += int((q["rot"].argmax(-1) == b["rotation"]).all(1).sum())
                     hits["grip"] += int((q["grip"].argmax(-1) == b["gripper_open"]).sum())
-        out[task] = {k: v / len(idx) for k, v in hits.items()} | {"keyframes": int(len(idx)), "goals": int(len(task_goals))}
+        out[task] = {k: v / len(idx) for k, v in hits.items()} | {
+            "keyframes": int(len(idx)), "goals": int(len(task_goals)),
+            "position_error_cm_median": float(np.median(errors) * 100),
+            "within_1cm": float(np.mean(np.asarray(errors) <= 0.01)), "within_2cm": float(np.mean(np.asarray(errors) <= 0.02))}
     return out
 
 
@@ -108,14 +119,16 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     print(f"{'run':24s} {'step':>5}  task: translation within 1 voxel / rotation exact / gripper (keyframes); "
-          f"translation with no goal / another variation's goal")
+          f"translation with no goal / another variation's goal; median distance of the acted position "
+          f"(sub-voxel where the model has it) to the target, share within 2 cm")
     for run in map(Path, args.runs):
         for ckpt in sorted((run / "checkpoints").glob("step-*")):
             contract = read_checkpoint_meta(ckpt)["data_contract"]
             voxels = heldout_voxels(Path(args.out), contract, args.demos, args.workers)
             acc = per_task_accuracy(ckpt, voxels)
             cells = "  ".join(f"{t[:12]} {a['trans_1vox']:.2f}/{a['rot_exact']:.2f}/{a['grip']:.2f} ({a['keyframes']}); "
-                              f"{a['trans_1vox_no_goal']:.2f}/{a['trans_1vox_other_goal']:.2f}"
+                              f"{a['trans_1vox_no_goal']:.2f}/{a['trans_1vox_other_goal']:.2f}; "
+                              f"{a['position_error_cm_median']:.1f} cm, {a['within_2cm']:.2f} <= 2 cm"
                               for t, a in acc.items())
             mean = np.mean([a["trans_1vox"] for a in acc.values()])
             print(f"{str(run):24s} {int(ckpt.name.split('-')[1]):5d}  {cells}  mean translation {mean:.2f}")

@@ -149,6 +149,8 @@ def keyframe(demos, out, velocity_threshold, refractory_frames, every_n, augment
               help="Gaussian translation target, std in voxels (0 = one-hot, the paper's).")
 @click.option("--rot-label-sigma", type=float, default=0.0, show_default=True,
               help="Circular Gaussian rotation target, std in bins (0 = one-hot, the paper's).")
+@click.option("--subvoxel-targets", is_flag=True,
+              help="Centre the Gaussian translation target on the continuous position; the agent then acts within its argmax voxel (needs --trans-label-sigma).")
 @click.option("--no-language", is_flag=True, help="Zero the language features (the w/o-language ablation).")
 @click.option("--bf16", is_flag=True, help="bfloat16 autocast on CPU: 2x faster where the CPU has native bf16 (AVX512-BF16, AMX), 2x slower elsewhere.")
 @click.option("--threads", type=int, default=0, help="torch threads (0 = torch's default).")
@@ -156,8 +158,8 @@ def keyframe(demos, out, velocity_threshold, refractory_frames, every_n, augment
 @click.option("--overwrite", is_flag=True, help="Discard the run's checkpoints and metrics and start over.")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
 def train_command(shards, out, preset, iterations, batch_size, lr, lr_schedule, checkpoint_every, seed, augment,
-                  augment_translation, augment_yaw, trans_label_sigma, rot_label_sigma, no_language, bf16, threads,
-                  resume, overwrite, progress) -> None:
+                  augment_translation, augment_yaw, trans_label_sigma, rot_label_sigma, subvoxel_targets, no_language,
+                  bf16, threads, resume, overwrite, progress) -> None:
     """Train the PerAct agent on a voxels artifact (DDP: launch with torchrun)."""
     from stages.train import TrainConfig, train  # noqa: PLC0415
 
@@ -166,7 +168,8 @@ def train_command(shards, out, preset, iterations, batch_size, lr, lr_schedule, 
                                              checkpoint_every=checkpoint_every, seed=seed, augment=augment,
                                              augment_translation=augment_translation,
                                              augment_yaw_degrees=augment_yaw, trans_label_sigma=trans_label_sigma,
-                                             rot_label_sigma=rot_label_sigma, no_language=no_language, bf16=bf16,
+                                             rot_label_sigma=rot_label_sigma, subvoxel_targets=subvoxel_targets,
+                                             no_language=no_language, bf16=bf16,
                                              threads=threads),
                     resume=resume, overwrite=overwrite, progress=progress)
     except ArtifactError as e:

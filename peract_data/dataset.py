@@ -26,7 +26,8 @@ Batches hold, as torch tensors with a leading batch dimension:
 ``voxels`` (B, 10, V, V, V) float32; ``proprio`` (B, 4) float32 (gripper_open, finger_0, finger_1,
 time); ``lang_tokens`` (B, 77, D) float32; ``lang_mask`` (B, 77) bool; targets ``translation``
 (B, 3) long, ``rotation`` (B, 3) long, ``gripper_open`` (B,) long, ``ignore_collisions`` (B,) long,
-``target_pose`` (B, 7) float64; ids ``index``, ``task``, ``variation``, ``lang_index``, ``episode``,
+``target_pose`` (B, 7) float64, ``translation_coord`` (B, 3) float32 (the target position in
+continuous voxel coordinates, ``peract_data.voxels.point_to_voxel_coordinate``); ids ``index``, ``task``, ``variation``, ``lang_index``, ``episode``,
 ``frame``, ``target_frame``, ``kind``, ``copy`` (B,) long. :func:`loss_targets` renames the targets
 to the keys of ``peract_model.losses.peract_loss``.
 """
@@ -251,7 +252,7 @@ class VoxelShards:
         ``augment``: an :class:`~peract_data.augmentation.AugmentConfig` to apply a random SE(3)
         augmentation per sample (needs ``rng``, a ``np.random.Generator``; deterministic for a given
         generator state)."""
-        from .voxels import densify_batch
+        from .voxels import densify_batch, point_to_voxel_coordinate
 
         idx = self._check(indices)
         sparse = self.sparse(idx)
@@ -276,6 +277,8 @@ class VoxelShards:
             "gripper_open": torch.from_numpy(cols["gripper_open"][idx].astype(np.int64)),
             "ignore_collisions": torch.from_numpy(cols["ignore_collisions"][idx].astype(np.int64)),
             "target_pose": torch.from_numpy(pose),
+            "translation_coord": torch.from_numpy(
+                point_to_voxel_coordinate(pose[:, :3], self.bounds, self.voxel_size).astype(np.float32)),
             "index": torch.from_numpy(idx.copy()),
         }
         for name in ID_COLUMNS:
@@ -333,7 +336,7 @@ def open_shards(path: str | os.PathLike, **kw) -> VoxelShards:
 
 def loss_targets(batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The targets of a batch under the keys of ``peract_model.losses.peract_loss``."""
-    return {"trans_index": batch["translation"], "rot_bins": batch["rotation"],
+    return {"trans_index": batch["translation"], "trans_coord": batch["translation_coord"], "rot_bins": batch["rotation"],
             "grip": batch["gripper_open"], "collide": batch["ignore_collisions"]}
 
 

@@ -100,6 +100,16 @@ def point_to_voxel_index(points, bounds: Bounds = SCENE_BOUNDS, voxel_size: int 
     return np.clip(idx, 0, voxel_size - 1).astype(np.int64)
 
 
+def point_to_voxel_coordinate(points, bounds: Bounds = SCENE_BOUNDS, voxel_size: int = 100) -> np.ndarray:
+    """(..., 3) metric points -> (..., 3) float64 continuous voxel coordinates, voxel ``i``'s centre
+    at ``i`` (so ``voxel_center`` inverts it), kept within half a voxel of
+    :func:`point_to_voxel_index` (a point outside the box comes back on its face voxel's far side)."""
+    lo, hi = _bounds_np(bounds)
+    c = (np.asarray(points, np.float64) - lo) / (hi - lo) * voxel_size - 0.5
+    idx = point_to_voxel_index(points, bounds, voxel_size)
+    return np.clip(c, idx - 0.5, idx + 0.5)
+
+
 def voxel_center(index, bounds: Bounds = SCENE_BOUNDS, voxel_size: int = 100) -> np.ndarray:
     """(..., 3) voxel indices -> (..., 3) metric centres ``min + (index + 0.5) * (max-min)/V``."""
     lo, hi = _bounds_np(bounds)

@@ -10,7 +10,7 @@ from contextlib import nullcontext
 
 import torch
 
-from peract_model.losses import unflatten_voxel_index
+from peract_model.losses import subvoxel_refine, unflatten_voxel_index
 from peract_model.perceiver import PerceiverActor
 
 
@@ -50,6 +50,8 @@ class PerActAgent:
 
         Returns
           ``trans_index`` (B, 3) long, voxel (i, j, k), i along x (``peract_data.voxels``);
+          ``trans_coord`` (B, 3) float, the position in voxel coordinates (voxel i's centre at i):
+          the index itself, or its sub-voxel refinement when ``cfg.subvoxel_sigma`` > 0;
           ``rot_bins`` (B, 3) long, Euler bins (roll, pitch, yaw) (``peract_data.actions``);
           ``grip`` (B,) long, 1 = open; ``collide`` (B,) long, 1 = ignore collisions;
           ``q_trans`` (B, N, N, N), ``rot_logits`` (B, 3, bins), ``grip_logits`` (B, 2),
@@ -59,8 +61,11 @@ class PerActAgent:
         q = out["trans"][:, 0]
         b, n = q.shape[0], q.shape[-1]
         trans_index = unflatten_voxel_index(q.reshape(b, -1).argmax(dim=1), n)
+        sigma = float(self.cfg.subvoxel_sigma)
+        coord = subvoxel_refine(q, trans_index, sigma) if sigma > 0 else trans_index.float()
         return {
             "trans_index": trans_index,
+            "trans_coord": coord,
             "rot_bins": out["rot"].argmax(dim=-1),
             "grip": out["grip"].argmax(dim=-1),
             "collide": out["collide"].argmax(dim=-1),
@@ -80,7 +85,8 @@ class PerActAgent:
     @torch.no_grad()
     def act_continuous(self, voxels, proprio, lang_tokens, lang_mask=None, bounds=None,
                        space=None) -> dict:
-        """``act`` plus the continuous poses (numpy): ``position`` (B, 3) metres = voxel centre,
+        """``act`` plus the continuous poses (numpy): ``position`` (B, 3) metres = voxel centre
+        (or, with ``cfg.subvoxel_sigma`` > 0, the refined position within the argmax voxel),
         ``quaternion`` (B, 4) xyzw of the bin centres (w >= 0), ``gripper_open`` (B,) and
         ``ignore_collisions`` (B,) int; and ``discrete``: list of ``DiscreteAction``.
 
@@ -96,6 +102,9 @@ class PerActAgent:
                              f"match the model ({self.cfg.voxel_size}^3, {self.cfg.rotation_bins} bins)")
         res = self.act(voxels, proprio, lang_tokens, lang_mask)
         t = res["trans_index"].cpu().numpy()
+        coord = res["trans_coord"].cpu().double().numpy()
+        lo, hi = np.asarray(space.bounds[:3], np.float64), np.asarray(space.bounds[3:], np.float64)
+        size = (hi - lo) / space.voxel_size
         r = res["rot_bins"].cpu().numpy()
         g = res["grip"].cpu().numpy()
         c = res["collide"].cpu().numpy()
@@ -103,6 +112,8 @@ class PerActAgent:
         for i in range(t.shape[0]):
             a = DiscreteAction(tuple(int(v) for v in t[i]), tuple(int(v) for v in r[i]), int(g[i]), int(c[i]))
             p, q = continuous(a, space)
+            if self.cfg.subvoxel_sigma > 0:
+                p = lo + (coord[i] + 0.5) * size
             discrete.append(a)
             pos.append(p)
             quat.append(q)

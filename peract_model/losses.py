@@ -112,21 +112,67 @@ def _gaussian_offsets(sigma: float, dims: int) -> tuple[torch.Tensor, torch.Tens
     return offsets, torch.exp(-(offsets.float() ** 2).sum(-1) / (2 * sigma ** 2))
 
 
-def soft_translation_loss(logits: torch.Tensor, target_flat: torch.Tensor, n: int, sigma: float) -> torch.Tensor:
+def soft_translation_loss(logits: torch.Tensor, target_flat: torch.Tensor, n: int, sigma: float,
+                          centre: torch.Tensor | None = None) -> torch.Tensor:
     """Cross-entropy of (B, N^3) logits against a Gaussian of std ``sigma`` voxels around each
     target voxel (truncated at 2 sigma and to the grid, renormalised), mean over the batch.
     Neighbouring voxels are then near-misses rather than as wrong as the far corner, which gives
-    every step a denser gradient than the one-hot target (the paper's; ``sigma=0``)."""
+    every step a denser gradient than the one-hot target (the paper's; ``sigma=0``).
+
+    ``centre`` (B, 3) float: the continuous target in voxel coordinates (voxel ``i`` has its
+    centre at ``i``; ``peract_data.voxels.point_to_voxel_coordinate``). The Gaussian is then centred there instead
+    of on the target voxel's centre (the box stays the target voxel's), so the learned heat map
+    keeps where in its voxel the target lies and :func:`subvoxel_refine` can read it back."""
     if sigma <= 0:
         return F.cross_entropy(logits, target_flat)
     offsets, w = _gaussian_offsets(sigma, 3)
     offsets, w = offsets.to(logits.device), w.to(logits.device)
     cells = unflatten_voxel_index(target_flat, n)[:, None, :] + offsets[None]   # (B, K, 3)
     inside = ((cells >= 0) & (cells < n)).all(-1)
-    w = torch.where(inside, w[None], torch.zeros((), device=logits.device))
+    if centre is not None:
+        d2 = ((cells.float() - centre.float()[:, None, :]) ** 2).sum(-1)
+        w = torch.exp(-d2 / (2 * sigma ** 2))
+        w = torch.where(inside, w, torch.zeros((), device=logits.device))
+    else:
+        w = torch.where(inside, w[None], torch.zeros((), device=logits.device))
     w = w / w.sum(-1, keepdim=True)
     logp = logits.log_softmax(-1).gather(1, flat_voxel_index(cells.clamp(0, n - 1), n))
     return -(w * logp).sum(-1).mean()
+
+
+def _truncated_gaussian_mean(delta: torch.Tensor, sigma: float, r: int) -> torch.Tensor:
+    """Mean of ``k`` in -r..r under weights ``exp(-(k - delta)^2 / (2 sigma^2))``, elementwise."""
+    k = torch.arange(-r, r + 1, dtype=torch.float64)
+    w = torch.exp(-(k - delta.double()[..., None]) ** 2 / (2 * sigma ** 2))
+    return (w * k).sum(-1) / w.sum(-1)
+
+
+def subvoxel_refine(q: torch.Tensor, index: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Continuous voxel coordinates (B, 3) of a translation Q (B, N, N, N) trained against
+    Gaussian targets of std ``sigma`` centred on continuous positions (``soft_translation_loss``
+    with ``centre``): the softmax of Q over the ``ceil(2 sigma)`` box around ``index`` (B, 3), the
+    argmax voxel, has per axis the mean of the target's truncated Gaussian; that mean is inverted
+    (it is monotone in the offset) and the offset kept within half a voxel, so the result always
+    lies in the argmax voxel."""
+    b, n = q.shape[0], q.shape[-1]
+    r = max(1, int(math.ceil(2 * sigma)))
+    axis = torch.arange(-r, r + 1, device=q.device)
+    offsets = torch.cartesian_prod(axis, axis, axis)                       # (K, 3)
+    cells = index.long()[:, None, :] + offsets[None]                       # (B, K, 3)
+    inside = ((cells >= 0) & (cells < n)).all(-1)
+    flat = flat_voxel_index(cells.clamp(0, n - 1), n)
+    logits = q.reshape(b, -1).float().gather(1, flat).masked_fill(~inside, float("-inf"))
+    p = logits.softmax(-1).double()
+    mean = (p[..., None] * offsets[None].double()).sum(1)                 # (B, 3), in (-r, r)
+    # invert the monotone mean(delta) on a fine table of delta in [-0.5, 0.5]
+    table_delta = torch.linspace(-0.5, 0.5, 1001, dtype=torch.float64)
+    table_mean = _truncated_gaussian_mean(table_delta, sigma, r)
+    pos = torch.searchsorted(table_mean, mean.cpu().contiguous().clamp(table_mean[0], table_mean[-1]))
+    pos = pos.clamp(1, len(table_delta) - 1)
+    lo_m, hi_m = table_mean[pos - 1], table_mean[pos]
+    t = ((mean.cpu() - lo_m) / (hi_m - lo_m).clamp_min(1e-12)).clamp(0, 1)
+    delta = table_delta[pos - 1] + t * (table_delta[pos] - table_delta[pos - 1])
+    return (index.double().cpu() + delta).float().to(q.device)
 
 
 def soft_rotation_loss(rot: torch.Tensor, bins: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -146,17 +192,24 @@ def soft_rotation_loss(rot: torch.Tensor, bins: torch.Tensor, sigma: float) -> t
 
 def peract_loss(outputs: dict, targets: dict, weights: LossWeights = LossWeights(),
                 with_metrics: bool = True, trans_sigma: float = 0.0,
-                rot_sigma: float = 0.0) -> dict[str, torch.Tensor]:
+                rot_sigma: float = 0.0, subvoxel: bool = False) -> dict[str, torch.Tensor]:
     """Total loss, per-head losses and (with ``with_metrics``) detached accuracies.
     ``trans_sigma`` (voxels) and ``rot_sigma`` (bins) > 0 replace the one-hot translation and
-    rotation targets by Gaussians (:func:`soft_translation_loss`, :func:`soft_rotation_loss`).
+    rotation targets by Gaussians (:func:`soft_translation_loss`, :func:`soft_rotation_loss`);
+    ``subvoxel`` centres the translation Gaussian on ``targets["trans_coord"]`` (B, 3), the
+    continuous target in voxel coordinates (``peract_data.voxels.point_to_voxel_coordinate``).
 
     Returns ``loss`` (the weighted total, with grad), ``loss_trans``, ``loss_rot``, ``loss_grip``,
     ``loss_collide`` (with grad, unweighted) and the metrics of :func:`metrics`.
     """
     logits, n = _trans_logits(outputs["trans"])
     tflat = _target_flat(targets, n)
-    l_trans = soft_translation_loss(logits, tflat, n, trans_sigma)
+    centre = None
+    if subvoxel:
+        if "trans_coord" not in targets:
+            raise KeyError("subvoxel targets need 'trans_coord' (B, 3), the continuous target in voxel coordinates")
+        centre = targets["trans_coord"]
+    l_trans = soft_translation_loss(logits, tflat, n, trans_sigma, centre)
     l_rot = soft_rotation_loss(outputs["rot"], targets["rot_bins"], rot_sigma)
     l_grip = F.cross_entropy(outputs["grip"].float(), targets["grip"].long().reshape(-1))
     l_coll = F.cross_entropy(outputs["collide"].float(), targets["collide"].long().reshape(-1))

@@ -158,6 +158,23 @@ class PerceiverConfig:
     time_steps: int = 25
     """Actions per episode that the proprio time is normalised by (the data contract's
     ``episode_length``): time = (1 - t / (time_steps - 1)) * 2 - 1 for action index t."""
+    subpatch_logits: bool = False
+    """Add a learned sub-patch term to the translation Q (not in the paper or the reference): one
+    linear layer per patch maps its decoded features to a logit for each of its ``patch_size^3``
+    voxels (a 3-D pixel shuffle, Shi et al. 2016), added to the translation head's output;
+    zero-initialised, so training starts from the plain decoder. The decoded features are a
+    trilinear ramp inside a patch: a target in free space (a pre-grasp 8 cm from the handle, the
+    pose above a button), where the per-voxel skip features are empty, can only be placed by that
+    ramp and the small convs after it, and the ``cpu`` model hit the exact voxel of held-out
+    keyframes 4-9 % of the time while within one voxel 38-62 %."""
+    subvoxel_sigma: float = 0.0
+    """Not an architecture setting but how to read the translation Q (not in the paper): 0 = act
+    at the argmax voxel's centre (the paper); > 0 = the model was trained against Gaussian targets
+    of this std (voxels) centred on the continuous target (``TrainConfig.subvoxel_targets``), and
+    the agent refines the argmax voxel to a continuous position within it
+    (``peract_model.losses.subvoxel_refine``). On a coarse grid the voxel centre alone can be half
+    a voxel off (1.25 cm per axis at 40^3 over 1 m), which is the whole grasp tolerance of some
+    handles."""
     lang_film: bool = False
     """Also condition the per-voxel features on the goal (not in the paper): the mean of the valid
     language token features, through one linear layer, scales and shifts each channel of the 1x1x1
@@ -197,6 +214,9 @@ class PerceiverConfig:
             positive(name)
         if not isinstance(self.time_steps, int) or isinstance(self.time_steps, bool) or self.time_steps < 2:
             raise ValueError(f"PerceiverConfig.time_steps must be an int >= 2, got {self.time_steps!r}")
+        if isinstance(self.subvoxel_sigma, bool) or not isinstance(self.subvoxel_sigma, (int, float)) \
+                or not self.subvoxel_sigma >= 0:
+            raise ValueError(f"PerceiverConfig.subvoxel_sigma must be a number >= 0, got {self.subvoxel_sigma!r}")
         for name in ("num_layers", "proprio_dim", "decoder_kernel", "head_hidden"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
@@ -406,6 +426,22 @@ def upsample_trilinear(u: torch.Tensor, scale: int) -> torch.Tensor:
     return x.view(b, c, n, n, n)
 
 
+def pixel_shuffle_3d(x: torch.Tensor, scale: int) -> torch.Tensor:
+    """(B, C * s^3, G, G, G) -> (B, C, G*s, G*s, G*s): channel ``c * s^3 + (a * s + b) * s + d`` of
+    patch (i, j, k) becomes voxel (i*s + a, j*s + b, k*s + d) of channel c; kept in x's memory
+    layout (channels_last_3d in, channels_last_3d out)."""
+    b, cs, g = x.shape[0], x.shape[1], x.shape[2]
+    c = cs // scale ** 3
+    if cs != c * scale ** 3 or tuple(x.shape[2:]) != (g, g, g):
+        raise ValueError(f"pixel_shuffle_3d needs (B, C * {scale}^3, G, G, G), got {tuple(x.shape)}")
+    channels_last = x.is_contiguous(memory_format=torch.channels_last_3d) and not x.is_contiguous()
+    y = x.reshape(b, c, scale, scale, scale, g, g, g).permute(0, 1, 5, 2, 6, 3, 7, 4)
+    n = g * scale
+    if channels_last:
+        return y.permute(0, 2, 3, 4, 5, 6, 7, 1).reshape(b, n, n, n, c).permute(0, 4, 1, 2, 3)
+    return y.reshape(b, c, n, n, n)
+
+
 class _SingleOutputConv3dFunction(torch.autograd.Function):
     """Zero-padded 'same' Conv3d with one output channel, as one GEMM to the k^3 taps followed by
     k^3 shifted adds. oneDNN has no good kernel for a single output channel (on the Xeon here the
@@ -535,6 +571,7 @@ class PerceiverActor(nn.Module):
         # the patch grid. False runs it at full resolution as the reference does (same function;
         # the tests and bench/decoder.py compare the two).
         self.conv_before_upsample = cfg.decoder_kernel == 1
+        self.subpatch = _conv(c, cfg.patch_size ** 3, 1) if cfg.subpatch_logits else None
         self.fuse = ConcatConv3d(2 * c, c, cfg.fuse_kernel)
         self.trans_head = SingleOutputConv3d(c, cfg.trans_kernel)
 
@@ -572,6 +609,9 @@ class PerceiverActor(nn.Module):
                     nn.init.zeros_(m.bias)
         # conv / linear layers followed by no ReLU: linear-gain init
         nn.init.xavier_uniform_(self.trans_head.weight)
+        if self.subpatch is not None:   # starts as the trilinear decoder
+            nn.init.zeros_(self.subpatch.weight)
+            nn.init.zeros_(self.subpatch.bias)
         for p in (self.voxel_pos, self.lang_pos, self.latents):
             nn.init.trunc_normal_(p, std=0.02)
         if self.proprio_encoder is not None:
@@ -631,6 +671,7 @@ class PerceiverActor(nn.Module):
         # --- decoder -------------------------------------------------------------------------
         pf = out_tok.view(b, g, g, g, -1).permute(0, 4, 1, 2, 3).contiguous(memory_format=fmt)
         u = F.relu(self.up_conv(pf))                                   # (B, C, G, G, G)
+        fine = None if self.subpatch is None else pixel_shuffle_3d(self.subpatch(u), cfg.patch_size)  # (B, 1, N, N, N)
         if self.conv_before_upsample:
             u = F.relu(upsample_trilinear(self.full_conv(u), cfg.patch_size))  # = conv of the upsampled u
         else:
@@ -641,6 +682,8 @@ class PerceiverActor(nn.Module):
 
         # --- heads ---------------------------------------------------------------------------
         trans = self.trans_head(u)                                     # (B, 1, N, N, N)
+        if fine is not None:
+            trans = trans + fine.to(trans.dtype)
         pooled = u.amax(dim=(2, 3, 4))
         if cfg.head_pool == "voxel+patch":
             pooled = torch.cat([pooled, out_tok.amax(dim=1).to(pooled.dtype)], dim=-1)
@@ -689,7 +732,7 @@ def estimate_macs(cfg: PerceiverConfig, lang_len: int | None = None) -> dict[str
     out). Backward costs about twice the forward for every component, so the split carries over.
 
     Keys: ``voxel_encoder``, ``patchify``, ``perceiver`` (all attention + MLPs), ``decoder_patch``
-    (convs on the patch grid, the kernel-1 post-upsampling conv among them), ``decoder_full_res``
+    (convs on the patch grid, the kernel-1 post-upsampling conv and the sub-patch layer among them), ``decoder_full_res``
     (the dense full-resolution convs: post-upsampling conv when its kernel is > 1 + fusion conv +
     translation head), ``heads``, ``total``.
     """
@@ -721,7 +764,8 @@ def estimate_macs(cfg: PerceiverConfig, lang_len: int | None = None) -> dict[str
         "voxel_encoder": n3 * cfg.in_channels * c + (cfg.lang_dim * 2 * c if cfg.lang_film else 0),
         "patchify": p3 * c * c * cfg.patch_size ** 3,
         "perceiver": perceiver,
-        "decoder_patch": p3 * d * c * cfg.decoder_patch_kernel ** 3 + (post_up if cfg.decoder_kernel == 1 else 0),
+        "decoder_patch": p3 * d * c * cfg.decoder_patch_kernel ** 3 + (post_up if cfg.decoder_kernel == 1 else 0)
+        + (p3 * c * cfg.patch_size ** 3 if cfg.subpatch_logits else 0),
         "decoder_full_res": full,
         "heads": heads,
     }

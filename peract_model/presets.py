@@ -19,8 +19,10 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
     features (384-d), light decoder (kernel-3 conv on the patch grid, kernel-1 conv at full
     resolution, kernel-3 translation head as the reference), no attention dropout, keypoint
     features of the patch grid for the global heads (``head_pool="patch-keypoints"``) plus the
-    proprioception (``head_proprio``), and the goal FiLMing the voxel encoding (``lang_film``; the
-    last two since 2026-12-16, 3,409,213 parameters before). **3,441,277 parameters.** Train step at batch 4, 2 threads, tcmalloc + channels_last_3d, fp32,
+    proprioception (``head_proprio``), the goal FiLMing the voxel encoding (``lang_film``; the
+    last two since 2026-12-16, 3,409,213 parameters before) and sub-patch translation logits
+    (``subpatch_logits``, since 2026-12-16 too; 3,441,277 parameters before). **3,443,389
+    parameters.** Train step at batch 4, 2 threads, tcmalloc + channels_last_3d, fp32,
     on an Intel Xeon without native bf16: 0.55-0.60 s (median inside ``make pipeline``, data
     excluded; up to 0.85 s while the host was loaded); since the decoder's upsampling became three
     matmuls, its kernel-1 conv moved before the upsampling and the fusion conv lost its
@@ -62,6 +64,13 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
       training samples included, after 1600 steps); the heads now read it directly too, with the
       one-hot of the action index (the raw vector alone: still 0.69 at step 800; with the one-hot
       0.29 at step 400).
+    * ``subpatch_logits``: the decoded features are a trilinear ramp inside a 4^3 patch, and the
+      model hit the exact voxel of held-out keyframes 4-9 % of the time (within one voxel
+      38-62 %); a per-patch linear layer giving each of the patch's 64 voxels its own logit
+      (zero-initialised) raised held-out translation within 1 voxel from 0.45 to 0.53 at 1600
+      steps (same voxels, seed and sub-voxel targets), for 2,112 parameters and ~5 % of the step.
+      Adding the same pixel shuffle to the decoded *features* (32 channels per voxel) matched it
+      (0.53) but cost 1.33x the step.
     * dropout 0 (paper 0.1): with dropout, ``scaled_dot_product_attention`` on CPU falls back to
       the unfused path and draws a Bernoulli mask, 27 % of the step (0.345 s vs 0.251 s at
       2 threads); at this budget the model underfits, so the regulariser buys nothing.
@@ -103,7 +112,7 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
         cross_heads=1, cross_head_dim=64, ff_mult=4,
         lang_dim=384, lang_tokens=77, rotation_bins=72, dropout=0.0,
         decoder_patch_kernel=3, decoder_kernel=1, fuse_kernel=1, trans_kernel=3,
-        head_pool="patch-keypoints", head_hidden=256, lang_film=True, head_proprio=True,
+        head_pool="patch-keypoints", head_hidden=256, lang_film=True, head_proprio=True, subpatch_logits=True,
     ),
     "smoke": PerceiverConfig(
         voxel_size=20, patch_size=5, voxel_channels=16,
@@ -117,7 +126,8 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
 
 # The cpu preset before 2026-12-16: wider voxel features, more latents and layers.
 MODEL_PRESETS["cpu_large"] = MODEL_PRESETS["cpu"].replace(voxel_channels=64, num_latents=256, num_layers=4, trans_kernel=1,
-                                                        head_pool="voxel+patch", lang_film=False, head_proprio=False)
+                                                        head_pool="voxel+patch", lang_film=False, head_proprio=False,
+                                                        subpatch_logits=False)
 
 DEFAULT_PRESET = "cpu"
 

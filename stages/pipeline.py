@@ -61,6 +61,9 @@ class PipelinePreset:
     """Training augmentation: +- degrees of yaw (paper 45)."""
     trans_label_sigma: float = 0.0
     """``TrainConfig.trans_label_sigma``: Gaussian translation target, std in voxels (0 = one-hot)."""
+    subvoxel_targets: bool = False
+    """``TrainConfig.subvoxel_targets``: translation Gaussian centred on the continuous target, and the
+    agent acting at a position within the argmax voxel read from the heat map."""
     rot_label_sigma: float = 0.0
     """``TrainConfig.rot_label_sigma``: circular Gaussian rotation target, std in bins (0 = one-hot)."""
     bf16: bool | None = None
@@ -84,6 +87,7 @@ def train_config_of(preset: PipelinePreset) -> "TrainConfig":
                        seed=preset.seed, augment_translation=preset.augment_translation,
                        augment_yaw_degrees=preset.augment_yaw_degrees,
                        trans_label_sigma=preset.trans_label_sigma, rot_label_sigma=preset.rot_label_sigma,
+                       subvoxel_targets=preset.subvoxel_targets,
                        bf16=cpu_has_native_bf16() if preset.bf16 is None else preset.bf16).validated()
 
 

@@ -69,6 +69,12 @@ class TrainConfig:
     trans_label_sigma: float = 0.0
     """Std in voxels of a Gaussian translation target (0 = the paper's one-hot voxel;
     ``peract_model.losses.soft_translation_loss``)."""
+    subvoxel_targets: bool = False
+    """Centre the Gaussian translation target on the continuous target position instead of its
+    voxel's centre (needs ``trans_label_sigma`` > 0), and have the agent read a position within
+    the argmax voxel back from the heat map (the checkpoint's ``model_config.subvoxel_sigma``).
+    Not in the paper, whose 1 cm voxels are fine enough; at 40^3 a voxel centre is up to 1.25 cm
+    off per axis."""
     rot_label_sigma: float = 0.0
     """Std in bins of a circular Gaussian rotation target per Euler axis (0 = the paper's one-hot
     bin; ``peract_model.losses.soft_rotation_loss``)."""
@@ -95,6 +101,8 @@ class TrainConfig:
         if self.trans_label_sigma < 0 or self.rot_label_sigma < 0:
             raise ArtifactError(f"--trans-label-sigma and --rot-label-sigma must be >= 0, got "
                                 f"{self.trans_label_sigma} and {self.rot_label_sigma}")
+        if self.subvoxel_targets and self.trans_label_sigma <= 0:
+            raise ArtifactError("--subvoxel-targets needs Gaussian translation targets; add --trans-label-sigma 1")
         if self.augment_translation < 0 or self.augment_yaw_degrees < 0:
             raise ArtifactError(f"--augment-translation and --augment-yaw must be >= 0, got "
                                 f"{self.augment_translation} and {self.augment_yaw_degrees}")
@@ -155,7 +163,8 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
     if model_cfg.voxel_size != contract["voxel_size"]:
         raise ArtifactError(f"preset {config.preset!r} expects {model_cfg.voxel_size}^3 voxels but the shards have "
                             f"{contract['voxel_size']}^3; voxelize with --voxel-size {model_cfg.voxel_size}")
-    model_cfg = model_cfg.replace(lang_dim=contract["language_dim"], time_steps=contract["episode_length"])
+    model_cfg = model_cfg.replace(lang_dim=contract["language_dim"], time_steps=contract["episode_length"],
+                                  subvoxel_sigma=config.trans_label_sigma if config.subvoxel_targets else 0.0)
 
     ckpt_dir = run / "checkpoints"
     start_step = 0
@@ -241,7 +250,8 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=config.bf16 and device.type == "cpu"):
                 out = net(voxels, batch["proprio"].to(device), lang.to(device), mask.to(device))
             losses = peract_loss(out, {k: v.to(device) for k, v in loss_targets(batch).items()},
-                                 trans_sigma=config.trans_label_sigma, rot_sigma=config.rot_label_sigma)
+                                 trans_sigma=config.trans_label_sigma, rot_sigma=config.rot_label_sigma,
+                                 subvoxel=config.subvoxel_targets)
             loss = losses["loss"]
             if not torch.isfinite(loss):
                 raise ArtifactError(f"loss became {loss.item()} at step {step}; training stopped, the last good "

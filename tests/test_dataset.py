@@ -14,7 +14,7 @@ from peract_data.augmentation import AugmentConfig
 from peract_data.dataset import TaskUniformSampler, VoxelShards, loss_targets
 from peract_data.errors import ArtifactError
 from peract_data.sim.world import SCENE_BOUNDS
-from peract_data.voxels import CH_OCC
+from peract_data.voxels import CH_OCC, voxel_center
 from stages.voxelize import VoxelizeConfig, voxelize_demos
 
 V = 20
@@ -61,7 +61,7 @@ def test_open_and_sample(ds):
     a = discretize(p[:3], p[3:], 1, 1, ActionSpace(bounds=SCENE_BOUNDS, voxel_size=V))
     assert tuple(x["translation"].tolist()) == a.translation
     t = loss_targets(ds.batch([3]))
-    assert set(t) == {"trans_index", "rot_bins", "grip", "collide"}
+    assert set(t) == {"trans_index", "trans_coord", "rot_bins", "grip", "collide"}
 
 
 def test_batch_equals_single_samples(artifacts, ds):
@@ -108,6 +108,11 @@ def test_on_the_fly_augmentation(ds):
     for j in range(len(idx)):
         p = a1["target_pose"][j].numpy()
         assert tuple(a1["translation"][j].tolist()) == discretize(p[:3], p[3:], 1, 1, space).translation
+    for b in (plain, a1):   # the continuous target: in its label's voxel, back to metres exactly
+        assert (b["translation_coord"] - b["translation"].float()).abs().max() <= 0.5
+        np.testing.assert_allclose(voxel_center(b["translation_coord"].numpy(), SCENE_BOUNDS, V),
+                                   b["target_pose"][:, :3].numpy(), atol=1e-5)
+    assert set(loss_targets(a1)) >= {"trans_index", "trans_coord"}
     # occupancy is roughly preserved (points leaving the box are dropped, some voxels merge)
     n0 = plain["voxels"][:, CH_OCC].sum().item()
     assert 0.5 * n0 < a1["voxels"][:, CH_OCC].sum().item() <= n0

@@ -184,3 +184,56 @@ def test_soft_rotation_loss_is_circular():
     torch.testing.assert_close(shifted, soft_rotation_loss(rot, bins, 1.5))
     from peract_model.losses import rotation_loss
     torch.testing.assert_close(soft_rotation_loss(rot, bins, 0.0), rotation_loss(rot, bins))
+
+
+def _dense_gaussian_ce_at(logits, target_index, centre, n, sigma):
+    """The sub-voxel soft translation loss over the whole grid: Gaussian at ``centre``, box of the target voxel."""
+    grid = torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    out = []
+    for row, t, c in zip(logits, target_index, centre):
+        w = torch.exp(-((grid.float() - c) ** 2).sum(-1) / (2 * sigma ** 2))
+        w = w * ((grid - t).abs().amax(-1) <= math.ceil(2 * sigma))
+        out.append(-(w / w.sum() * row.log_softmax(-1)).sum())
+    return torch.stack(out).mean()
+
+
+def test_subvoxel_translation_loss_centres_the_gaussian_on_the_point():
+    t = _targets(seed=5)
+    t["trans_index"][0] = torch.tensor([0, N - 1, 3])                       # on the grid's faces
+    g = torch.Generator().manual_seed(2)
+    centre = t["trans_index"].float() + torch.rand(B, 3, generator=g) - 0.5
+    logits = torch.randn(B, N ** 3, generator=g)
+    flat = flat_voxel_index(t["trans_index"], N)
+    got = soft_translation_loss(logits, flat, N, 1.0, centre)
+    torch.testing.assert_close(got, _dense_gaussian_ce_at(logits, t["trans_index"], centre, N, 1.0))
+    # centred on the voxel centre it is the plain soft loss; off-centre it is not
+    torch.testing.assert_close(soft_translation_loss(logits, flat, N, 1.0, t["trans_index"].float()),
+                               soft_translation_loss(logits, flat, N, 1.0))
+    assert abs(got.item() - soft_translation_loss(logits, flat, N, 1.0).item()) > 1e-3
+    with pytest.raises(KeyError, match="trans_coord"):
+        peract_loss(_one_hot_outputs(t), t, trans_sigma=1.0, subvoxel=True)
+    outputs = _one_hot_outputs(t, scale=5.0)
+    out = peract_loss(outputs, {**t, "trans_coord": centre}, trans_sigma=1.0, subvoxel=True)
+    torch.testing.assert_close(out["loss_trans"],
+                               soft_translation_loss(outputs["trans"].reshape(B, -1), flat, N, 1.0, centre))
+
+
+@pytest.mark.parametrize("sigma", [0.7, 1.0, 1.5])
+def test_subvoxel_refine_reads_the_point_back_from_its_target(sigma):
+    from peract_model.losses import subvoxel_refine
+
+    n = 16
+    g = torch.Generator().manual_seed(int(sigma * 10))
+    index = torch.randint(4, n - 4, (6, 3), generator=g)                      # boxes inside the grid
+    centre = index.float() + torch.rand(6, 3, generator=g) - 0.5
+    grid = torch.stack(torch.meshgrid(*[torch.arange(n)] * 3, indexing="ij"), -1).float()
+    # Q = log of the training target (any constant outside the box does not matter)
+    q = -((grid[None] - centre[:, None, None, None]) ** 2).sum(-1) / (2 * sigma ** 2)
+    torch.testing.assert_close(subvoxel_refine(q, index, sigma), centre, atol=1e-3, rtol=0)
+    # whatever Q is, the refined point stays in the argmax voxel
+    q = torch.randn(6, n, n, n, generator=g) * 3
+    idx = unflatten_voxel_index(q.reshape(6, -1).argmax(1), n)
+    idx[0] = torch.tensor([0, n - 1, 0])                                      # a corner: box cut by the grid
+    out = subvoxel_refine(q, idx, sigma)
+    assert ((out - idx.float()).abs() <= 0.5 + 1e-6).all()
+    assert ((out - idx.float()).abs() > 1e-3).any()

@@ -125,6 +125,8 @@ def test_gradient_reaches_every_parameter():
     dict(decoder_kernel=3, fuse_kernel=3, trans_kernel=3, num_layers=0, proprio_dim=0),
     dict(lang_film=True),
     dict(head_proprio=True, head_hidden=0),
+    dict(subpatch_logits=True),
+    dict(subpatch_logits=True, decoder_kernel=3),
 ])
 def test_variants_run_and_use_all_parameters(changes):
     cfg = SMOKE.replace(**changes)
@@ -291,6 +293,27 @@ def test_agent_act_continuous(model):
     assert res["position"].shape == (2, 3) and res["quaternion"].shape == (2, 4)
     with pytest.raises(ValueError, match="does not match"):
         agent.act_continuous(v, p, l, m, space=actions.ActionSpace(voxel_size=100))
+    torch.testing.assert_close(agent.act(v, p, l, m)["trans_coord"], agent.act(v, p, l, m)["trans_index"].float())
+
+
+def test_agent_acts_within_its_argmax_voxel_with_subvoxel_sigma(model):
+    actions = pytest.importorskip("peract_data.actions")
+    from peract_data.voxels import point_to_voxel_coordinate
+
+    sub = PerceiverActor(SMOKE.replace(subvoxel_sigma=1.0)).eval()
+    sub.load_state_dict(model.state_dict())                          # same weights, same Q
+    v, p, l, m = _batch(SMOKE, b=3)
+    plain, refined = PerActAgent(model).act_continuous(v, p, l, m), PerActAgent(sub).act_continuous(v, p, l, m)
+    space = PerActAgent(sub).action_space()
+    assert [a.translation for a in plain["discrete"]] == [a.translation for a in refined["discrete"]]
+    coord = point_to_voxel_coordinate(refined["position"], space.bounds, space.voxel_size)
+    index = np.array([a.translation for a in refined["discrete"]])
+    np.testing.assert_allclose(coord, PerActAgent(sub).act(v, p, l, m)["trans_coord"].numpy(), atol=1e-4)
+    assert (np.abs(coord - index) <= 0.5 + 1e-6).all()
+    assert not np.allclose(refined["position"], plain["position"])
+    np.testing.assert_allclose(plain["position"], actions.voxel_center(index, space.bounds, space.voxel_size))
+    with pytest.raises(ValueError, match="subvoxel_sigma"):
+        SMOKE.replace(subvoxel_sigma=-1.0)
 
 
 @pytest.mark.parametrize("memory_format", [torch.contiguous_format, torch.channels_last_3d])
@@ -426,3 +449,40 @@ def test_action_index_one_hot_inverts_the_proprio_time():
     got = action_index_one_hot(proprio, 25)
     assert got.shape == (6, 25) and torch.equal(got.sum(1), torch.ones(6))
     assert got.argmax(1).tolist() == [0, 1, 2, 12, 24, 24]
+
+
+@pytest.mark.parametrize("memory_format", [torch.contiguous_format, torch.channels_last_3d])
+def test_pixel_shuffle_3d_puts_each_channel_on_its_voxel(memory_format):
+    from peract_model.perceiver import pixel_shuffle_3d
+
+    x = torch.randn(2, 3 * 8, 4, 4, 4).contiguous(memory_format=memory_format)
+    y = pixel_shuffle_3d(x, 2)
+    assert y.shape == (2, 3, 8, 8, 8)
+    for c in range(3):
+        for a in range(2):
+            for b in range(2):
+                for d in range(2):
+                    assert torch.equal(y[:, c, a::2, b::2, d::2], x[:, c * 8 + (a * 2 + b) * 2 + d])
+    with pytest.raises(ValueError, match="pixel_shuffle_3d"):
+        pixel_shuffle_3d(torch.randn(1, 7, 2, 2, 2), 2)
+
+
+@pytest.mark.parametrize("decoder_kernel", [1, 3])
+def test_subpatch_logits_start_at_zero_and_move_single_voxels(decoder_kernel):
+    base_cfg = SMOKE.replace(decoder_kernel=decoder_kernel)
+    torch.manual_seed(0)
+    base = PerceiverActor(base_cfg).eval()
+    sub = PerceiverActor(base_cfg.replace(subpatch_logits=True)).eval()
+    missing, unexpected = sub.load_state_dict(base.state_dict(), strict=False)
+    assert sorted(missing) == ["subpatch.bias", "subpatch.weight"] and not unexpected
+    v, p, l, m = _batch(base_cfg)
+    with torch.no_grad():
+        torch.testing.assert_close(sub(v, p, l, m)["trans"], base(v, p, l, m)["trans"])
+        # a bias on one sub-patch offset raises exactly the voxels at that offset in every patch
+        s = base_cfg.patch_size
+        sub.subpatch.bias[(1 * s + 2) * s + 0] = 5.0
+        diff = sub(v, p, l, m)["trans"] - base(v, p, l, m)["trans"]
+        hit = torch.zeros_like(diff, dtype=torch.bool)
+        hit[..., 1::s, 2::s, 0::s] = True
+        torch.testing.assert_close(diff[hit], torch.full_like(diff[hit], 5.0))
+        assert diff[~hit].abs().max() < 1e-5

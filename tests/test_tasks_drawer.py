@@ -143,10 +143,10 @@ def test_open_drawer_rejects_wrong_outcomes():
                     cab.set_opening(other, D.TRAVEL)
             world.step(5)
             assert not task.success(world), "opening the other drawers must not count"
-            cab.set_opening(name, 0.85 * D.TRAVEL)
+            cab.set_opening(name, D.OPEN_DISTANCE - 0.01)
             world.step(5)
-            assert not task.success(world), "85 % of the travel is not fully extended"
-            cab.set_opening(name, 0.93 * D.TRAVEL)
+            assert not task.success(world), "1 cm short of RLBench's 15 cm is not open"
+            cab.set_opening(name, D.OPEN_DISTANCE + 0.005)
             world.step(5)
             assert task.success(world)
         finally:

@@ -224,3 +224,20 @@ def test_native_bf16_probe_agrees_with_the_cpu_flags():
         if line.startswith("flags"):
             flags |= set(line.split(":", 1)[1].split())
     assert cpu_has_native_bf16() == bool(flags & {"avx512_bf16", "amx_bf16", "amx_tile"})
+
+
+def test_subvoxel_targets_reach_the_loss_and_the_checkpoint(shards, tmp_path):
+    with pytest.raises(ArtifactError, match="--subvoxel-targets needs Gaussian translation targets"):
+        train(shards, tmp_path / "bad", TrainConfig(iterations=1, subvoxel_targets=True, **SMOKE), progress=False)
+    assert not (tmp_path / "bad" / "checkpoints").exists()
+    r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "bad2"), "--preset", "smoke",
+                                 "--subvoxel-targets"])
+    assert r.exit_code != 0 and "--trans-label-sigma" in r.output and len(r.output.strip().splitlines()) == 1
+    train(shards, tmp_path / "soft", TrainConfig(iterations=2, trans_label_sigma=1.0, **SMOKE), progress=False)
+    train(shards, tmp_path / "sub", TrainConfig(iterations=2, trans_label_sigma=1.0, subvoxel_targets=True, **SMOKE),
+          progress=False)
+    soft = [r["loss_trans"] for r in read_metrics(tmp_path / "soft/metrics.jsonl")]
+    sub = [r["loss_trans"] for r in read_metrics(tmp_path / "sub/metrics.jsonl")]
+    assert soft[0] != sub[0]                              # same weights and batch at step 1: other targets
+    assert load_model(tmp_path / "sub")[0].cfg.subvoxel_sigma == 1.0
+    assert load_model(tmp_path / "soft")[0].cfg.subvoxel_sigma == 0.0

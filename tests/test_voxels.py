@@ -7,7 +7,7 @@ from peract_data.sim.cameras import depth_to_points
 from peract_data.sim.world import SCENE_BOUNDS
 from peract_data.voxels import (
     CH_INDEX, CH_OCC, CH_RGB, CH_XYZ, NUM_CHANNELS, RGB_QUANTIZATION_ERROR, SparseVoxels, densify_batch,
-    VoxelGridBuffer, in_bounds, point_to_voxel_index, points_from_cameras, sparse_from_points, to_dense, to_sparse,
+    VoxelGridBuffer, in_bounds, point_to_voxel_coordinate, point_to_voxel_index, points_from_cameras, sparse_from_points, to_dense, to_sparse,
     voxel_center, voxelize_cameras, voxelize_points, voxelize_points_numpy, xyz_quantization_error,
 )
 
@@ -58,6 +58,13 @@ def test_index_conventions():
     c = voxel_center(point_to_voxel_index(p, SCENE_BOUNDS, 100), SCENE_BOUNDS, 100)
     assert np.abs(c - p).max() <= 0.005 + 1e-12
     assert in_bounds(p).all() and not in_bounds(hi + 1e-6)
+    # continuous coordinates: voxel_center inverts them, and they stay in the voxel of the index
+    coord = point_to_voxel_coordinate(p, SCENE_BOUNDS, 100)
+    idx = point_to_voxel_index(p, SCENE_BOUNDS, 100)
+    np.testing.assert_allclose(voxel_center(coord, SCENE_BOUNDS, 100), p, atol=1e-12)
+    assert np.abs(coord - idx).max() <= 0.5
+    outside = point_to_voxel_coordinate([hi + 0.3, lo - 0.3], SCENE_BOUNDS, 100)
+    assert outside.tolist() == [[99.5] * 3, [-0.5] * 3]       # clipped to the face voxel's far side
 
 
 def _hand_points():

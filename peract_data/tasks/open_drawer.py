@@ -1,8 +1,8 @@
 """open_drawer: open the top, middle or bottom drawer of a cabinet (3 variations).
 
 Paper (Appendix A): 1 drawer (cabinet); "open the ___ drawer"; success when the prismatic joint of
-the specified drawer is fully extended. "Fully" here: at least 90 % of the 18 cm travel
-(``assets.drawer.OPEN_FRACTION``); the oracle pulls to 95 % (``PULL_FRACTION``), short of the joint
+the specified drawer is fully extended. Here, as in RLBench's task code: pulled out at least 15 cm of
+its 18 cm travel (``assets.drawer.OPEN_DISTANCE``); the oracle pulls to 95 % (``PULL_FRACTION``), short of the joint
 stop so that the arm settles exactly on its waypoint. The three handles look the same: only their height tells the
 drawers apart. Cabinet placement and yaw are randomised within a kinematically feasible range
 (see ``assets/drawer.py``).
