@@ -153,7 +153,7 @@ def subvoxel_refine(q: torch.Tensor, index: torch.Tensor, sigma: float) -> torch
     with ``centre``): the softmax of Q over the ``ceil(2 sigma)`` box around ``index`` (B, 3), the
     argmax voxel, has per axis the mean of the target's truncated Gaussian; that mean is inverted
     (it is monotone in the offset) and the offset kept within half a voxel, so the result always
-    lies in the argmax voxel."""
+    lies in the argmax voxel. Where the grid's faces cut the box the inversion is approximate."""
     b, n = q.shape[0], q.shape[-1]
     r = max(1, int(math.ceil(2 * sigma)))
     axis = torch.arange(-r, r + 1, device=q.device)

@@ -182,6 +182,8 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
             diff = sorted(k for k in now if saved.get(k) != now[k])
             raise ArtifactError(f"--resume with a different config ({', '.join(diff)}); use the original options")
         start_step = int(meta["step"])
+        # the run keeps the network it was started with, even if its preset has changed since
+        model_cfg = PerceiverConfig.from_dict(meta["model_config"])
     elif rank == 0:
         if ckpt_dir.exists() and any(ckpt_dir.iterdir()) and not overwrite:
             raise ArtifactError(f"{run} already holds checkpoints; pass --resume to continue or --overwrite to start over")

@@ -241,3 +241,15 @@ def test_subvoxel_targets_reach_the_loss_and_the_checkpoint(shards, tmp_path):
     assert soft[0] != sub[0]                              # same weights and batch at step 1: other targets
     assert load_model(tmp_path / "sub")[0].cfg.subvoxel_sigma == 1.0
     assert load_model(tmp_path / "soft")[0].cfg.subvoxel_sigma == 0.0
+
+
+def test_resume_keeps_the_network_the_run_started_with(shards, tmp_path, monkeypatch):
+    from peract_model import presets
+
+    train(shards, tmp_path / "run", TrainConfig(iterations=2, **SMOKE), progress=False)
+    # the preset gains a layer after the run started: the resumed run still loads and trains its own
+    monkeypatch.setitem(presets.MODEL_PRESETS, "smoke", presets.MODEL_PRESETS["smoke"].replace(subpatch_logits=True))
+    train(shards, tmp_path / "run", TrainConfig(iterations=3, **SMOKE), resume=True, progress=False)
+    model, meta = load_model(tmp_path / "run")
+    assert meta["step"] == 3 and model.subpatch is None and not model.cfg.subpatch_logits
+

@@ -49,7 +49,7 @@ OPEN_DISTANCE = 0.15
 (``JointCondition(drawer_joint, 0.15)``), 83 % of the travel. The oracle pulls 2.1 cm past it: more
 than the half voxel (1.25 cm) by which a 40^3 grid's voxel centre can fall short of a pull target.
 At 90 % (1.6 cm short of the travel) the oracle's own keyframes, snapped to 40^3 voxel centres,
-opened the drawer in 6 of 10 episodes; at 0.15 m in 10 of 10."""
+opened the drawer in 6 of 10 episodes, at 0.15 m in 9 of 10 (``bench/snapped_oracle.py``)."""
 PULL_FRACTION = 0.95
 """The oracle pulls to 95 % of the travel: 9 mm short of the joint stop, so the arm settles exactly on
 its waypoint (a pull against the stop would not), and 2.1 cm past the success threshold."""
