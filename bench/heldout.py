@@ -67,16 +67,14 @@ def _other_goal(lang_index: np.ndarray, task_goals: np.ndarray) -> np.ndarray:
 
 def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[str, dict]:
     from peract_data.dataset import VoxelShards
+    from peract_data.voxels import voxel_center
+    from peract_model.agent import PerActAgent
     from peract_model.checkpoint import load_model
 
-    from peract_model.agent import PerActAgent
-
     model, _ = load_model(checkpoint)
-    model.eval()
     agent = PerActAgent(model)
     ds = VoxelShards(voxels)
     n = int(ds.attrs["voxel_size"])
-    lo, hi = np.asarray(ds.bounds[:3]), np.asarray(ds.bounds[3:])
     out = {}
     for t, task in enumerate(ds.attrs["tasks"]):
         idx = np.flatnonzero(ds.columns["task"] == t)
@@ -90,17 +88,13 @@ def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[st
             none_mask[:, 0] = True                            # as training and evaluation with --no-language
             for key, tokens, mask in (("", b["lang_tokens"], b["lang_mask"]), ("_no_goal", none_tokens, none_mask),
                                       ("_other_goal", ds.lang_tokens[other], ds.lang_mask[other])):
-                with torch.no_grad():
-                    q = model(b["voxels"], b["proprio"], tokens, mask)
-                flat = q["trans"][:, 0].flatten(1).argmax(1)
-                pred = torch.stack([flat // (n * n), flat // n % n, flat % n], 1)
-                hits["trans_1vox" + key] += int(((pred - b["translation"]).abs().amax(1) <= 1).sum())
+                res = agent.act(b["voxels"], b["proprio"], tokens, mask)
+                hits["trans_1vox" + key] += int(((res["trans_index"] - b["translation"]).abs().amax(1) <= 1).sum())
                 if not key:
-                    coord = agent.act(b["voxels"], b["proprio"], tokens, mask)["trans_coord"].double().numpy()
-                    acted = lo + (coord + 0.5) * (hi - lo) / n
+                    acted = voxel_center(res["trans_coord"].double().numpy(), ds.bounds, n)
                     errors += np.linalg.norm(acted - b["target_pose"][:, :3].numpy(), axis=1).tolist()
-                    hits["rot_exact"] += int((q["rot"].argmax(-1) == b["rotation"]).all(1).sum())
-                    hits["grip"] += int((q["grip"].argmax(-1) == b["gripper_open"]).sum())
+                    hits["rot_exact"] += int((res["rot_bins"] == b["rotation"]).all(1).sum())
+                    hits["grip"] += int((res["grip"] == b["gripper_open"]).sum())
         out[task] = {k: v / len(idx) for k, v in hits.items()} | {
             "keyframes": int(len(idx)), "goals": int(len(task_goals)),
             "position_error_cm_median": float(np.median(errors) * 100),

@@ -95,6 +95,7 @@ class PerActAgent:
         """
         import numpy as np
         from peract_data.actions import DiscreteAction, continuous  # lazy: optional dependency
+        from peract_data.voxels import voxel_center
 
         space = space if space is not None else self.action_space(bounds)
         if space.voxel_size != self.cfg.voxel_size or space.rotation_bins != self.cfg.rotation_bins:
@@ -102,22 +103,15 @@ class PerActAgent:
                              f"match the model ({self.cfg.voxel_size}^3, {self.cfg.rotation_bins} bins)")
         res = self.act(voxels, proprio, lang_tokens, lang_mask)
         t = res["trans_index"].cpu().numpy()
-        coord = res["trans_coord"].cpu().double().numpy()
-        lo, hi = np.asarray(space.bounds[:3], np.float64), np.asarray(space.bounds[3:], np.float64)
-        size = (hi - lo) / space.voxel_size
+        # voxel coordinates -> metres: the voxel centre, or the refined point inside the voxel
+        pos = voxel_center(res["trans_coord"].cpu().double().numpy(), space.bounds, space.voxel_size)
         r = res["rot_bins"].cpu().numpy()
         g = res["grip"].cpu().numpy()
         c = res["collide"].cpu().numpy()
-        discrete, pos, quat = [], [], []
-        for i in range(t.shape[0]):
-            a = DiscreteAction(tuple(int(v) for v in t[i]), tuple(int(v) for v in r[i]), int(g[i]), int(c[i]))
-            p, q = continuous(a, space)
-            if self.cfg.subvoxel_sigma > 0:
-                p = lo + (coord[i] + 0.5) * size
-            discrete.append(a)
-            pos.append(p)
-            quat.append(q)
-        res.update(position=np.stack(pos), quaternion=np.stack(quat), gripper_open=g.astype(np.int64),
+        discrete = [DiscreteAction(tuple(int(v) for v in t[i]), tuple(int(v) for v in r[i]), int(g[i]), int(c[i]))
+                    for i in range(t.shape[0])]
+        quat = np.stack([continuous(a, space)[1] for a in discrete])
+        res.update(position=pos, quaternion=quat, gripper_open=g.astype(np.int64),
                    ignore_collisions=c.astype(np.int64), discrete=discrete)
         return res
 

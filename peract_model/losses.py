@@ -112,6 +112,14 @@ def _gaussian_offsets(sigma: float, dims: int) -> tuple[torch.Tensor, torch.Tens
     return offsets, torch.exp(-(offsets.float() ** 2).sum(-1) / (2 * sigma ** 2))
 
 
+def _box_cells(index: torch.Tensor, offsets: torch.Tensor, n: int):
+    """The cells ``index`` (B, 3) + ``offsets`` (K, 3) of an n^3 grid: (B, K, 3) cells, their (B, K)
+    flat indices (clamped to the grid) and a (B, K) mask of those inside it."""
+    cells = index.long()[:, None, :] + offsets[None]
+    inside = ((cells >= 0) & (cells < n)).all(-1)
+    return cells, flat_voxel_index(cells.clamp(0, n - 1), n), inside
+
+
 def soft_translation_loss(logits: torch.Tensor, target_flat: torch.Tensor, n: int, sigma: float,
                           centre: torch.Tensor | None = None) -> torch.Tensor:
     """Cross-entropy of (B, N^3) logits against a Gaussian of std ``sigma`` voxels around each
@@ -127,8 +135,7 @@ def soft_translation_loss(logits: torch.Tensor, target_flat: torch.Tensor, n: in
         return F.cross_entropy(logits, target_flat)
     offsets, w = _gaussian_offsets(sigma, 3)
     offsets, w = offsets.to(logits.device), w.to(logits.device)
-    cells = unflatten_voxel_index(target_flat, n)[:, None, :] + offsets[None]   # (B, K, 3)
-    inside = ((cells >= 0) & (cells < n)).all(-1)
+    cells, flat, inside = _box_cells(unflatten_voxel_index(target_flat, n), offsets, n)
     if centre is not None:
         d2 = ((cells.float() - centre.float()[:, None, :]) ** 2).sum(-1)
         w = torch.exp(-d2 / (2 * sigma ** 2))
@@ -136,7 +143,7 @@ def soft_translation_loss(logits: torch.Tensor, target_flat: torch.Tensor, n: in
     else:
         w = torch.where(inside, w[None], torch.zeros((), device=logits.device))
     w = w / w.sum(-1, keepdim=True)
-    logp = logits.log_softmax(-1).gather(1, flat_voxel_index(cells.clamp(0, n - 1), n))
+    logp = logits.log_softmax(-1).gather(1, flat)
     return -(w * logp).sum(-1).mean()
 
 
@@ -155,12 +162,10 @@ def subvoxel_refine(q: torch.Tensor, index: torch.Tensor, sigma: float) -> torch
     (it is monotone in the offset) and the offset kept within half a voxel, so the result always
     lies in the argmax voxel. Where the grid's faces cut the box the inversion is approximate."""
     b, n = q.shape[0], q.shape[-1]
-    r = max(1, int(math.ceil(2 * sigma)))
-    axis = torch.arange(-r, r + 1, device=q.device)
-    offsets = torch.cartesian_prod(axis, axis, axis)                       # (K, 3)
-    cells = index.long()[:, None, :] + offsets[None]                       # (B, K, 3)
-    inside = ((cells >= 0) & (cells < n)).all(-1)
-    flat = flat_voxel_index(cells.clamp(0, n - 1), n)
+    offsets, _ = _gaussian_offsets(sigma, 3)                               # the loss's box
+    offsets = offsets.to(q.device)
+    r = int(offsets.max())
+    _, flat, inside = _box_cells(index, offsets, n)
     logits = q.reshape(b, -1).float().gather(1, flat).masked_fill(~inside, float("-inf"))
     p = logits.softmax(-1).double()
     mean = (p[..., None] * offsets[None].double()).sum(1)                 # (B, 3), in (-r, r)
