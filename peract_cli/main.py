@@ -139,7 +139,7 @@ def keyframe(demos, out, velocity_threshold, refractory_frames, every_n, augment
 @click.option("--batch-size", type=int, default=4, show_default=True, help="Samples per step (per process).")
 @click.option("--lr", type=float, default=5e-4, show_default=True, help="LAMB learning rate.")
 @click.option("--lr-schedule", default="constant", show_default=True,
-              help="constant (the paper's code) or cosine (decays to 0 at the last step).")
+              help="constant (the paper's code), cosine (decays to 0 at the last step) or wsd (constant, then linear to 0 over the last quarter).")
 @click.option("--checkpoint-every", type=int, default=500, show_default=True, help="Steps between checkpoints.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--augment/--no-augment", default=True, show_default=True, help="On-the-fly SE(3) augmentation.")

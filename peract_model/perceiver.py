@@ -175,6 +175,15 @@ class PerceiverConfig:
     (``peract_model.losses.subvoxel_refine``). On a coarse grid the voxel centre alone can be half
     a voxel off (1.25 cm per axis at 40^3 over 1 m), which is the whole grasp tolerance of some
     handles."""
+    action_index_conditioning: bool = False
+    """Give the translation path the one-hot of the action index too (not in the paper): it joins
+    the proprio encoder's input (the proprio features tiled over the voxel tokens) and, with
+    ``lang_film``, the FiLM's input, so the per-voxel features a translation Q is read from know
+    which action is asked for. With only the raw time (consecutive actions 0.083 apart) the ``cpu``
+    model placed open drawer's grasp 2.5 cm short of the handle towards the pre-grasp on its own
+    *training* keyframes after 1600 steps, and the third action of push buttons and slide block
+    20 cm off, at a neighbouring action's target: ``head_proprio``'s fix for the global heads,
+    carried to the translation."""
     lang_film: bool = False
     """Also condition the per-voxel features on the goal (not in the paper): the mean of the valid
     language token features, through one linear layer, scales and shifts each channel of the 1x1x1
@@ -544,9 +553,10 @@ class PerceiverActor(nn.Module):
 
         # preprocessing
         self.voxel_encoder = _conv(cfg.in_channels, c, 1)
-        self.lang_film = nn.Linear(cfg.lang_dim, 2 * c) if cfg.lang_film else None
+        steps = cfg.time_steps if cfg.action_index_conditioning else 0
+        self.lang_film = nn.Linear(cfg.lang_dim + steps, 2 * c) if cfg.lang_film else None
         self.patchify = _conv(c, c, cfg.patch_size, stride=cfg.patch_size, padding=0)
-        self.proprio_encoder = nn.Linear(cfg.proprio_dim, c) if cfg.proprio_dim > 0 else None
+        self.proprio_encoder = nn.Linear(cfg.proprio_dim + steps, c) if cfg.proprio_dim > 0 else None
         if self.proprio_encoder is None:
             # keep the token width at 2C: learned constant instead of proprio features
             self.proprio_const = nn.Parameter(torch.zeros(c))
@@ -643,13 +653,17 @@ class PerceiverActor(nn.Module):
 
         # --- preprocessing -----------------------------------------------------------------
         d0 = self.voxel_encoder(voxels)                                # (B, C, N, N, N)
+        step = action_index_one_hot(proprio, cfg.time_steps).to(proprio.device) \
+            if cfg.action_index_conditioning else proprio.new_zeros(b, 0)
         if self.lang_film is not None:
-            d0 = film(d0, self.lang_film(masked_mean(lang_tokens, lang_mask)).to(d0.dtype))
+            goal = masked_mean(lang_tokens, lang_mask)
+            d0 = film(d0, self.lang_film(torch.cat([goal, step.to(goal.dtype)], -1)).to(d0.dtype))
         d0 = F.relu(d0)
         patches = F.relu(self.patchify(d0))                            # (B, C, G, G, G)
         vox_tok = patches.flatten(2).transpose(1, 2)                   # (B, G^3, C)
         if self.proprio_encoder is not None:
-            prop = F.relu(self.proprio_encoder(proprio.to(vox_tok.dtype)))  # (B, C)
+            prop_in = torch.cat([proprio.float(), step.float()], -1)
+            prop = F.relu(self.proprio_encoder(prop_in.to(vox_tok.dtype)))  # (B, C)
         else:
             prop = self.proprio_const.expand(b, c)
         prop = prop.to(vox_tok.dtype)
@@ -761,7 +775,8 @@ def estimate_macs(cfg: PerceiverConfig, lang_len: int | None = None) -> dict[str
     heads = (pool * cfg.head_hidden if cfg.head_hidden else 0) + \
         hid * (3 * cfg.rotation_bins + cfg.grip_classes + cfg.collide_classes)
     out = {
-        "voxel_encoder": n3 * cfg.in_channels * c + (cfg.lang_dim * 2 * c if cfg.lang_film else 0),
+        "voxel_encoder": n3 * cfg.in_channels * c + ((cfg.lang_dim + (cfg.time_steps if cfg.action_index_conditioning
+                                                                    else 0)) * 2 * c if cfg.lang_film else 0),
         "patchify": p3 * c * c * cfg.patch_size ** 3,
         "perceiver": perceiver,
         "decoder_patch": p3 * d * c * cfg.decoder_patch_kernel ** 3 + (post_up if cfg.decoder_kernel == 1 else 0)

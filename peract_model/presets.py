@@ -21,8 +21,9 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
     features of the patch grid for the global heads (``head_pool="patch-keypoints"``) plus the
     proprioception (``head_proprio``), the goal FiLMing the voxel encoding (``lang_film``; the
     last two since 2026-12-16, 3,409,213 parameters before) and sub-patch translation logits
-    (``subpatch_logits``, since 2026-12-16 too; 3,441,277 parameters before). **3,443,389
-    parameters.** Train step at batch 4, 2 threads, tcmalloc + channels_last_3d, fp32,
+    (``subpatch_logits``, since 2026-12-16 too; 3,441,277 parameters before), the one-hot action
+    index into the proprio features and the FiLM (``action_index_conditioning``, since 2026-12-16
+    too; 3,443,389 parameters before). **3,445,789 parameters.** Train step at batch 4, 2 threads, tcmalloc + channels_last_3d, fp32,
     on an Intel Xeon without native bf16: 0.55-0.60 s (median inside ``make pipeline``, data
     excluded; up to 0.85 s while the host was loaded); since the decoder's upsampling became three
     matmuls, its kernel-1 conv moved before the upsampling and the fusion conv lost its
@@ -71,6 +72,13 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
       steps (same voxels, seed and sub-voxel targets), for 2,112 parameters and ~5 % of the step.
       Adding the same pixel shuffle to the decoded *features* (32 channels per voxel) matched it
       (0.53) but cost 1.33x the step.
+    * ``action_index_conditioning``: with the action index reaching the translation path only as
+      the raw time (0.083 between consecutive actions), after 1600 steps the model put open
+      drawer's grasp 2.5 cm short of the handle towards the pre-grasp on its own training
+      keyframes (mean error along x) and the third action of push buttons and slide block 20 cm
+      off; with the one-hot in the proprio features and the FiLM (2,400 parameters) training
+      keyframes of open drawer were all within 1 voxel and the test scores went 60 / 10 / 10 ->
+      80 / 20 / 20 (same voxels, seed and lr schedule; docs/stages.md).
     * dropout 0 (paper 0.1): with dropout, ``scaled_dot_product_attention`` on CPU falls back to
       the unfused path and draws a Bernoulli mask, 27 % of the step (0.345 s vs 0.251 s at
       2 threads); at this budget the model underfits, so the regulariser buys nothing.
@@ -113,6 +121,7 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
         lang_dim=384, lang_tokens=77, rotation_bins=72, dropout=0.0,
         decoder_patch_kernel=3, decoder_kernel=1, fuse_kernel=1, trans_kernel=3,
         head_pool="patch-keypoints", head_hidden=256, lang_film=True, head_proprio=True, subpatch_logits=True,
+        action_index_conditioning=True,
     ),
     "smoke": PerceiverConfig(
         voxel_size=20, patch_size=5, voxel_channels=16,
@@ -127,7 +136,7 @@ MODEL_PRESETS: dict[str, PerceiverConfig] = {
 # The cpu preset before 2026-12-16: wider voxel features, more latents and layers.
 MODEL_PRESETS["cpu_large"] = MODEL_PRESETS["cpu"].replace(voxel_channels=64, num_latents=256, num_layers=4, trans_kernel=1,
                                                         head_pool="voxel+patch", lang_film=False, head_proprio=False,
-                                                        subpatch_logits=False)
+                                                        subpatch_logits=False, action_index_conditioning=False)
 
 DEFAULT_PRESET = "cpu"
 

@@ -53,7 +53,8 @@ class PipelinePreset:
     lr: float = 5e-4
     """LAMB learning rate (the paper's code: 5e-4 at batch 16)."""
     lr_schedule: str = "constant"
-    """``TrainConfig.lr_schedule``: "constant" (the paper's code) or "cosine"."""
+    """``TrainConfig.lr_schedule``: "constant" (the paper's code), "cosine" or "wsd" (constant, then
+    linear to 0 over the last quarter)."""
     checkpoint_every: int = 500
     augment_translation: float = 0.125
     """Training augmentation: +- metres per axis (paper 0.125)."""

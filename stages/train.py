@@ -31,13 +31,18 @@ from peract_model.checkpoint import (CONTRACT_FIELDS, check_contract, load_optim
                                      read_checkpoint_meta, resolve_checkpoint, save_checkpoint)
 
 RUN_CONFIG = "train_config.json"
-LR_SCHEDULES = ("constant", "cosine")
+LR_SCHEDULES = ("constant", "cosine", "wsd")
+WSD_DECAY_FRACTION = 0.25
+"""Share of the iterations over which the "wsd" schedule decays linearly to 0."""
 
 
 def learning_rate(config: "TrainConfig", step: int) -> float:
     """The learning rate of 0-based ``step``."""
     if config.lr_schedule == "cosine":
         return config.lr * 0.5 * (1.0 + math.cos(math.pi * step / config.iterations))
+    if config.lr_schedule == "wsd":
+        decay_steps = max(1, round(WSD_DECAY_FRACTION * config.iterations))
+        return config.lr * min(1.0, (config.iterations - step) / decay_steps)
     return config.lr
 
 
@@ -52,10 +57,12 @@ class TrainConfig:
     lr: float = 5e-4
     """LAMB learning rate (the reference's)."""
     lr_schedule: str = "constant"
-    """"constant" (the reference's) or "cosine": ``lr * (1 + cos(pi * step / iterations)) / 2``,
-    which ends at 0 on the last step. The schedule is a function of the step, so ``--resume`` stays
-    bit-exact. On the default pipeline (1200 steps) the decay slowed learning: the model is far
-    from converged at that budget, and the preset keeps a constant, higher rate."""
+    """"constant" (the reference's), "cosine": ``lr * (1 + cos(pi * step / iterations)) / 2``,
+    which ends at 0 on the last step, or "wsd" (warmup-free warmup-stable-decay): constant, then
+    linear to 0 over the last ``WSD_DECAY_FRACTION`` of the iterations. The schedule is a function
+    of the step, so ``--resume`` stays bit-exact. On the default pipeline (1200 steps) the cosine
+    decay slowed learning: the model is far from converged at that budget, and a decay that starts
+    early costs steps at the high rate."""
     weight_decay: float = 1e-6
     checkpoint_every: int = 500
     """Steps between checkpoints; the last step is always checkpointed."""

@@ -127,6 +127,8 @@ def test_gradient_reaches_every_parameter():
     dict(head_proprio=True, head_hidden=0),
     dict(subpatch_logits=True),
     dict(subpatch_logits=True, decoder_kernel=3),
+    dict(action_index_conditioning=True, lang_film=True),
+    dict(action_index_conditioning=True),
 ])
 def test_variants_run_and_use_all_parameters(changes):
     cfg = SMOKE.replace(**changes)
@@ -438,6 +440,29 @@ def test_head_proprio_reaches_the_global_heads_directly():
         moved = (a["grip"] - b["grip"]).abs().max().item()
         assert (moved > 1e-6) == direct, (direct, moved)
         torch.testing.assert_close(a["trans"], b["trans"])                  # translation reads it via tokens only
+
+
+@pytest.mark.parametrize("path", ["proprio", "film"])
+def test_action_index_conditioning_reaches_the_translation(path):
+    """The translation Q of one scene changes with the action index through either path (the
+    tokens' proprio features, the FiLM of the voxel encoding); without the flag the same weights
+    move it only through the raw time, which the test cuts."""
+    torch.manual_seed(0)
+    v, p, l, mask = _batch(SMOKE)
+    p2 = p.clone()
+    p2[:, 3] -= 2.0 / 24                                                    # the next action's time
+    for on in (False, True):
+        m = PerceiverActor(SMOKE.replace(action_index_conditioning=on, lang_film=True)).eval()
+        with torch.no_grad():
+            m.proprio_encoder.weight[:, :SMOKE.proprio_dim].zero_()          # no raw proprio at all
+            m.lang_film.weight.normal_(0, 0.5)
+            if path == "proprio":
+                m.lang_film.weight[:, SMOKE.lang_dim:].zero_()
+            else:
+                m.proprio_encoder.weight.zero_()
+            a, b = m(v, p, l, mask)["trans"], m(v, p2, l, mask)["trans"]
+        moved = (a - b).abs().max().item()
+        assert (moved > 1e-5) == on, (on, path, moved)
 
 
 def test_action_index_one_hot_inverts_the_proprio_time():

@@ -118,6 +118,18 @@ def test_augmentation_ranges_are_config_and_old_checkpoints_resume(shards, tmp_p
               progress=False)
 
 
+def test_wsd_schedule_holds_then_decays_linearly_over_the_last_quarter(shards, tmp_path):
+    from stages.train import learning_rate
+
+    cfg = TrainConfig(iterations=8, lr=1e-3, lr_schedule="wsd", **SMOKE)
+    lrs = [learning_rate(cfg, s) for s in range(8)]
+    assert lrs[:6] == [1e-3] * 6 and lrs[6:] == pytest.approx([1e-3, 5e-4])
+    long = [learning_rate(TrainConfig(iterations=1600, lr=4e-3, lr_schedule="wsd"), s) for s in (1199, 1200, 1400, 1599)]
+    assert long == pytest.approx([4e-3, 4e-3, 2e-3, 1e-5])
+    train(shards, tmp_path / "run", cfg, progress=False)
+    assert [r["lr"] for r in read_metrics(tmp_path / "run/metrics.jsonl")] == lrs
+
+
 def test_cosine_schedule_decays_to_zero_and_resumes_bit_for_bit(shards, tmp_path):
     from stages.train import learning_rate
 
@@ -145,7 +157,7 @@ def test_cosine_schedule_decays_to_zero_and_resumes_bit_for_bit(shards, tmp_path
               resume=True, progress=False)
     r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "z"), "--preset", "smoke",
                                  "--lr-schedule", "linear"])
-    assert r.exit_code != 0 and "--lr-schedule must be one of constant, cosine" in r.output
+    assert r.exit_code != 0 and "--lr-schedule must be one of constant, cosine, wsd" in r.output
     assert not (tmp_path / "z" / "checkpoints").exists()
 
 
