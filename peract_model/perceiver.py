@@ -2,9 +2,9 @@
 
 Data flow (``C = voxel_channels`` = 64, ``P = patch_size`` = 5, ``G = voxel_size / P``, ``D = 2C``)::
 
-    voxels (B, 10, N, N, N) --1x1x1 conv [FiLM: goal] + ReLU--> d0 (B, C, N, N, N) --- skip --+
+    voxels (B, 10, N, N, N) --1x1x1 conv [FiLM: goal (+ step)] + ReLU--> d0 (B, C, N, N, N) --+
         --conv kernel = stride = P + ReLU--> (B, C, G, G, G) -> G^3 tokens of C               |
-    proprio (B, 4) --linear + ReLU--> (B, C), tiled over the G^3 patch tokens, concatenated    |
+    proprio (B, 4) [+ step] --linear + ReLU--> (B, C), tiled over the G^3 patch tokens, concat |
         -> voxel tokens (B, G^3, D) + learned voxel positional embedding                       |
     language (B, L, lang_dim) --linear--> (B, L, D) + learned language positional embedding    |
     input sequence = [language ; voxel]  (B, L + G^3, D), language padding masked out          |
@@ -36,8 +36,10 @@ Every block of the transformer is pre-LayerNorm with a residual connection; the 
 
 Deviations from the reference implementation (peract ``perceiver_lang_io.py``), all deliberate:
 
-* Optional (``lang_film``, ``head_proprio``; both on in the ``cpu`` preset, off in ``paper``):
-  the goal FiLMs the 1x1x1 voxel encoding, and the proprioception goes to the global heads too.
+* Optional (``lang_film``, ``head_proprio``, ``action_index_conditioning``; on in the ``cpu``
+  preset, off in ``paper``): the goal FiLMs the 1x1x1 voxel encoding, the proprioception goes to
+  the global heads too, and the one-hot of the action index ("step" above) joins the proprio
+  features and the FiLM.
 
 * Learned positional embeddings for both the voxel tokens and the language tokens (the reference
   added them to the voxel grid only, a bug its author notes in the code).
