@@ -776,9 +776,9 @@ def estimate_macs(cfg: PerceiverConfig, lang_len: int | None = None) -> dict[str
     hid = cfg.head_hidden or pool
     heads = (pool * cfg.head_hidden if cfg.head_hidden else 0) + \
         hid * (3 * cfg.rotation_bins + cfg.grip_classes + cfg.collide_classes)
+    film_in = cfg.lang_dim + (cfg.time_steps if cfg.action_index_conditioning else 0)
     out = {
-        "voxel_encoder": n3 * cfg.in_channels * c + ((cfg.lang_dim + (cfg.time_steps if cfg.action_index_conditioning
-                                                                    else 0)) * 2 * c if cfg.lang_film else 0),
+        "voxel_encoder": n3 * cfg.in_channels * c + (film_in * 2 * c if cfg.lang_film else 0),
         "patchify": p3 * c * c * cfg.patch_size ** 3,
         "perceiver": perceiver,
         "decoder_patch": p3 * d * c * cfg.decoder_patch_kernel ** 3 + (post_up if cfg.decoder_kernel == 1 else 0)

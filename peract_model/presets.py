@@ -23,11 +23,12 @@ an Intel Xeon (2.0 GHz, AVX-512 without BF16) that is 2.2x slower in fp32 and ha
     last two since 2026-12-16, 3,409,213 parameters before) and sub-patch translation logits
     (``subpatch_logits``, since 2026-12-16 too; 3,441,277 parameters before), the one-hot action
     index into the proprio features and the FiLM (``action_index_conditioning``, since 2026-12-16
-    too; 3,443,389 parameters before). **3,445,789 parameters.** Train step at batch 4, 2 threads, tcmalloc + channels_last_3d, fp32,
-    on an Intel Xeon without native bf16: 0.55-0.60 s (median inside ``make pipeline``, data
-    excluded; up to 0.85 s while the host was loaded); since the decoder's upsampling became three
-    matmuls, its kernel-1 conv moved before the upsampling and the fusion conv lost its
-    concatenation, 1.08x less (inference at batch 1, one thread: 1.42x; ``bench/decoder.py``). Earlier on 2026-12-16 (``head_pool="keypoints"``
+    too; 3,443,389 parameters before). **3,445,789 parameters.** Train step at batch 4,
+    2 threads, tcmalloc + channels_last_3d, fp32, on an Intel Xeon without native bf16:
+    0.55-0.60 s (median inside ``make pipeline``, data excluded; up to 0.85 s while the host was
+    loaded); since the decoder's upsampling became three matmuls, its kernel-1 conv moved before
+    the upsampling and the fusion conv lost its concatenation, 1.08x less (inference at batch 1,
+    one thread: 1.42x; ``bench/decoder.py``). Earlier on 2026-12-16 (``head_pool="keypoints"``
     with the keypoints of the full-resolution features, and the translation head through oneDNN)
     0.72-0.90 s; the full-resolution keypoints cost ~0.2 s of that and oneDNN's 32 -> 1 kernel-3
     conv 0.15 s forward + backward (``SingleOutputConv3d``: 0.046 s, ``bench/translation_head.py``). Until 2026-12-16
