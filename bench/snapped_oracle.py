@@ -13,9 +13,8 @@ import argparse
 from peract_data.actions import ActionSpace, continuous, discretize
 from peract_data.errors import DemoFailure, MotionError
 from peract_data.keyframes import discover_keyframes
-from peract_data.sim.executor import MotionExecutor
-from peract_data.sim.recorder import make_task, record_demo, variation_for_seed
-from peract_data.sim.world import SimConfig, World
+from peract_data.sim.recorder import record_demo, seeded_episode
+from peract_data.sim.world import SimConfig
 from peract_data.tasks import TASKS
 
 
@@ -37,13 +36,7 @@ def keyframe_actions(task: str, seed: int, voxel_size: int) -> list[tuple]:
 
 def replay(task: str, seed: int, actions: list[tuple]) -> str:
     """'success', 'not_done' (all actions ran, success check false) or the motion failure's reason."""
-    t = make_task(task)
-    variation, rng = variation_for_seed(type(t), seed)
-    world = World(SimConfig())
-    try:
-        t.reset(world, variation, rng)
-        world.step(t.settle_steps)
-        executor = MotionExecutor(world, seed=seed)
+    with seeded_episode(task, seed, SimConfig()) as (t, _, world, executor):
         for pos, quat, grip, ignore in actions:
             try:
                 executor.move_to(pos, quat, grip, ignore)
@@ -52,8 +45,6 @@ def replay(task: str, seed: int, actions: list[tuple]) -> str:
             if t.success(world):
                 return "success"
         return "not_done"
-    finally:
-        world.close()
 
 
 def main() -> None:

@@ -27,8 +27,8 @@ Batches hold, as torch tensors with a leading batch dimension:
 time); ``lang_tokens`` (B, 77, D) float32; ``lang_mask`` (B, 77) bool; targets ``translation``
 (B, 3) long, ``rotation`` (B, 3) long, ``gripper_open`` (B,) long, ``ignore_collisions`` (B,) long,
 ``target_pose`` (B, 7) float64, ``translation_coord`` (B, 3) float32 (the target position in
-continuous voxel coordinates, ``peract_data.voxels.point_to_voxel_coordinate``); ids ``index``, ``task``, ``variation``, ``lang_index``, ``episode``,
-``frame``, ``target_frame``, ``kind``, ``copy`` (B,) long. :func:`loss_targets` renames the targets
+continuous voxel coordinates, ``peract_data.voxels.point_to_voxel_coordinate``); ids ``index``,
+``task``, ``variation``, ``lang_index``, ``episode``, ``frame``, ``target_frame``, ``kind``, ``copy`` (B,) long. :func:`loss_targets` renames the targets
 to the keys of ``peract_model.losses.peract_loss``.
 """
 from __future__ import annotations

@@ -655,8 +655,8 @@ class PerceiverActor(nn.Module):
 
         # --- preprocessing -----------------------------------------------------------------
         d0 = self.voxel_encoder(voxels)                                # (B, C, N, N, N)
-        step = action_index_one_hot(proprio, cfg.time_steps).to(proprio.device) \
-            if cfg.action_index_conditioning else proprio.new_zeros(b, 0)
+        step = action_index_one_hot(proprio, cfg.time_steps) if cfg.action_index_conditioning \
+            else proprio.new_zeros(b, 0)
         if self.lang_film is not None:
             goal = masked_mean(lang_tokens, lang_mask)
             d0 = film(d0, self.lang_film(torch.cat([goal, step.to(goal.dtype)], -1)).to(d0.dtype))

@@ -166,19 +166,12 @@ def run_episode(policy: AgentPolicy, task: str, episode: int, seed: int, config:
                 recorder=None) -> EpisodeResult:
     """One closed-loop episode; deterministic given the checkpoint and the seed."""
     from peract_data.sim.cameras import CameraRig
-    from peract_data.sim.executor import MotionExecutor
-    from peract_data.sim.recorder import make_task, variation_for_seed
-    from peract_data.sim.world import HAND_LINK, World
+    from peract_data.sim.recorder import seeded_episode
+    from peract_data.sim.world import HAND_LINK
 
-    t = make_task(task)
-    variation, rng = variation_for_seed(type(t), seed)
-    goal = t.goal(variation)
-    world = World(sim_config_of(policy.contract))
-    result = EpisodeResult(task, episode, seed, variation, goal, False, 0, None)
-    try:
-        t.reset(world, variation, rng)
-        world.step(t.settle_steps)
-        executor = MotionExecutor(world, seed=seed)
+    with seeded_episode(task, seed, sim_config_of(policy.contract)) as (t, variation, world, executor):
+        goal = t.goal(variation)
+        result = EpisodeResult(task, episode, seed, variation, goal, False, 0, None)
         cameras = CameraRig(world.client, image_size=world.config.image_size)
         for step in range(config.max_steps):
             images = cameras.render(world.link_pose(HAND_LINK), with_mask=False)
@@ -208,8 +201,6 @@ def run_episode(policy: AgentPolicy, task: str, episode: int, seed: int, config:
                 break
         else:
             result.failure_reason = "max_steps"
-    finally:
-        world.close()
     return result
 
 

@@ -58,8 +58,8 @@ class TrainConfig:
     """LAMB learning rate (the reference's)."""
     lr_schedule: str = "constant"
     """"constant" (the reference's), "cosine": ``lr * (1 + cos(pi * step / iterations)) / 2``,
-    which ends at 0 on the last step, or "wsd" (warmup-free warmup-stable-decay): constant, then
-    linear to 0 over the last ``WSD_DECAY_FRACTION`` of the iterations. The schedule is a function
+    which ends at 0 on the last step, or "wsd" (warmup-stable-decay without the warmup): constant,
+    then linear to 0 over the last ``WSD_DECAY_FRACTION`` of the iterations. The schedule is a function
     of the step, so ``--resume`` stays bit-exact. On the default pipeline (1200 steps) the cosine
     decay slowed learning: the model is far from converged at that budget, and a decay that starts
     early costs steps at the high rate."""
@@ -181,7 +181,7 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
         check_contract(meta["data_contract"], contract, f"shards {shards_path}")
         # fields added since the checkpoint was written count as their defaults
         saved = {**asdict(TrainConfig()), **meta["train_config"]}
-        # a constant lr can run longer on resume; a cosine schedule is tied to its length
+        # a constant lr can run longer on resume; a cosine or wsd schedule is tied to its length
         free = {"iterations"} if config.lr_schedule == "constant" else set()
         saved = {k: v for k, v in saved.items() if k not in free}
         now = {k: v for k, v in asdict(config).items() if k not in free}

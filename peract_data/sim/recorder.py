@@ -2,6 +2,8 @@
 the four cameras and the robot state every ``SimConfig.record_every`` physics steps."""
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 
 from peract_data.demos import CAMERA_NAMES, EpisodeRecord, Waypoint
@@ -76,17 +78,8 @@ def record_demo(task: str, seed: int, image_size: int = 128, sim_config: SimConf
     cfg = sim_config or SimConfig(image_size=image_size)
     if cfg.image_size != image_size:
         raise ValueError("image_size disagrees with sim_config.image_size")
-    t = make_task(task)
-    seeded, rng = variation_for_seed(type(t), seed)
-    if variation is None:
-        variation = seeded
-    t.check_variation(variation)
-    world = World(cfg)
-    try:
-        t.reset(world, variation, rng)
-        world.step(t.settle_steps)
+    with seeded_episode(task, seed, cfg, variation) as (t, variation, world, executor):
         world.step_count = 0
-        executor = MotionExecutor(world, seed=seed)
         cameras = CameraRig(world.client, image_size=image_size) if render else None
         assert cameras is None or cameras.names == CAMERA_NAMES
         recorder = FrameRecorder(world, executor, cameras)
@@ -105,5 +98,22 @@ def record_demo(task: str, seed: int, image_size: int = 128, sim_config: SimConf
             raise DemoFailure(f"{task} seed {seed}: success check failed", "task_failed")
         return EpisodeRecord(task=task, variation=variation, goal=t.goal(variation), seed=seed,
                              success=success, waypoints=waypoints, frames=recorder.arrays())
+
+
+@contextmanager
+def seeded_episode(task: str, seed: int, sim_config: SimConfig, variation: int | None = None):
+    """The start that a demo, an evaluation episode and a replay of the same seed share: the task,
+    the seed's variation (``variation`` overrides it; the scene still comes from the seed), the
+    scene reset and settled in a new world, and a motion executor seeded alike. Yields
+    ``(task, variation, world, executor)`` and closes the world on the way out."""
+    t = make_task(task)
+    seeded, rng = variation_for_seed(type(t), seed)
+    variation = seeded if variation is None else variation
+    t.check_variation(variation)
+    world = World(sim_config)
+    try:
+        t.reset(world, variation, rng)
+        world.step(t.settle_steps)
+        yield t, variation, world, MotionExecutor(world, seed=seed)
     finally:
         world.close()
