@@ -534,20 +534,31 @@ PAPER_10_DEMOS = {
 
 
 def results_table(results: dict, name: str = "PerAct (peract)", *more: tuple[str, dict], paper: bool = False) -> str:
-    """Markdown table laid out like the paper's Table 1: tasks as columns, success % in cells; one
-    row per (name, results), ``results`` first and then each of ``more`` (same tasks); ``paper``
-    adds the paper's 10-demo row (a task it does not report reads "-")."""
-    tasks = list(results["per_task"])
-    short = [t.replace("_", " ") for t in tasks]
-    lines = ["| Method | " + " | ".join(short) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
-    for row_name, row in ((name, results), *more):
+    """Markdown table laid out like the paper's Table 1: tasks as columns in the paper's order, success
+    % in cells; one row per (name, results), ``results`` first and then each of ``more`` (same tasks);
+    ``paper`` adds the paper's 10-demo row and the distance of ``results`` to it."""
+    return _table([(name, results), *more], distance_of=0 if paper else None)
+
+
+def _table(rows: Sequence[tuple[str, dict]], distance_of: int | None) -> str:
+    """Table 1's layout of ``rows``; ``distance_of``: the row whose distance to the paper's 10-demo row
+    is added under that row (a task the paper does not report reads "-" and is left out of the means)."""
+    order = list(PAPER_10_DEMOS)
+    tasks = sorted(rows[0][1]["per_task"], key=lambda t: order.index(t) if t in order else len(order))
+    lines = ["| Method | " + " | ".join(t.replace("_", " ") for t in tasks) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
+    for row_name, row in rows:
         lines.append(f"| {row_name} | " + " | ".join(f"{row['per_task'][t]['success_rate']:.0f}" for t in tasks)
                      + f" | {row['aggregated']['mean_success_rate']:.1f} |")
-    if paper:
-        known = [PAPER_10_DEMOS[t] for t in tasks if t in PAPER_10_DEMOS]
-        mean = f"{np.mean(known):.1f}" if known else "-"
+    if distance_of is not None:
+        known = [t for t in tasks if t in PAPER_10_DEMOS]
+        name, ours = rows[distance_of][0], {t: rows[distance_of][1]["per_task"][t]["success_rate"] for t in known}
+        paper_mean = f"{np.mean([PAPER_10_DEMOS[t] for t in known]):.1f}" if known else "-"
+        gap_mean = f"{np.mean([ours[t] - PAPER_10_DEMOS[t] for t in known]):+.1f}" if known else "-"
         lines.append("| paper, 10 demos | " + " | ".join(str(PAPER_10_DEMOS.get(t, "-")) for t in tasks)
-                     + f" | {mean} |")
+                     + f" | {paper_mean} |")
+        lines.append(f"| {name} − paper | " + " | ".join(f"{ours[t] - PAPER_10_DEMOS[t]:+.0f}" if t in ours else "-"
+                                                       for t in tasks)
+                     + f" | {gap_mean} |")
     return "\n".join(lines) + "\n"
 
 
@@ -560,9 +571,10 @@ def variation_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def paper_table(results: Sequence[dict]) -> str:
+def paper_table(results: Sequence[dict], paper: bool = False) -> str:
     """One Table 1 of several ``results.json`` (same tasks), rows in the paper's order: Image-BC (CNN),
-    Image-BC (ViT), C2F-ARM-BC, PerAct w/o Lang, PerAct; each named by its method."""
+    Image-BC (ViT), C2F-ARM-BC, PerAct w/o Lang, PerAct; each named by its method. ``paper`` adds the
+    paper's 10-demo row and PerAct's distance to it (the last row's when there is no PerAct)."""
     from peract_model.methods import PAPER_ORDER, method_title
 
     def rank(r):
@@ -572,7 +584,8 @@ def paper_table(results: Sequence[dict]) -> str:
 
     rows = sorted(results, key=rank)
     named = [(method_title(r.get("method", "peract"), r["config"].get("no_language", False)), r) for r in rows]
-    return results_table(named[0][1], named[0][0], *named[1:])
+    peract = [i for i, r in enumerate(rows) if r.get("method", "peract") == "peract" and not r["config"].get("no_language")]
+    return _table(named, distance_of=(peract[-1] if peract else len(rows) - 1) if paper else None)
 
 
 def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: str | os.PathLike, *,

@@ -144,6 +144,20 @@ def test_paper_table_orders_the_methods_as_table_1():
     assert rows == ["Image-BC (CNN)", "Image-BC (ViT)", "C2F-ARM-BC", "PerAct w/o Lang", "PerAct (peract)"]
 
 
+def test_table_1_columns_follow_the_paper_and_the_distance_row_is_peract_minus_the_paper():
+    def res(method, rates, no_language=False):
+        return {"method": method, "config": {"no_language": no_language},
+                "per_task": {t: {"success_rate": r} for t, r in rates.items()},
+                "aggregated": {"mean_success_rate": sum(rates.values()) / len(rates)}}
+
+    ours = {"push_buttons": 60.0, "open_drawer": 80.0, "my_task": 10.0}       # paper: 56 and 68; my_task unknown
+    table = paper_table([res("peract", ours), res("image_bc_cnn", dict.fromkeys(ours, 0.0))], paper=True)
+    lines = table.splitlines()
+    assert lines[0] == "| Method | open drawer | push buttons | my task | mean |"
+    assert lines[-2] == "| paper, 10 demos | 68 | 56 | - | 62.0 |"
+    assert lines[-1] == "| PerAct (peract) − paper | +12 | +4 | - | +8.0 |"     # PerAct's row, not the first
+
+
 def test_cli_frames_and_train_with_a_method(small_demos, small_keyframes, tmp_path):
     r = CliRunner().invoke(cli, ["frames", str(small_demos), str(small_keyframes), "--out", str(tmp_path / "fr"),
                                  "--recipe", "smoke", "--cameras", "front"])

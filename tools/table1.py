@@ -1,6 +1,7 @@
 """Table 1 of the paper from test results: one row per method (and PerAct w/o Lang), in the paper's
-order, from every ``results.json`` under the folders given (a pipeline folder holds ``run/`` and
-``run-<method>/``; each with ``eval/test`` and ``eval/test-nolang``).
+order, with the paper's 10-demo row and PerAct's distance to it, from every ``results.json`` under
+the folders given (a pipeline folder holds ``run/`` and ``run-<method>/``; each with ``eval/test``
+and ``eval/test-nolang``).
 
     python tools/table1.py runs/pipeline
     python tools/table1.py runs/pipeline/run/eval/test/results.json runs/c2farm/eval/test/results.json
@@ -32,7 +33,7 @@ def main(argv=None) -> None:
         raise SystemExit(f"no test results.json under {', '.join(args.paths)}; run peract eval --split test first")
     episodes = sorted({r["config"]["episodes"] for r in results})
     print(f"test success (%), {'/'.join(map(str, episodes))} episodes per task\n")
-    print(paper_table(results))
+    print(paper_table(results, paper=True))
 
 
 if __name__ == "__main__":
