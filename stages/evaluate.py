@@ -566,7 +566,8 @@ def variation_table(results: dict) -> str:
     """Success (%) per variation of every task: one line a task, ``variation: rate (episodes)``."""
     lines = []
     for t, d in results["per_task"].items():
-        cells = ", ".join(f"{v}: {x['success_rate']:.0f} ({x['episodes']})" for v, x in d.get("per_variation", {}).items())
+        per_variation = sorted(d.get("per_variation", {}).items(), key=lambda vx: int(vx[0]))   # JSON keys are strings
+        cells = ", ".join(f"{v}: {x['success_rate']:.0f} ({x['episodes']})" for v, x in per_variation)
         lines.append(f"- {t}: {cells}")
     return "\n".join(lines) + "\n"
 

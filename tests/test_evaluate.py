@@ -10,7 +10,7 @@ from peract_cli.main import cli
 from peract_data.errors import ArtifactError
 from peract_data.parallel import SpawnPool
 from stages.evaluate import (EvalConfig, episode_seeds, evaluate_test_split, load_policy, run_episode,
-                             validate_run)
+                             validate_run, variation_table)
 from stages.train import TrainConfig, train
 from stages.voxelize import VoxelizeConfig, voxelize_demos
 
@@ -304,3 +304,9 @@ def test_info_describes_a_run_a_checkpoint_and_evaluation_folders(run, tmp_path)
             assert n in r.output, (path, n, r.output)
         r = CliRunner().invoke(cli, ["info", str(path), "--json"])
         assert r.exit_code == 0 and json.loads(r.output)["kind"] in ("run", "checkpoint", "evaluation", "validation")
+
+
+def test_variation_table_lists_variations_in_numeric_order():
+    per_variation = {v: {"success_rate": 50.0, "episodes": 2} for v in ("10", "2", "0")}   # as read back from JSON
+    text = variation_table({"per_task": {"push_buttons": {"per_variation": per_variation}}})
+    assert text == "- push_buttons: 0: 50 (2), 2: 50 (2), 10: 50 (2)\n"
