@@ -9,8 +9,10 @@ trains into ``out/run-<method>``, so every method of one recipe shares its demos
 Every stage writes under ``out/`` and is skipped when its output is already there for the same
 inputs and settings, so rerunning after an interruption resumes: generate and train resume
 mid-way, validation skips checkpoints already evaluated, and the other stages leave a marker
-``out/.done/<stage>.json`` holding the content key of what they made. The pipeline composes the
-stages (the one module here that imports them); the resolved recipe is saved as ``out/recipe.json``.
+``out/.done/<stage>.json`` holding the content key of what they made. Each stage's wall time,
+summed over the runs that worked on the same inputs, is kept in ``out/.done/times.json`` for the
+report. The pipeline composes the stages (the one module here that imports them); the resolved
+recipe is saved as ``out/recipe.json``.
 """
 from __future__ import annotations
 
@@ -70,12 +72,23 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
     timings: dict[str, float] = {}
     demos, kf, vox, run = out / "demos_train", out / "keyframes", out / "voxels", out / "run"
 
-    def timed(stage, fn):
+    times_file = out / ".done" / "times.json"
+    recorded = json.loads(times_file.read_text()) if times_file.exists() else {}
+
+    def timed(stage, key, fn):
+        """Run ``fn`` and add its wall time to what earlier runs of the same stage and inputs spent, so
+        the report of a resumed pipeline keeps the time the work took."""
         start = time.perf_counter()
         fn()
-        timings[stage] = round(time.perf_counter() - start, 1)
+        before = recorded.get(stage, {})
+        seconds = (before.get("seconds", 0.0) if before.get("key") == key else 0.0) + time.perf_counter() - start
+        recorded[stage] = {"key": key, "seconds": seconds}
+        (out / ".done").mkdir(exist_ok=True)
+        write_json_atomic(times_file, recorded)
+        timings[stage] = round(seconds, 1)
 
-    timed("generate", lambda: generate_demos(recipe.generate, demos, resume=True, progress=progress))
+    timed("generate", _key(asdict(recipe.generate)),
+          lambda: generate_demos(recipe.generate, demos, resume=True, progress=progress))
     demos_id = read_manifest(demos)["content_id"]
 
     kf_config = recipe.keyframe.validated()
@@ -85,7 +98,7 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
         if not _done(out, "keyframe", kf_key):
             extract_keyframes(demos, kf, kf_config, overwrite=True)
             _mark(out, "keyframe", kf_key)
-    timed("keyframe", keyframe)
+    timed("keyframe", kf_key, keyframe)
 
     train_config = recipe.train.validated()
     if get_method(train_config.method).data_kind == "voxels":
@@ -100,7 +113,7 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
         if not _done(out, stage, data_key):
             make(demos, kf, data, data_config, overwrite=True, **kw)
             _mark(out, stage, data_key)
-    timed(stage, build_data)
+    timed(stage, data_key, build_data)
 
     if train_config.method != "peract":
         run = out / f"run-{train_config.method}"
@@ -118,7 +131,7 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
             (run / ".pipeline_key").write_text(train_key)
         train(data, run, train_config, resume=resumable, overwrite=not resumable, progress=progress)
         _mark(out, "train", train_key)
-    timed("train", training)
+    timed("train", train_key, training)
 
     results = {}
     evaluation = recipe.eval
@@ -126,7 +139,7 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
     # once instead of once per checkpoint and per test run.
     with SpawnPool(evaluation.workers) as pool:
         val = dataclasses.replace(evaluation, split="val", episodes=recipe.val_episodes)
-        timed("eval_val", lambda: validate_run(run, val, progress=progress, pool=pool))
+        timed("eval_val", _key(val.identity(), train_key), lambda: validate_run(run, val, progress=progress, pool=pool))
         for stage, no_lang in (("eval_test", False), ("eval_test_no_language", True)):
             config = dataclasses.replace(evaluation, split="test", episodes=recipe.test_episodes, no_language=no_lang)
             folder = run / "eval" / ("test-nolang" if no_lang else "test")
@@ -138,7 +151,7 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
                     evaluate_test_split(run / "best", config, folder, progress=progress, pool=pool, overwrite=True)
                     _mark(out, stage, key)
                 results[stage] = json.loads((folder / "results.json").read_text())
-            timed(stage, test)
+            timed(stage, key, test)
     report = {"timings": timings, "test": results["eval_test"], "test_no_language": results["eval_test_no_language"]}
     write_report(recipe, report, out / report_name(train_config.method))
     return report

@@ -137,7 +137,8 @@ def test_smoke_recipe_pipeline_and_stage_by_stage_agree(tmp_path):
 @pytest.mark.slow
 def test_suite_recipe_at_smoke_size_runs_the_same_code_path(tmp_path):
     """The suite recipe shrunk to 2 tasks and a few steps: balanced evaluation variations, the
-    per-variation table, the paper's row, the machine and the stage times in results.md."""
+    per-variation table, the paper's row, the machine and the stage times in results.md; a rerun skips
+    every stage and keeps the stage times of the run that did the work."""
     import dataclasses
 
     from stages.pipeline import run_pipeline
@@ -159,3 +160,10 @@ def test_suite_recipe_at_smoke_size_runs_the_same_code_path(tmp_path):
     text = (tmp_path / "suite/results.md").read_text()
     assert "| paper, 10 demos | 68 | 32 | 50.0 |" in text and "PerAct w/o Lang" in text
     assert "Machine: " in text and "native bf16" in text and "eval_test" in text
+    assert "| PerAct (peract) − paper |" in text
+
+    again = run_pipeline(small, tmp_path / "suite", progress=False)       # a rerun skips every stage...
+    assert again["test"]["per_task"] == report["test"]["per_task"]
+    for stage, seconds in report["timings"].items():                       # ...and reports the time the work took
+        assert again["timings"][stage] >= seconds
+    assert report["timings"]["train"] > 0
