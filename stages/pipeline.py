@@ -75,14 +75,16 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
     times_file = out / ".done" / "times.json"
     recorded = json.loads(times_file.read_text()) if times_file.exists() else {}
 
-    def timed(stage, key, fn):
-        """Run ``fn`` and add its wall time to what earlier runs of the same stage and inputs spent, so
-        the report of a resumed pipeline keeps the time the work took."""
+    def timed(stage, key, fn, marker=None):
+        """Run ``fn`` and add its wall time to what earlier runs of the same stage and inputs spent
+        (recorded under ``marker``, default the stage's name), so the report of a resumed pipeline
+        keeps the time the work took."""
+        marker = marker or stage
         start = time.perf_counter()
         fn()
-        before = recorded.get(stage, {})
+        before = recorded.get(marker, {})
         seconds = (before.get("seconds", 0.0) if before.get("key") == key else 0.0) + time.perf_counter() - start
-        recorded[stage] = {"key": key, "seconds": seconds}
+        recorded[marker] = {"key": key, "seconds": seconds}
         (out / ".done").mkdir(exist_ok=True)
         write_json_atomic(times_file, recorded)
         timings[stage] = round(seconds, 1)
@@ -115,14 +117,17 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
             _mark(out, stage, data_key)
     timed(stage, data_key, build_data)
 
-    if train_config.method != "peract":
+    # the run-specific stages of a baseline keep markers of their own: PerAct's and each baseline's
+    # runs in one folder do not invalidate each other
+    tag = "" if train_config.method == "peract" else f"-{train_config.method}"
+    if tag:
         run = out / f"run-{train_config.method}"
     # where it runs and what it logs to do not change what is trained: not part of the key
     train_key = _key({k: v for k, v in asdict(train_config).items() if k not in RESUME_FREE_FIELDS},
                      read_manifest(data)["content_id"])
 
     def training():
-        if _done(out, "train", train_key):
+        if _done(out, "train" + tag, train_key):
             return
         resumable = (run / "checkpoints" / "last").exists() and (run / ".pipeline_key").exists() \
             and (run / ".pipeline_key").read_text() == train_key
@@ -130,8 +135,8 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
             run.mkdir(parents=True, exist_ok=True)
             (run / ".pipeline_key").write_text(train_key)
         train(data, run, train_config, resume=resumable, overwrite=not resumable, progress=progress)
-        _mark(out, "train", train_key)
-    timed("train", train_key, training)
+        _mark(out, "train" + tag, train_key)
+    timed("train", train_key, training, "train" + tag)
 
     results = {}
     evaluation = recipe.eval
@@ -139,7 +144,8 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
     # once instead of once per checkpoint and per test run.
     with SpawnPool(evaluation.workers) as pool:
         val = dataclasses.replace(evaluation, split="val", episodes=recipe.val_episodes)
-        timed("eval_val", _key(val.identity(), train_key), lambda: validate_run(run, val, progress=progress, pool=pool))
+        timed("eval_val", _key(val.identity(), train_key), lambda: validate_run(run, val, progress=progress, pool=pool),
+              "eval_val" + tag)
         for stage, no_lang in (("eval_test", False), ("eval_test_no_language", True)):
             config = dataclasses.replace(evaluation, split="test", episodes=recipe.test_episodes, no_language=no_lang)
             folder = run / "eval" / ("test-nolang" if no_lang else "test")
@@ -147,11 +153,11 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
             key = _key(config.identity(), best, train_key)
 
             def test(config=config, folder=folder, key=key, stage=stage, no_lang=no_lang):
-                if not _done(out, stage, key):
+                if not _done(out, stage + tag, key):
                     evaluate_test_split(run / "best", config, folder, progress=progress, pool=pool, overwrite=True)
-                    _mark(out, stage, key)
+                    _mark(out, stage + tag, key)
                 results[stage] = json.loads((folder / "results.json").read_text())
-            timed(stage, key, test)
+            timed(stage, key, test, stage + tag)
     report = {"timings": timings, "test": results["eval_test"], "test_no_language": results["eval_test_no_language"]}
     write_report(recipe, report, out / report_name(train_config.method))
     return report

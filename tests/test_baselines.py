@@ -185,3 +185,12 @@ def test_pipeline_trains_a_baseline_beside_peract(tmp_path):
     from tools.table1 import find_test_results
 
     assert [x["method"] for x in find_test_results([str(out)])] == ["image_bc_cnn", "image_bc_cnn"]
+
+    # PerAct's run in the same folder leaves the baseline's stages done: a rerun of it evaluates nothing
+    r = CliRunner().invoke(cli, ["pipeline", "--recipe", "smoke", "--out", str(out), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    stamp = (run / "eval/test/results.json").stat().st_mtime_ns
+    r = CliRunner().invoke(cli, ["pipeline", "--recipe", "smoke", "--out", str(out), "--method", "image_bc_cnn",
+                                 "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert (run / "eval/test/results.json").stat().st_mtime_ns == stamp
