@@ -111,6 +111,21 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize(device)
 
 
+def _time_calls(call, spec: dict, device: str) -> tuple[list[float], list[float], list]:
+    """Call ``call()`` warmup + iters times: the wall and process-CPU seconds of each call after the
+    warm-up, and every call's return value."""
+    wall, cpu, returned = [], [], []
+    for i in range(spec["warmup"] + spec["iters"]):
+        _sync(device)
+        t0, c0 = time.perf_counter(), time.process_time()
+        returned.append(call())
+        _sync(device)
+        if i >= spec["warmup"]:
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+    return wall, cpu, returned
+
+
 def run_worker(spec: dict) -> dict:
     import torch
     from pytorch_optimizer import Lamb
@@ -126,23 +141,13 @@ def run_worker(spec: dict) -> dict:
 
     # inference first, so the RSS read after it is the inference peak
     agent = PerActPolicy(model, autocast_dtype=torch.bfloat16 if bf16 else None)
-    infer, infer_cpu = [], []
-    for i in range(spec["warmup"] + spec["iters"]):
-        _sync(device)
-        t0, c0 = time.perf_counter(), time.process_time()
-        agent.act(*inputs)
-        _sync(device)
-        if i >= spec["warmup"]:
-            infer.append(time.perf_counter() - t0)
-            infer_cpu.append(time.process_time() - c0)
+    infer, infer_cpu, _ = _time_calls(lambda: agent.act(*inputs), spec, device)
     rss_infer = _rss_mb()
 
     model.train()
     opt = Lamb(model.parameters(), lr=5e-4, weight_decay=1e-6)
-    train, train_cpu, losses = [], [], []
-    for i in range(spec["warmup"] + spec["iters"]):
-        _sync(device)
-        t0, c0 = time.perf_counter(), time.process_time()
+
+    def step():
         if autocast:
             with autocast():
                 out = model(*inputs)
@@ -152,11 +157,10 @@ def run_worker(spec: dict) -> dict:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        _sync(device)
-        if i >= spec["warmup"]:
-            train.append(time.perf_counter() - t0)
-            train_cpu.append(time.process_time() - c0)
-        losses.append(loss.item())
+        return loss.detach()
+
+    train, train_cpu, losses = _time_calls(step, spec, device)
+    losses = [loss.item() for loss in losses]
     return {**spec, "params": count_parameters(cfg), "train_all": train, "infer_all": infer,
             "train_cpu_all": train_cpu, "infer_cpu_all": infer_cpu,
             "rss_infer_mb": rss_infer, "rss_peak_mb": _rss_mb(),
@@ -222,33 +226,26 @@ def run_method_worker(spec: dict) -> dict:
     inputs = ([[g.to(dev) for g in batch["grids"]]] if "grids" in batch else [batch["image"].to(dev)]) + \
         [batch["proprio"].to(dev), batch["lang_tokens"].to(dev), batch["lang_mask"].to(dev)]
     model.eval()
-    infer, infer_cpu = [], []
-    for i in range(spec["warmup"] + spec["iters"]):
-        _sync(device)
-        t0, c0 = time.perf_counter(), time.process_time()
+
+    def infer_call():
         with torch.no_grad(), autocast():
             model(*inputs)
-        _sync(device)
-        if i >= spec["warmup"]:
-            infer.append(time.perf_counter() - t0)
-            infer_cpu.append(time.process_time() - c0)
+
+    infer, infer_cpu, _ = _time_calls(infer_call, spec, device)
     rss_infer = _rss_mb()
     model.train()
     opt = Lamb(model.parameters(), lr=5e-4, weight_decay=1e-6)
     config = TrainConfig(method=spec["method"])                    # channels_last grids for C2F-ARM, as training
-    train, train_cpu, losses = [], [], []
-    for i in range(spec["warmup"] + spec["iters"]):
-        _sync(device)
-        t0, c0 = time.perf_counter(), time.process_time()
+
+    def step():
         loss = method.losses(model, batch, config, dev, autocast)["loss"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        _sync(device)
-        if i >= spec["warmup"]:
-            train.append(time.perf_counter() - t0)
-            train_cpu.append(time.process_time() - c0)
-        losses.append(loss.item())
+        return loss.detach()
+
+    train, train_cpu, losses = _time_calls(step, spec, device)
+    losses = [loss.item() for loss in losses]
     return {**spec, "params": count_parameters(model), "train_all": train, "infer_all": infer,
             "train_cpu_all": train_cpu, "infer_cpu_all": infer_cpu, "rss_infer_mb": rss_infer,
             "rss_peak_mb": _rss_mb(), "loss_first": losses[0], "loss_last": losses[-1],
