@@ -57,9 +57,10 @@ VOXEL_CHUNK = 65536
 VOXEL_SHARD_CHUNKS = 16
 """Inner chunks per shard file of the ``voxels/*`` arrays (1,048,576 voxels, ~10 MB raw)."""
 
-# name -> (dtype, per-sample shape)
-SAMPLE_COLUMNS: dict[str, tuple[str, tuple[int, ...]]] = {
-    "voxel_ends": ("int64", ()),          # exclusive end of the sample's rows in voxels/*
+# name -> (dtype, per-sample shape): every column a training-sample table (voxels or frames) can hold
+SAMPLE_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
+    "voxel_ends": ("int64", ()),          # voxels: exclusive end of the sample's rows in voxels/*
+    "frame_row": ("int64", ()),           # frames: row of images/* holding the input frame
     "task": ("int32", ()),                # index into attrs["tasks"]
     "variation": ("int32", ()),
     "lang_index": ("int32", ()),          # row of language/* (the episode's goal)
@@ -67,17 +68,28 @@ SAMPLE_COLUMNS: dict[str, tuple[str, tuple[int, ...]]] = {
     "frame": ("int64", ()),               # input frame, episode-local
     "target_frame": ("int64", ()),        # target keyframe, episode-local
     "kind": ("uint8", ()),                # 0 keyframe pair, 1 demo augmentation
-    "copy": ("int32", ()),                # 0 original, 1..K augmented copies
+    "copy": ("int32", ()),                # voxels: 0 original, 1..K augmented copies
     "source": ("int64", ()),              # row of the keyframe artifact's samples/* it came from
     "keyframe_step": ("int32", ()),       # t: position of the target in the episode's keyframe list
     "proprio": ("float32", (4,)),         # gripper_open, finger_0, finger_1, time
-    "translation": ("int32", (3,)),       # target voxel (i, j, k)
+    "translation": ("int32", (3,)),       # voxels: target voxel (i, j, k)
     "rotation": ("int32", (3,)),          # target Euler bins (roll, pitch, yaw)
     "gripper_open": ("uint8", ()),        # target gripper state, 1 = open
     "ignore_collisions": ("uint8", ()),   # target keyframe's flag, 1 = ignore collisions
     "target_pose": ("float64", (7,)),     # continuous target: xyz (m) + quaternion xyzw (augmented for copies)
-    "augment_matrix": ("float64", (4, 4)),  # world-frame transform applied (identity for originals)
+    "augment_matrix": ("float64", (4, 4)),  # voxels: world-frame transform applied (identity for originals)
 }
+
+
+def sample_columns(*names: str) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """The :data:`SAMPLE_FIELDS` of an artifact's ``samples/*`` table, in its order."""
+    return {name: SAMPLE_FIELDS[name] for name in names}
+
+
+SAMPLE_COLUMNS = sample_columns("voxel_ends", "task", "variation", "lang_index", "episode", "frame", "target_frame",
+                                "kind", "copy", "source", "keyframe_step", "proprio", "translation", "rotation",
+                                "gripper_open", "ignore_collisions", "target_pose", "augment_matrix")
+"""The voxels artifact's ``samples/*`` columns."""
 VOXEL_ARRAYS = ("index", "xyz", "rgb")
 ID_COLUMNS = ("task", "variation", "lang_index", "episode", "frame", "target_frame", "kind", "copy")
 _THREADS = 3

@@ -22,7 +22,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .dataset import check_sample_indices
+from .dataset import check_sample_indices, sample_columns
 from .errors import ArtifactError
 from .storage import check_attributes, open_group, read_manifest, verify_store
 
@@ -34,24 +34,10 @@ IMAGE_ARRAYS = ("rgb", "depth", "intrinsics", "extrinsics")
 IMAGE_SHARD = 64
 """Frames per shard file of the ``images/<camera>_<array>`` arrays (one frame per inner chunk)."""
 
-# name -> (dtype, per-sample shape)
-SAMPLE_COLUMNS: dict[str, tuple[str, tuple[int, ...]]] = {
-    "frame_row": ("int64", ()),           # row of images/* holding the input frame
-    "task": ("int32", ()),                # index into attrs["tasks"]
-    "variation": ("int32", ()),
-    "lang_index": ("int32", ()),          # row of language/* (the episode's goal)
-    "episode": ("int64", ()),             # episode index in the demos store
-    "frame": ("int64", ()),               # input frame, episode-local
-    "target_frame": ("int64", ()),        # target keyframe, episode-local
-    "kind": ("uint8", ()),                # 0 keyframe pair, 1 demo augmentation
-    "source": ("int64", ()),              # row of the keyframe artifact's samples/* it came from
-    "keyframe_step": ("int32", ()),       # t: position of the target in the episode's keyframe list
-    "proprio": ("float32", (4,)),         # gripper_open, finger_0, finger_1, time
-    "rotation": ("int32", (3,)),          # target Euler bins (roll, pitch, yaw)
-    "gripper_open": ("uint8", ()),        # target gripper state, 1 = open
-    "ignore_collisions": ("uint8", ()),   # target keyframe's flag, 1 = ignore collisions
-    "target_pose": ("float64", (7,)),     # continuous target: xyz (m) + quaternion xyzw (w >= 0)
-}
+SAMPLE_COLUMNS = sample_columns("frame_row", "task", "variation", "lang_index", "episode", "frame", "target_frame",
+                                "kind", "source", "keyframe_step", "proprio", "rotation", "gripper_open",
+                                "ignore_collisions", "target_pose")
+"""The frames artifact's ``samples/*`` columns (``peract_data.dataset.SAMPLE_FIELDS``)."""
 ID_COLUMNS = ("task", "variation", "lang_index", "episode", "frame", "target_frame", "kind")
 
 __all__ = ["FrameSamples", "KIND", "SAMPLE_COLUMNS", "IMAGE_ARRAYS", "frames_contract"]
