@@ -298,7 +298,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, pr
              "variation": episode_variation(config, t, e)} for t in tasks for e, s in enumerate(seeds) if e % n == i]
     desc = f"eval {ckpt.name} {config.split}"
     header = {"checkpoint": str(ckpt), "step": meta["step"], "method": method, "config": cfg_dict,
-              "data_contract": contract}
+              "data_contract": contract, "run": run_identity(meta)}
     start = time.perf_counter()
     if recording is None:
         if config.workers > 1 or config.backend == "ray":
@@ -572,21 +572,49 @@ def variation_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def run_identity(meta: dict) -> dict:
+    """``run_id`` and training ``seed`` of a checkpoint's run (from its metadata): which training run
+    a results file evaluated, so that tables can tell training seeds apart."""
+    return {"run_id": meta.get("run_id"), "seed": meta.get("train_config", {}).get("seed")}
+
+
+def mean_of_results(results: Sequence[dict]) -> dict:
+    """Per-task and mean success rates averaged over ``results`` (several training seeds of one
+    configuration, same tasks and test episodes), shaped as a results dict for :func:`_table`."""
+    tasks = results[0]["per_task"]
+    per_task = {t: {"success_rate": float(np.mean([r["per_task"][t]["success_rate"] for r in results]))} for t in tasks}
+    mean = float(np.mean([r["aggregated"]["mean_success_rate"] for r in results]))
+    return {**results[0], "per_task": per_task, "aggregated": {"mean_success_rate": mean}}
+
+
 def paper_table(results: Sequence[dict], paper: bool = False) -> str:
     """One Table 1 of several ``results.json`` (same tasks), rows in the paper's order: Image-BC (CNN),
-    Image-BC (ViT), C2F-ARM-BC, PerAct w/o Lang, PerAct; each named by its method. ``paper`` adds the
-    paper's 10-demo row and PerAct's distance to it (the last row's when there is no PerAct)."""
+    Image-BC (ViT), C2F-ARM-BC, PerAct w/o Lang, PerAct; each named by its method. A method evaluated
+    for several training seeds (``run.seed``) gets a row a seed and one for their mean. ``paper`` adds
+    the paper's 10-demo row and PerAct's distance to it (to its seeds' mean; the last row's when there
+    is no PerAct)."""
     from peract_model.methods import PAPER_ORDER, method_title
 
     def rank(r):
         m = r.get("method", "peract")
         order = PAPER_ORDER.index(m) if m in PAPER_ORDER else len(PAPER_ORDER)
-        return (order, not r["config"].get("no_language", False))
+        return (order, not r["config"].get("no_language", False), str(r.get("run", {}).get("seed")))
 
-    rows = sorted(results, key=rank)
-    named = [(method_title(r.get("method", "peract"), r["config"].get("no_language", False)), r) for r in rows]
-    peract = [i for i, r in enumerate(rows) if r.get("method", "peract") == "peract" and not r["config"].get("no_language")]
-    return _table(named, distance_of=(peract[-1] if peract else len(rows) - 1) if paper else None)
+    groups: dict[tuple, list[dict]] = {}
+    for r in sorted(results, key=rank):
+        groups.setdefault(rank(r)[:2], []).append(r)
+    named, peract = [], None
+    for (order, with_language), group in groups.items():
+        title = method_title(group[0].get("method", "peract"), not with_language)
+        seeds = [r.get("run", {}).get("seed") for r in group]
+        if len(group) > 1:
+            named += [(f"{title}, seed {s}", r) for s, r in zip(seeds, group)]
+            named.append((f"{title}, mean of {len(group)} seeds", mean_of_results(group)))
+        else:
+            named.append((title, group[0]))
+        if group[0].get("method", "peract") == "peract" and with_language:
+            peract = len(named) - 1
+    return _table(named, distance_of=(peract if peract is not None else len(named) - 1) if paper else None)
 
 
 def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: str | os.PathLike, *,

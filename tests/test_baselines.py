@@ -158,6 +158,18 @@ def test_table_1_columns_follow_the_paper_and_the_distance_row_is_peract_minus_t
     assert lines[-1] == "| PerAct (peract) − paper | +12 | +4 | - | +8.0 |"     # PerAct's row, not the first
 
 
+def test_table_1_gives_each_training_seed_a_row_and_measures_the_distance_from_their_mean():
+    def res(method, rate, seed, no_language=False):
+        return {"method": method, "config": {"no_language": no_language}, "run": {"run_id": f"r{seed}", "seed": seed},
+                "per_task": {"open_drawer": {"success_rate": rate}}, "aggregated": {"mean_success_rate": rate}}
+
+    table = paper_table([res("peract", 80.0, 1), res("peract", 0.0, 0, True), res("peract", 60.0, 0)], paper=True)
+    rows = [[c.strip() for c in line.split("|")[1:-1]] for line in table.splitlines()[2:]]
+    assert rows == [["PerAct w/o Lang", "0", "0.0"], ["PerAct (peract), seed 0", "60", "60.0"],
+                    ["PerAct (peract), seed 1", "80", "80.0"], ["PerAct (peract), mean of 2 seeds", "70", "70.0"],
+                    ["paper, 10 demos", "68", "68.0"], ["PerAct (peract), mean of 2 seeds − paper", "+2", "+2.0"]]
+
+
 def test_cli_frames_and_train_with_a_method(small_demos, small_keyframes, tmp_path):
     r = CliRunner().invoke(cli, ["frames", str(small_demos), str(small_keyframes), "--out", str(tmp_path / "fr"),
                                  "--recipe", "smoke", "--cameras", "front"])

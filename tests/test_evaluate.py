@@ -107,6 +107,8 @@ def test_test_split_writes_results_like_lerobot(run, tmp_path):
     res = evaluate_test_split(run / "checkpoints/last", EvalConfig(split="test", episodes=2, episode_length=2), out)
     saved = json.loads((out / "results.json").read_text())
     assert saved["per_task"][TASK]["episodes"] == 2
+    meta = json.loads((run / "checkpoints/last/checkpoint.json").read_text())
+    assert saved["run"] == {"run_id": meta["run_id"], "seed": meta["train_config"]["seed"]}   # which training run
     seeds = [e["seed"] for e in saved["per_episode"]]
     assert seeds == [2_000_000, 2_000_001], "test episodes draw from the test seed range"
     assert {"seed", "variation", "goal", "success", "steps", "failure_reason", "wall_s"} <= set(saved["per_episode"][0])

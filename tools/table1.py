@@ -1,10 +1,11 @@
 """Table 1 of the paper from test results: one row per method (and PerAct w/o Lang), in the paper's
 order, with the paper's 10-demo row and PerAct's distance to it, from every ``results.json`` under
 the folders given (a pipeline folder holds ``run/`` and ``run-<method>/``; each with ``eval/test``
-and ``eval/test-nolang``).
+and ``eval/test-nolang``). Several training seeds of a method get a row each and their mean.
 
     python tools/table1.py runs/pipeline
     python tools/table1.py runs/pipeline/run/eval/test/results.json runs/c2farm/eval/test/results.json
+    python tools/table1.py runs/suite runs/suite-seed1          # two training seeds of the suite
 """
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ import argparse
 import json
 from pathlib import Path
 
-from stages.evaluate import paper_table
+from peract_model.checkpoint import read_checkpoint_meta
+from stages.evaluate import paper_table, run_identity
 
 
 def find_test_results(paths: list[str]) -> list[dict]:
@@ -20,7 +22,11 @@ def find_test_results(paths: list[str]) -> list[dict]:
     found = []
     for p in map(Path, paths):
         files = [p] if p.is_file() else sorted(p.glob("**/eval/test*/results.json"))
-        found += [json.loads(f.read_text()) for f in files]
+        for f in files:
+            r = json.loads(f.read_text())
+            if "run" not in r:   # written before results named their training run: read it off the checkpoint
+                r["run"] = run_identity(read_checkpoint_meta(f.parent / r["checkpoint"]))
+            found.append(r)
     return [r for r in found if r["config"].get("split") == "test"]
 
 
