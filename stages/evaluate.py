@@ -25,6 +25,7 @@ import json
 import os
 import time
 import dataclasses
+import hashlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Protocol, Sequence
@@ -573,9 +574,16 @@ def variation_table(results: dict) -> str:
 
 
 def run_identity(meta: dict) -> dict:
-    """``run_id`` and training ``seed`` of a checkpoint's run (from its metadata): which training run
-    a results file evaluated, so that tables can tell training seeds apart."""
-    return {"run_id": meta.get("run_id"), "seed": meta.get("train_config", {}).get("seed")}
+    """Which training run a results file evaluated (from its checkpoint's metadata): ``run_id``,
+    ``seed``, ``iterations`` and ``config_id``, a hash of the training settings but the seed and
+    where it ran, so that tables tell training seeds of one configuration from other configurations."""
+    from peract_data.storage import canonical_json
+
+    train = dict(meta.get("train_config", {}))
+    settings = {k: v for k, v in train.items() if k not in ("seed", "device", "log", "threads")}
+    config_id = hashlib.sha256(canonical_json(settings).encode("ascii")).hexdigest()[:12] if train else None
+    return {"run_id": meta.get("run_id"), "seed": train.get("seed"), "iterations": train.get("iterations"),
+            "config_id": config_id}
 
 
 def mean_of_results(results: Sequence[dict]) -> dict:
@@ -589,30 +597,41 @@ def mean_of_results(results: Sequence[dict]) -> dict:
 
 def paper_table(results: Sequence[dict], paper: bool = False) -> str:
     """One Table 1 of several ``results.json`` (same tasks), rows in the paper's order: Image-BC (CNN),
-    Image-BC (ViT), C2F-ARM-BC, PerAct w/o Lang, PerAct; each named by its method. A method evaluated
-    for several training seeds (``run.seed``) gets a row a seed and one for their mean. ``paper`` adds
-    the paper's 10-demo row and PerAct's distance to it (to its seeds' mean; the last row's when there
-    is no PerAct)."""
+    Image-BC (ViT), C2F-ARM-BC, PerAct w/o Lang, PerAct; each named by its method. Several training
+    seeds of one configuration (``run.config_id``) get a row a seed and one for their mean; several
+    configurations of one method are told apart by their steps (or config id). ``paper`` adds the
+    paper's 10-demo row and PerAct's distance to it (to the last PerAct configuration's seed mean; the
+    last row's when there is no PerAct)."""
     from peract_model.methods import PAPER_ORDER, method_title
+
+    def run(r):
+        return r.get("run") or {}
 
     def rank(r):
         m = r.get("method", "peract")
         order = PAPER_ORDER.index(m) if m in PAPER_ORDER else len(PAPER_ORDER)
-        return (order, not r["config"].get("no_language", False), str(r.get("run", {}).get("seed")))
+        return (order, not r["config"].get("no_language", False), run(r).get("iterations") or 0,
+                str(run(r).get("config_id")), str(run(r).get("seed")))
 
     groups: dict[tuple, list[dict]] = {}
     for r in sorted(results, key=rank):
-        groups.setdefault(rank(r)[:2], []).append(r)
+        groups.setdefault(rank(r)[:4], []).append(r)
+    configs_of: dict[tuple, list[tuple]] = {}
+    for key in groups:
+        configs_of.setdefault(key[:2], []).append(key)
     named, peract = [], None
-    for (order, with_language), group in groups.items():
-        title = method_title(group[0].get("method", "peract"), not with_language)
-        seeds = [r.get("run", {}).get("seed") for r in group]
+    for key, group in groups.items():
+        title = method_title(group[0].get("method", "peract"), not key[1])
+        siblings = configs_of[key[:2]]
+        if len(siblings) > 1:
+            steps = {k[2] for k in siblings}
+            title += f", {key[2]} steps" if len(steps) == len(siblings) else f", config {key[3]}"
         if len(group) > 1:
-            named += [(f"{title}, seed {s}", r) for s, r in zip(seeds, group)]
+            named += [(f"{title}, seed {run(r).get('seed')}", r) for r in group]
             named.append((f"{title}, mean of {len(group)} seeds", mean_of_results(group)))
         else:
             named.append((title, group[0]))
-        if group[0].get("method", "peract") == "peract" and with_language:
+        if group[0].get("method", "peract") == "peract" and key[1]:
             peract = len(named) - 1
     return _table(named, distance_of=(peract if peract is not None else len(named) - 1) if paper else None)
 

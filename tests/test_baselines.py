@@ -169,6 +169,16 @@ def test_table_1_gives_each_training_seed_a_row_and_measures_the_distance_from_t
                     ["PerAct (peract), seed 1", "80", "80.0"], ["PerAct (peract), mean of 2 seeds", "70", "70.0"],
                     ["paper, 10 demos", "68", "68.0"], ["PerAct (peract), mean of 2 seeds − paper", "+2", "+2.0"]]
 
+    # another configuration of the same method is not averaged in: its rows say its steps
+    longer = res("peract", 40.0, 0)
+    longer["run"].update(iterations=8000, config_id="b")
+    shorter = [res("peract", 80.0, 1), res("peract", 60.0, 0)]
+    for r in shorter:
+        r["run"].update(iterations=5000, config_id="a")
+    rows = [line.split("|")[1].strip() for line in paper_table([longer, *shorter]).splitlines()[2:]]
+    assert rows == ["PerAct (peract), 5000 steps, seed 0", "PerAct (peract), 5000 steps, seed 1",
+                    "PerAct (peract), 5000 steps, mean of 2 seeds", "PerAct (peract), 8000 steps"]
+
 
 def test_cli_frames_and_train_with_a_method(small_demos, small_keyframes, tmp_path):
     r = CliRunner().invoke(cli, ["frames", str(small_demos), str(small_keyframes), "--out", str(tmp_path / "fr"),

@@ -24,8 +24,8 @@ def find_test_results(paths: list[str]) -> list[dict]:
         files = [p] if p.is_file() else sorted(p.glob("**/eval/test*/results.json"))
         for f in files:
             r = json.loads(f.read_text())
-            if "run" not in r:   # written before results named their training run: read it off the checkpoint
-                r["run"] = run_identity(read_checkpoint_meta(f.parent / r["checkpoint"]))
+            if "config_id" not in r.get("run", {}):   # written before results named their training configuration
+                r["run"] = run_identity(read_checkpoint_meta(f.parent / r["checkpoint"]))   # read off the checkpoint
             found.append(r)
     return [r for r in found if r["config"].get("split") == "test"]
 
