@@ -1,7 +1,7 @@
 """Table 1 of the paper from test results: one row per method (and PerAct w/o Lang), in the paper's
 order, with the paper's 10-demo row and PerAct's distance to it, from every ``results.json`` under
 the folders given (a pipeline folder holds ``run/`` and ``run-<method>/``; each with ``eval/test``
-and ``eval/test-nolang``). Several training seeds of a method get a row each and their mean.
+and ``eval/test-nolang``). Several training seeds of one configuration get a row each and their mean.
 
     python tools/table1.py runs/pipeline
     python tools/table1.py runs/pipeline/run/eval/test/results.json runs/c2farm/eval/test/results.json
