@@ -41,7 +41,7 @@ import numpy as np
 from .errors import ArtifactError
 
 __all__ = [
-    "ArtifactError", "MANIFEST_NAME", "code_version", "canonical_json", "content_id",
+    "ArtifactError", "MANIFEST_NAME", "code_version", "canonical_json", "canonical_sha256", "content_id",
     "make_manifest", "write_manifest", "read_manifest", "check_output", "atomic_artifact",
     "commit_folder", "open_group", "create_array", "verify_store", "SHARD_FRAMES",
     "identity_of", "attributes_sha256", "check_attributes", "check_writable", "check_no_overlap", "write_error",
@@ -122,9 +122,14 @@ def identity_of(config: Mapping[str, Any]) -> dict:
     return {k: v for k, v in config.items() if k not in NON_IDENTITY_FIELDS}
 
 
+def canonical_sha256(obj: Any) -> str:
+    """sha256 (hex) of :func:`canonical_json` of ``obj``: one hash for equal settings, whatever their key order."""
+    return hashlib.sha256(canonical_json(obj).encode("ascii")).hexdigest()
+
+
 def attributes_sha256(attrs: Mapping[str, Any]) -> str:
     """sha256 of the canonical JSON of a zarr group's attributes (goals, tasks, cameras, ...)."""
-    return hashlib.sha256(canonical_json(dict(attrs)).encode("ascii")).hexdigest()
+    return canonical_sha256(dict(attrs))
 
 
 def make_manifest(kind: str, config: Mapping[str, Any], *, schema_version: int,

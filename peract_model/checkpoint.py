@@ -35,6 +35,8 @@ LAST = "last"
 BEST = "best"
 RUN_CONFIG = "train_config.json"
 """RUN/train_config.json: the run's model config, data contract, resolved train config and shards."""
+RESUME_FREE_FIELDS = ("device", "log")
+"""TrainConfig fields a resumed run may change: where it runs and what it logs to, not what it computes."""
 FILES = "files"
 """checkpoint.json field: {file name: sha256} of the weights and optimizer files."""
 

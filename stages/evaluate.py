@@ -25,7 +25,6 @@ import json
 import os
 import time
 import dataclasses
-import hashlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Protocol, Sequence
@@ -36,7 +35,7 @@ from peract_data.errors import ArtifactError, MotionError, option_int
 from peract_data.parallel import SpawnPool, imap_spawn
 from peract_data.ray_backend import check_backend
 from peract_data.seeds import SPLIT_SEED_RANGES, VARIATION_MODES, balanced_variation, check_split
-from peract_data.storage import canonical_json, check_no_overlap, make_dirs, write_error, write_json_atomic
+from peract_data.storage import canonical_json, canonical_sha256, check_no_overlap, make_dirs, write_error, write_json_atomic
 
 
 
@@ -576,12 +575,13 @@ def variation_table(results: dict) -> str:
 def run_identity(meta: dict) -> dict:
     """Which training run a results file evaluated (from its checkpoint's metadata): ``run_id``,
     ``seed``, ``iterations`` and ``config_id``, a hash of the training settings but the seed and
-    where it ran, so that tables tell training seeds of one configuration from other configurations."""
-    from peract_data.storage import canonical_json
+    those that only say where it ran (``peract_model.checkpoint.RESUME_FREE_FIELDS``), so that tables tell training
+    seeds of one configuration from other configurations."""
+    from peract_model.checkpoint import RESUME_FREE_FIELDS
 
     train = dict(meta.get("train_config", {}))
-    settings = {k: v for k, v in train.items() if k not in ("seed", "device", "log", "threads")}
-    config_id = hashlib.sha256(canonical_json(settings).encode("ascii")).hexdigest()[:12] if train else None
+    settings = {k: v for k, v in train.items() if k not in (*RESUME_FREE_FIELDS, "seed")}
+    config_id = canonical_sha256(settings)[:12] if train else None
     return {"run_id": meta.get("run_id"), "seed": train.get("seed"), "iterations": train.get("iterations"),
             "config_id": config_id}
 

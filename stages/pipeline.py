@@ -17,7 +17,6 @@ recipe is saved as ``out/recipe.json``.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import time
@@ -25,13 +24,13 @@ from dataclasses import asdict
 from pathlib import Path
 
 from peract_data.errors import ArtifactError
-from peract_data.storage import (canonical_json, check_writable, make_dirs, read_manifest, write_error,
+from peract_data.storage import (canonical_sha256, check_writable, make_dirs, read_manifest, write_error,
                                  write_json_atomic)
 from stages.recipes import Recipe
 
 
 def _key(*parts) -> str:
-    return hashlib.sha256(canonical_json(list(parts)).encode()).hexdigest()[:16]
+    return canonical_sha256(list(parts))[:16]
 
 
 def _done(out: Path, stage: str, key: str) -> bool:

@@ -33,15 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from peract_data.errors import ArtifactError, option_int
-from peract_model.checkpoint import RUN_CONFIG  # RUN/train_config.json
+from peract_model.checkpoint import RESUME_FREE_FIELDS, RUN_CONFIG  # RUN/train_config.json
 LR_SCHEDULES = ("constant", "wsd")
 WSD_DECAY_FRACTION = 0.25
 """Share of the iterations over which the "wsd" schedule decays linearly to 0."""
 LEGACY_FIELDS = {"preset": "model"}
 """TrainConfig fields renamed since older checkpoints were written: old name -> new name."""
 LOGGERS = ("jsonl", "tensorboard")
-RESUME_FREE_FIELDS = ("device", "log")
-"""TrainConfig fields a resumed run may change: where it runs and what it logs to, not what it computes."""
 TENSORBOARD_DIR = "tensorboard"
 FLOAT_FIELDS = ("lr", "weight_decay", "augment_translation", "augment_yaw_degrees", "trans_label_sigma",
                 "rot_label_sigma")
