@@ -37,6 +37,13 @@ RUN_CONFIG = "train_config.json"
 """RUN/train_config.json: the run's model config, data contract, resolved train config and shards."""
 RESUME_FREE_FIELDS = ("device", "log")
 """TrainConfig fields a resumed run may change: where it runs and what it logs to, not what it computes."""
+
+
+def training_settings(train_config: dict) -> dict:
+    """What a run computes, for hashing: ``train_config`` without the RESUME_FREE_FIELDS."""
+    return {k: v for k, v in train_config.items() if k not in RESUME_FREE_FIELDS}
+
+
 FILES = "files"
 """checkpoint.json field: {file name: sha256} of the weights and optimizer files."""
 

@@ -575,12 +575,12 @@ def variation_table(results: dict) -> str:
 def run_identity(meta: dict) -> dict:
     """Which training run a results file evaluated (from its checkpoint's metadata): ``run_id``,
     ``seed``, ``iterations`` and ``config_id``, a hash of the training settings but the seed and
-    those that only say where it ran (``peract_model.checkpoint.RESUME_FREE_FIELDS``), so that tables tell training
-    seeds of one configuration from other configurations."""
-    from peract_model.checkpoint import RESUME_FREE_FIELDS
+    those that only say where it ran (``peract_model.checkpoint.training_settings``), so that tables tell
+    training seeds of one configuration from other configurations."""
+    from peract_model.checkpoint import training_settings
 
     train = dict(meta.get("train_config", {}))
-    settings = {k: v for k, v in train.items() if k not in (*RESUME_FREE_FIELDS, "seed")}
+    settings = {k: v for k, v in training_settings(train).items() if k != "seed"}
     config_id = canonical_sha256(settings)[:12] if train else None
     return {"run_id": meta.get("run_id"), "seed": train.get("seed"), "iterations": train.get("iterations"),
             "config_id": config_id}

@@ -62,7 +62,8 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
     from stages.evaluate import evaluate_test_split, validate_run
     from stages.generate import generate_demos
     from stages.keyframe import extract_keyframes
-    from stages.train import RESUME_FREE_FIELDS, train
+    from peract_model.checkpoint import training_settings
+    from stages.train import train
     from peract_model.methods import get_method
     from stages.frames import extract_frames
     from stages.voxelize import voxelize_demos
@@ -122,7 +123,7 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
     if tag:
         run = out / f"run-{train_config.method}"
     # where it runs and what it logs to do not change what is trained: not part of the key
-    train_key = _key({k: v for k, v in asdict(train_config).items() if k not in RESUME_FREE_FIELDS},
+    train_key = _key(training_settings(asdict(train_config)),
                      read_manifest(data)["content_id"])
 
     def training():

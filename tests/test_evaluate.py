@@ -1,6 +1,7 @@
 """Closed-loop evaluation: the observe-act loop, validation over checkpoints, results files."""
 import json
 import os
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -100,6 +101,17 @@ def test_validate_marks_best_and_skips_done_checkpoints(run):
     res = json.loads((run / "eval/val/step-0000002.json").read_text())
     assert res["per_task"][TASK]["episodes"] == 1 and res["config"]["split"] == "val"
     assert (run / "eval/val/success_vs_step.png").exists()
+
+
+def test_a_runs_identity_leaves_out_its_seed_and_where_it_ran():
+    from stages.evaluate import run_identity
+    from stages.train import TrainConfig
+
+    base = asdict(TrainConfig())
+    moved = {**base, "seed": 3, "device": "cuda", "log": "tensorboard"}
+    assert run_identity({"train_config": moved})["config_id"] == run_identity({"train_config": base})["config_id"]
+    other = {**base, "iterations": base["iterations"] + 1}
+    assert run_identity({"train_config": other})["config_id"] != run_identity({"train_config": base})["config_id"]
 
 
 def test_test_split_writes_results_like_lerobot(run, tmp_path):

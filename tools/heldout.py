@@ -7,7 +7,8 @@ For every run it evaluates each checkpoint on the keyframes (the paper's heurist
 augmentation) of ``--demos`` new demos per task from the *val* seed range, rendered the way the
 run's training demos were (data contract ``robot_visual_meshes``) and voxelized like its training
 voxels: translation within one voxel, the median distance from the acted position to the target
-and the share within 2 cm, all three rotation bins exact, gripper state; and the translation again
+and the share within 2 cm, all three rotation bins exact, the median yaw error and the share with
+every rotation bin within one of the target's, gripper state; and the translation again
 with the goal's features zeroed (as ``--no-language``) and with the goal of another variation of
 the same task, to see whether the model reads the goal at all and whether it reads more of it than
 the task. The held-out artifacts are made once per rendering under ``--out`` and reused.
@@ -79,6 +80,8 @@ def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[st
         task_goals = np.unique(ds.columns["lang_index"][idx])
         hits = {"trans_1vox": 0, "rot_exact": 0, "grip": 0, "trans_1vox_no_goal": 0, "trans_1vox_other_goal": 0}
         errors = []                                    # metres from the acted position to the target
+        rot_errors = []                                # bins per Euler axis, circular
+        bins = int(agent.cfg.rotation_bins)
         for start in range(0, len(idx), batch):
             b = ds.batch(idx[start:start + batch])
             other = torch.from_numpy(_other_goal(b["lang_index"].numpy(), task_goals))
@@ -92,10 +95,14 @@ def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[st
                     acted = voxel_center(res["trans_coord"].double().numpy(), ds.bounds, n)
                     errors += np.linalg.norm(acted - b["target_pose"][:, :3].numpy(), axis=1).tolist()
                     hits["rot_exact"] += int((res["rot_bins"] == b["rotation"]).all(1).sum())
+                    d = (res["rot_bins"] - b["rotation"]).abs().numpy()
+                    rot_errors.append(np.minimum(d, bins - d))
                     hits["grip"] += int((res["grip"] == b["gripper_open"]).sum())
         out[task] = {k: v / len(idx) for k, v in hits.items()} | {
             "keyframes": int(len(idx)), "goals": int(len(task_goals)),
             "position_error_cm_median": float(np.median(errors) * 100),
+            "rot_within_1bin": float(np.mean(np.concatenate(rot_errors).max(1) <= 1)),
+            "yaw_error_deg_median": float(np.median(np.concatenate(rot_errors)[:, 2]) * 360 / bins),
             "within_1cm": float(np.mean(np.asarray(errors) <= 0.01)), "within_2cm": float(np.mean(np.asarray(errors) <= 0.02))}
     return out
 
@@ -112,7 +119,8 @@ def main() -> None:
     torch.set_num_threads(2)
     print(f"{'run':24s} {'step':>5}  task: translation within 1 voxel / rotation exact / gripper (keyframes); "
           f"translation with no goal / another variation's goal; median distance of the acted position "
-          f"(sub-voxel where the model has it) to the target, share within 2 cm")
+          f"(sub-voxel where the model has it) to the target, share within 2 cm; median yaw error, share of "
+          f"keyframes with every Euler bin within one of the target's")
     for run in map(Path, args.runs):
         for ckpt in sorted((run / "checkpoints").glob("step-*")):
             contract = read_checkpoint_meta(ckpt)["data_contract"]
@@ -120,10 +128,13 @@ def main() -> None:
             acc = per_task_accuracy(ckpt, voxels)
             cells = "  ".join(f"{t[:12]} {a['trans_1vox']:.2f}/{a['rot_exact']:.2f}/{a['grip']:.2f} ({a['keyframes']}); "
                               f"{a['trans_1vox_no_goal']:.2f}/{a['trans_1vox_other_goal']:.2f}; "
-                              f"{a['position_error_cm_median']:.1f} cm, {a['within_2cm']:.2f} <= 2 cm"
+                              f"{a['position_error_cm_median']:.1f} cm, {a['within_2cm']:.2f} <= 2 cm; "
+                              f"yaw {a['yaw_error_deg_median']:.0f} deg, {a['rot_within_1bin']:.2f} within a bin"
                               for t, a in acc.items())
             mean = np.mean([a["trans_1vox"] for a in acc.values()])
-            print(f"{str(run):24s} {int(ckpt.name.split('-')[1]):5d}  {cells}  mean translation {mean:.2f}")
+            rot = np.mean([a["rot_within_1bin"] for a in acc.values()])
+            print(f"{str(run):24s} {int(ckpt.name.split('-')[1]):5d}  {cells}  mean translation {mean:.2f}, "
+                  f"rotation within a bin {rot:.2f}", flush=True)
             print(json.dumps({"run": str(run), "checkpoint": ckpt.name, "per_task": acc}), file=sys.stderr)
 
 
