@@ -62,8 +62,8 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
     from stages.evaluate import evaluate_test_split, validate_run
     from stages.generate import generate_demos
     from stages.keyframe import extract_keyframes
-    from peract_model.checkpoint import training_settings
     from stages.train import train
+    from peract_model.checkpoint import training_settings
     from peract_model.methods import get_method
     from stages.frames import extract_frames
     from stages.voxelize import voxelize_demos

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from peract_data.errors import ArtifactError, option_int
-from peract_model.checkpoint import RESUME_FREE_FIELDS, RUN_CONFIG  # RUN/train_config.json
+from peract_model.checkpoint import RUN_CONFIG, training_settings  # RUN/train_config.json
 LR_SCHEDULES = ("constant", "wsd")
 WSD_DECAY_FRACTION = 0.25
 """Share of the iterations over which the "wsd" schedule decays linearly to 0."""
@@ -309,9 +309,9 @@ def _train(method, shards_path, shards, contract: dict, model_cfg, run: Path, co
         saved = {LEGACY_FIELDS.get(k, k): v for k, v in meta["train_config"].items()}
         saved = {**asdict(TrainConfig()), **saved}
         # a constant lr can run longer on resume; a wsd schedule is tied to its length
-        free = {*RESUME_FREE_FIELDS, *(("iterations",) if config.lr_schedule == "constant" else ())}
-        saved = {k: v for k, v in saved.items() if k not in free}
-        now = {k: v for k, v in asdict(config).items() if k not in free}
+        free = ("iterations",) if config.lr_schedule == "constant" else ()
+        saved = {k: v for k, v in training_settings(saved).items() if k not in free}
+        now = {k: v for k, v in training_settings(asdict(config)).items() if k not in free}
         if saved != now:
             diff = sorted(k for k in now if saved.get(k) != now[k])
             raise ArtifactError(f"--resume with a different config ({', '.join(diff)}); use the original options")
