@@ -175,6 +175,24 @@ def rotation_bins_to_quaternion(bins, space: ActionSpace = ActionSpace()) -> np.
     return euler_xyz_to_quat(np.radians(deg))
 
 
+def half_turn(q) -> np.ndarray:
+    """xyzw quaternion(s) (..., 4) turned a half turn about the hand's own z (approach) axis,
+    ``q * (0, 0, 1, 0)``, w >= 0: the same grasp for a parallel-jaw gripper, whose fingers swap."""
+    x, y, z, w = np.moveaxis(np.asarray(q, np.float64), -1, 0)
+    return _canonical(np.stack([y, -x, w, -z], axis=-1))
+
+
+def half_turn_rotation_bins(bins, space: ActionSpace = ActionSpace()) -> np.ndarray:
+    """Euler bins (..., 3) of the bin centres' :func:`half_turn` (a top-down grasp's yaw + 180 deg)."""
+    return quaternion_to_rotation_bins(half_turn(rotation_bins_to_quaternion(bins, space)), space)
+
+
+def nearer_half_turn(q, reference) -> np.ndarray:
+    """Of the xyzw quaternion ``q`` (4,) and its :func:`half_turn`, the one nearer ``reference`` (4,):
+    the equivalent grasp that the wrist reaches with the smaller turn."""
+    q, alt, ref = _canonical(q), half_turn(q), _canonical(reference)
+    return alt if abs(float(np.dot(alt, ref))) > abs(float(np.dot(q, ref))) else q
+
 # ----------------------------------------------------------------------------------------------
 # Whole actions
 # ----------------------------------------------------------------------------------------------

@@ -179,6 +179,7 @@ def run_episode(policy, task: str, episode: int, seed: int, config: EvalConfig,
     """One closed-loop episode of ``policy`` (any method's, ``peract_model.policy.GoalPolicy``, with
     its data contract); deterministic given the checkpoint, the seed and (balanced variations) the
     episode index."""
+    from peract_data.actions import nearer_half_turn
     from peract_data.sim.cameras import CameraRig
     from peract_data.sim.recorder import seeded_episode
     from peract_data.sim.world import HAND_LINK, sim_config_of
@@ -194,6 +195,8 @@ def run_episode(policy, task: str, episode: int, seed: int, config: EvalConfig,
             voxels, proprio, sparse = policy.observe(images, world.gripper_open, world.finger_positions(), step)
             out = policy.act_on_goal(voxels, proprio, goal)
             pos, quat = out["position"][0], out["quaternion"][0]
+            if getattr(policy, "half_turn", False):          # a policy of ours says; a stand-in may not
+                quat = nearer_half_turn(quat, world.tool_pose()[1])
             g_open, ignore = bool(out["gripper_open"][0]), bool(out["ignore_collisions"][0])
             q, ti, rb = out.get("q_trans"), out.get("trans_index"), out.get("rot_bins")  # absent for regressors
             record = {"step": step, "position": [round(float(x), 4) for x in pos],

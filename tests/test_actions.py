@@ -142,3 +142,28 @@ def test_top_down_grasps():
         assert quat_angle_between(q, q2) <= np.radians(GEODESIC_BOUND)
         R = quat_to_matrix(q2)
         assert R[2, 2] < -0.99                                        # still pointing down
+
+
+def test_half_turn_is_the_same_grasp_with_the_fingers_swapped():
+    from peract_data.actions import half_turn, half_turn_rotation_bins, nearer_half_turn
+
+    rng = np.random.default_rng(3)
+    qs = rng.normal(size=(50, 4))
+    qs /= np.linalg.norm(qs, axis=1, keepdims=True)
+    turned = half_turn(qs)
+    for q, t in zip(qs, turned):
+        assert quat_angle_between(q, t) == pytest.approx(np.pi)                       # a half turn ...
+        # ... about the hand's own z axis: that axis stays where it was, x and y flip
+        r, rt = quat_to_matrix(q), quat_to_matrix(t)
+        np.testing.assert_allclose(rt[:, 2], r[:, 2], atol=1e-12)
+        np.testing.assert_allclose(rt[:, :2], -r[:, :2], atol=1e-12)
+        assert quat_angle_between(half_turn(t), q) == pytest.approx(0.0, abs=1e-6)
+    # a top-down grasp's half turn is its yaw + 180 deg: yaw bin + 36, roll and pitch kept
+    bins = quaternion_to_rotation_bins(top_down_quat(np.radians(20.0)))
+    np.testing.assert_array_equal(half_turn_rotation_bins(bins), [bins[0], bins[1], (bins[2] + 36) % 72])
+    assert quat_angle_between(half_turn(top_down_quat(0.3)), top_down_quat(0.3 + np.pi)) < 1e-9
+    # acting takes the equivalent that the wrist reaches with the smaller turn
+    hand = top_down_quat(np.radians(170.0))
+    for yaw, expected in ((-175.0, -175.0), (10.0, 190.0), (100.0, 100.0)):
+        got = nearer_half_turn(top_down_quat(np.radians(yaw)), hand)
+        assert quat_angle_between(got, top_down_quat(np.radians(expected))) < 1e-9, yaw

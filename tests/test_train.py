@@ -261,6 +261,22 @@ def test_subvoxel_targets_reach_the_loss_and_the_checkpoint(shards, tmp_path):
     assert PerActPolicy.from_checkpoint(tmp_path / "soft").subvoxel_sigma == 0.0
 
 
+def test_half_turn_reaches_the_loss_and_the_policy(shards, tmp_path):
+    train(shards, tmp_path / "plain", TrainConfig(iterations=2, rot_label_sigma=1.5, **SMOKE), progress=False)
+    train(shards, tmp_path / "half", TrainConfig(iterations=2, rot_label_sigma=1.5, rot_half_turn=True, **SMOKE),
+          progress=False)
+    plain = [r["loss_rot"] for r in read_metrics(tmp_path / "plain/metrics.jsonl")]
+    half = [r["loss_rot"] for r in read_metrics(tmp_path / "half/metrics.jsonl")]
+    assert half[0] < plain[0]                   # same weights and batch at step 1: the nearer grasp counts
+    from stages.evaluate import load_policy
+
+    assert load_policy(tmp_path / "half").half_turn and not load_policy(tmp_path / "plain").half_turn
+    r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "bad"), "--method", "c2farm_bc",
+                                 "--rot-half-turn"])
+    assert r.exit_code != 0 and "--rot-half-turn" in r.output and len(r.output.strip().splitlines()) == 1
+    assert not (tmp_path / "bad").exists()
+
+
 def test_resume_keeps_the_network_the_run_started_with(shards, tmp_path, monkeypatch):
     from peract_model import presets
 

@@ -8,7 +8,8 @@ augmentation) of ``--demos`` new demos per task from the *val* seed range, rende
 run's training demos were (data contract ``robot_visual_meshes``) and voxelized like its training
 voxels: translation within one voxel, the median distance from the acted position to the target
 and the share within 2 cm, all three rotation bins exact, the median yaw error and the share with
-every rotation bin within one of the target's, gripper state; and the translation again
+every rotation bin within one of the target's (and both to the nearer of the target and its half
+turn about the hand's axis, the same grasp), gripper state; and the translation again
 with the goal's features zeroed (as ``--no-language``) and with the goal of another variation of
 the same task, to see whether the model reads the goal at all and whether it reads more of it than
 the task. The held-out artifacts are made once per rendering under ``--out`` and reused.
@@ -67,6 +68,7 @@ def _other_goal(lang_index: np.ndarray, task_goals: np.ndarray) -> np.ndarray:
 
 
 def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[str, dict]:
+    from peract_data.actions import ActionSpace, half_turn_rotation_bins
     from peract_data.dataset import VoxelShards
     from peract_data.voxels import voxel_center
     from peract_model.policy import PerActPolicy
@@ -81,6 +83,7 @@ def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[st
         hits = {"trans_1vox": 0, "rot_exact": 0, "grip": 0, "trans_1vox_no_goal": 0, "trans_1vox_other_goal": 0}
         errors = []                                    # metres from the acted position to the target
         rot_errors = []                                # bins per Euler axis, circular
+        half_turn_errors = []                          # the same to the nearer of the label and its half turn
         bins = int(agent.cfg.rotation_bins)
         for start in range(0, len(idx), batch):
             b = ds.batch(idx[start:start + batch])
@@ -97,12 +100,19 @@ def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[st
                     hits["rot_exact"] += int((res["rot_bins"] == b["rotation"]).all(1).sum())
                     d = (res["rot_bins"] - b["rotation"]).abs().numpy()
                     rot_errors.append(np.minimum(d, bins - d))
+                    alt = half_turn_rotation_bins(b["rotation"].numpy(), ActionSpace(rotation_bins=bins))
+                    d = np.abs(res["rot_bins"].numpy() - alt)
+                    d = np.minimum(d, bins - d)
+                    nearer = d.max(1) < rot_errors[-1].max(1)
+                    half_turn_errors.append(np.where(nearer[:, None], d, rot_errors[-1]))
                     hits["grip"] += int((res["grip"] == b["gripper_open"]).sum())
         out[task] = {k: v / len(idx) for k, v in hits.items()} | {
             "keyframes": int(len(idx)), "goals": int(len(task_goals)),
             "position_error_cm_median": float(np.median(errors) * 100),
             "rot_within_1bin": float(np.mean(np.concatenate(rot_errors).max(1) <= 1)),
             "yaw_error_deg_median": float(np.median(np.concatenate(rot_errors)[:, 2]) * 360 / bins),
+            "rot_within_1bin_half_turn": float(np.mean(np.concatenate(half_turn_errors).max(1) <= 1)),
+            "yaw_error_deg_median_half_turn": float(np.median(np.concatenate(half_turn_errors)[:, 2]) * 360 / bins),
             "within_1cm": float(np.mean(np.asarray(errors) <= 0.01)), "within_2cm": float(np.mean(np.asarray(errors) <= 0.02))}
     return out
 
@@ -129,7 +139,9 @@ def main() -> None:
             cells = "  ".join(f"{t[:12]} {a['trans_1vox']:.2f}/{a['rot_exact']:.2f}/{a['grip']:.2f} ({a['keyframes']}); "
                               f"{a['trans_1vox_no_goal']:.2f}/{a['trans_1vox_other_goal']:.2f}; "
                               f"{a['position_error_cm_median']:.1f} cm, {a['within_2cm']:.2f} <= 2 cm; "
-                              f"yaw {a['yaw_error_deg_median']:.0f} deg, {a['rot_within_1bin']:.2f} within a bin"
+                              f"yaw {a['yaw_error_deg_median']:.0f} deg, {a['rot_within_1bin']:.2f} within a bin "
+                              f"(of either half turn: {a['yaw_error_deg_median_half_turn']:.0f} deg, "
+                              f"{a['rot_within_1bin_half_turn']:.2f})"
                               for t, a in acc.items())
             mean = np.mean([a["trans_1vox"] for a in acc.values()])
             rot = np.mean([a["rot_within_1bin"] for a in acc.values()])
