@@ -133,12 +133,7 @@ class PerActMethod(Method):
         with autocast():
             out = net(voxels, batch["proprio"].to(device), batch["lang_tokens"].to(device),
                       batch["lang_mask"].to(device))
-        targets = loss_targets(batch)
-        if config.rot_half_turn:
-            from peract_data.actions import half_turn_rotation_bins
-
-            targets["rot_bins_half_turn"] = torch.from_numpy(half_turn_rotation_bins(targets["rot_bins"].numpy()))
-        return L.peract_loss(out, {k: v.to(device) for k, v in targets.items()},
+        return L.peract_loss(out, {k: v.to(device) for k, v in loss_targets(batch, config.rot_half_turn).items()},
                              trans_sigma=config.trans_label_sigma, rot_sigma=config.rot_label_sigma,
                              subvoxel=config.subvoxel_targets)
 
@@ -146,8 +141,7 @@ class PerActMethod(Method):
         from peract_model.policy import PerActPolicy, subvoxel_sigma_of
 
         return PerActPolicy(model, contract=meta["data_contract"], no_language=no_language,
-                            subvoxel_sigma=subvoxel_sigma_of(meta.get("train_config", {})),
-                            half_turn=bool(meta.get("train_config", {}).get("rot_half_turn", False)))
+                            subvoxel_sigma=subvoxel_sigma_of(meta.get("train_config", {})))
 
 
 # ----------------------------------------------------------------------------------------------

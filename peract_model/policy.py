@@ -35,8 +35,6 @@ class GoalPolicy:
         self.contract = contract
         self.no_language = no_language
         self.meta: dict = {}
-        self.half_turn = False
-        """Trained up to the gripper's half turn (``rot_half_turn``): act with the equivalent nearer the hand."""
         self._encoder = None
         self._lang: dict[str, tuple] = {}
 
@@ -69,12 +67,11 @@ class PerActPolicy(GoalPolicy):
     autocast. ``contract``: the checkpoint's data contract (needed by :meth:`observe` and goals)."""
 
     def __init__(self, model: PerceiverActor, *, contract: dict | None = None, subvoxel_sigma: float = 0.0,
-                 no_language: bool = False, autocast_dtype: torch.dtype | None = None, half_turn: bool = False):
+                 no_language: bool = False, autocast_dtype: torch.dtype | None = None):
         super().__init__(contract, no_language)
         self.model = model
         self.cfg = model.cfg
         self.subvoxel_sigma = float(subvoxel_sigma)
-        self.half_turn = bool(half_turn)
         self.autocast_dtype = autocast_dtype
         self._grid = None
 

@@ -88,7 +88,7 @@ class TrainConfig:
     rot_label_sigma: float = 0.0
     """Std in bins of a circular Gaussian rotation target per Euler axis (0 = the paper's one-hot)."""
     rot_half_turn: bool = False
-    """Either grasp of the gripper's half turn about its approach axis is right: the rotation loss is the smaller of the two, and acting takes the one nearer the hand's orientation."""
+    """For a sample whose hand is empty, either grasp of the gripper's half turn about its axis is right: its rotation loss is the smaller of the two (evaluate with ``half_turn``)."""
     no_language: bool = False
     """Train with the language features zeroed (the paper's w/o-language ablation)."""
     bf16: bool | None = None

@@ -164,6 +164,9 @@ def test_half_turn_is_the_same_grasp_with_the_fingers_swapped():
     assert quat_angle_between(half_turn(top_down_quat(0.3)), top_down_quat(0.3 + np.pi)) < 1e-9
     # acting takes the equivalent that the wrist reaches with the smaller turn
     hand = top_down_quat(np.radians(170.0))
-    for yaw, expected in ((-175.0, -175.0), (10.0, 190.0), (100.0, 100.0)):
+    for yaw, expected, held in ((-175.0, -175.0, -175.0), (10.0, 190.0, 10.0), (100.0, 100.0, -80.0)):
         got = nearer_half_turn(top_down_quat(np.radians(yaw)), hand)
         assert quat_angle_between(got, top_down_quat(np.radians(expected))) < 1e-9, yaw
+        # holding, only a turn of over 135 degrees is taken as the other grasp's (a lid's 130 stays)
+        got = nearer_half_turn(top_down_quat(np.radians(yaw)), top_down_quat(np.radians(-90.0)), np.pi / 2)
+        assert quat_angle_between(got, top_down_quat(np.radians(held))) < 1e-9, yaw

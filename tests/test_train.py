@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
@@ -268,9 +269,18 @@ def test_half_turn_reaches_the_loss_and_the_policy(shards, tmp_path):
     plain = [r["loss_rot"] for r in read_metrics(tmp_path / "plain/metrics.jsonl")]
     half = [r["loss_rot"] for r in read_metrics(tmp_path / "half/metrics.jsonl")]
     assert half[0] < plain[0]                   # same weights and batch at step 1: the nearer grasp counts
-    from stages.evaluate import load_policy
+    from peract_data.dataset import VoxelShards, loss_targets
 
-    assert load_policy(tmp_path / "half").half_turn and not load_policy(tmp_path / "plain").half_turn
+    batch = VoxelShards(shards).batch(np.arange(6))
+    t = loss_targets(batch, half_turn=True)
+    empty = batch["proprio"][:, 0] >= 0.5
+    assert empty.any() and (~empty).any()
+    torch.testing.assert_close(t["rot_bins_half_turn"][~empty], batch["rotation"][~empty])    # holding: the label
+    from peract_data.actions import half_turn_rotation_bins
+
+    turned = t["rot_bins_half_turn"][empty].numpy()
+    np.testing.assert_array_equal(turned, half_turn_rotation_bins(batch["rotation"][empty].numpy()))
+    assert (turned != batch["rotation"][empty].numpy()).any(1).all()
     r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "bad"), "--method", "c2farm_bc",
                                  "--rot-half-turn"])
     assert r.exit_code != 0 and "--rot-half-turn" in r.output and len(r.output.strip().splitlines()) == 1
