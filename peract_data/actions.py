@@ -187,14 +187,6 @@ def half_turn_rotation_bins(bins, space: ActionSpace = ActionSpace()) -> np.ndar
     return quaternion_to_rotation_bins(half_turn(rotation_bins_to_quaternion(bins, space)), space)
 
 
-def nearer_half_turn(q, reference, margin: float = 0.0) -> np.ndarray:
-    """The xyzw quaternion ``q`` (4,), or its :func:`half_turn` when that is nearer ``reference``
-    (4,) by more than ``margin`` radians: the equivalent grasp the wrist reaches with less turn."""
-    q, alt = _canonical(q), half_turn(q)
-    ref = _canonical(reference)
-    angle = lambda a: 2.0 * float(np.arccos(min(1.0, abs(float(np.dot(a, ref))))))
-    return alt if angle(q) - angle(alt) > margin else q
-
 # ----------------------------------------------------------------------------------------------
 # Whole actions
 # ----------------------------------------------------------------------------------------------

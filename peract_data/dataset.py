@@ -403,19 +403,10 @@ def check_sample_indices(indices, n: int) -> np.ndarray:
     return idx % n if n else idx
 
 
-def loss_targets(batch: Mapping[str, torch.Tensor], half_turn: bool = False) -> dict[str, torch.Tensor]:
-    """The targets of a batch under the keys of ``peract_model.losses.peract_loss``; with
-    ``half_turn`` also ``rot_bins_half_turn``: the label's half turn about the hand's axis where the
-    hand is empty now (proprio's gripper_open: the grasp is either one), else the label itself."""
-    out = {"trans_index": batch["translation"], "trans_coord": batch["translation_coord"], "rot_bins": batch["rotation"],
-           "grip": batch["gripper_open"], "collide": batch["ignore_collisions"]}
-    if half_turn:
-        from peract_data.actions import half_turn_rotation_bins
-
-        empty_hand = batch["proprio"][:, :1] >= 0.5
-        turned = torch.from_numpy(half_turn_rotation_bins(batch["rotation"].numpy())).to(batch["rotation"].dtype)
-        out["rot_bins_half_turn"] = torch.where(empty_hand, turned, batch["rotation"])
-    return out
+def loss_targets(batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The targets of a batch under the keys of ``peract_model.losses.peract_loss``."""
+    return {"trans_index": batch["translation"], "trans_coord": batch["translation_coord"], "rot_bins": batch["rotation"],
+            "grip": batch["gripper_open"], "collide": batch["ignore_collisions"]}
 
 
 class TaskUniformSampler:

@@ -154,25 +154,12 @@ def soft_rotation_loss(rot: torch.Tensor, bins: torch.Tensor, sigma: float) -> t
     if sigma <= 0:
         return rotation_loss(rot, bins)
     rot = rot.float()
-    nb = rot.shape[-1]
-    return -(_circular_gaussian(bins, nb, sigma, rot.device) * rot.log_softmax(-1)).sum(-1).mean(0).sum()
-
-
-def _circular_gaussian(bins: torch.Tensor, nb: int, sigma: float, device) -> torch.Tensor:
-    """(..., nb) circular Gaussian of std ``sigma`` bins around each of ``bins`` (...), normalised."""
-    d = (torch.arange(nb, device=device) - bins.long()[..., None]) % nb
+    b, axes, nb = rot.shape
+    d = (torch.arange(nb, device=rot.device)[None, None] - bins.long()[..., None]) % nb
     d = torch.minimum(d, nb - d).float()
     target = torch.exp(-d ** 2 / (2 * sigma ** 2))
-    return target / target.sum(-1, keepdim=True)
-
-
-def per_sample_rotation_loss(rot: torch.Tensor, bins: torch.Tensor, sigma: float) -> torch.Tensor:
-    """(B,) :func:`soft_rotation_loss` of each sample (its sum over the 3 axes; sigma 0: one-hot)."""
-    rot = rot.float()
-    nb = rot.shape[-1]
-    if sigma <= 0:
-        return -rot.log_softmax(-1).gather(-1, bins.long()[..., None]).squeeze(-1).sum(-1)
-    return -(_circular_gaussian(bins, nb, sigma, rot.device) * rot.log_softmax(-1)).sum(-1).sum(-1)
+    target = target / target.sum(-1, keepdim=True)
+    return -(target * rot.log_softmax(-1)).sum(-1).mean(0).sum()
 
 
 def peract_loss(outputs: dict, targets: dict, weights: LossWeights = LossWeights(),
@@ -181,8 +168,6 @@ def peract_loss(outputs: dict, targets: dict, weights: LossWeights = LossWeights
     """Total loss, per-head losses and (with ``with_metrics``) detached accuracies.
     ``trans_sigma`` (voxels) and ``rot_sigma`` (bins) > 0 replace the one-hot translation and
     rotation targets by Gaussians (:func:`soft_translation_loss`, :func:`soft_rotation_loss`);
-    ``targets["rot_bins_half_turn"]`` (B, 3), when given: the rotation loss of each sample is the
-    smaller of the label's and this equivalent's (``peract_data.actions.half_turn_rotation_bins``);
     ``subvoxel`` centres the translation Gaussian on ``targets["trans_coord"]`` (B, 3), the
     continuous target in voxel coordinates (``peract_data.voxels.point_to_voxel_coordinate``).
 
@@ -197,11 +182,7 @@ def peract_loss(outputs: dict, targets: dict, weights: LossWeights = LossWeights
             raise KeyError("subvoxel targets need 'trans_coord' (B, 3), the continuous target in voxel coordinates")
         centre = targets["trans_coord"]
     l_trans = soft_translation_loss(logits, tflat, n, trans_sigma, centre)
-    if "rot_bins_half_turn" in targets:               # either grasp of the gripper's half turn is right
-        l_rot = torch.minimum(per_sample_rotation_loss(outputs["rot"], targets["rot_bins"], rot_sigma),
-                              per_sample_rotation_loss(outputs["rot"], targets["rot_bins_half_turn"], rot_sigma)).mean()
-    else:
-        l_rot = soft_rotation_loss(outputs["rot"], targets["rot_bins"], rot_sigma)
+    l_rot = soft_rotation_loss(outputs["rot"], targets["rot_bins"], rot_sigma)
     l_grip = F.cross_entropy(outputs["grip"].float(), targets["grip"].long().reshape(-1))
     l_coll = F.cross_entropy(outputs["collide"].float(), targets["collide"].long().reshape(-1))
     total = weights.trans * l_trans + weights.rot * l_rot + weights.grip * l_grip + weights.collide * l_coll

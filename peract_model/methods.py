@@ -133,7 +133,7 @@ class PerActMethod(Method):
         with autocast():
             out = net(voxels, batch["proprio"].to(device), batch["lang_tokens"].to(device),
                       batch["lang_mask"].to(device))
-        return L.peract_loss(out, {k: v.to(device) for k, v in loss_targets(batch, config.rot_half_turn).items()},
+        return L.peract_loss(out, {k: v.to(device) for k, v in loss_targets(batch).items()},
                              trans_sigma=config.trans_label_sigma, rot_sigma=config.rot_label_sigma,
                              subvoxel=config.subvoxel_targets)
 

@@ -37,9 +37,6 @@ from peract_data.ray_backend import check_backend
 from peract_data.seeds import SPLIT_SEED_RANGES, VARIATION_MODES, balanced_variation, check_split
 from peract_data.storage import canonical_json, canonical_sha256, check_no_overlap, make_dirs, write_error, write_json_atomic
 
-HOLDING_MARGIN = np.pi / 2
-"""``half_turn`` with a held object: take the other grasp's pose only when it saves more than this
-turn (a predicted turn of over 135 degrees); twists the tasks ask for (a tap's 100, a lid's 130) stay."""
 
 
 @dataclass(frozen=True)
@@ -66,9 +63,6 @@ class EvalConfig:
     """"seeded": each episode's variation from its seed (the paper); "balanced": each variation equally often."""
     device: str = "auto"
     """Where the network runs: auto (CUDA when torch sees a GPU, else the CPU), cpu, cuda or cuda:i."""
-    half_turn: bool = False
-    """Act with a predicted pose's half turn about the hand's axis (the same grasp) where the wrist
-    turns less to it: with an empty hand always; holding something, only when it saves over 90 degrees."""
     backend: str = "local"
     """``local`` (worker processes on this machine) or ``ray``: ``workers`` Ray tasks, task k running
     the episode indices ``index % workers == k``, on the cluster RAY_ADDRESS names. Same results."""
@@ -185,7 +179,6 @@ def run_episode(policy, task: str, episode: int, seed: int, config: EvalConfig,
     """One closed-loop episode of ``policy`` (any method's, ``peract_model.policy.GoalPolicy``, with
     its data contract); deterministic given the checkpoint, the seed and (balanced variations) the
     episode index."""
-    from peract_data.actions import nearer_half_turn
     from peract_data.sim.cameras import CameraRig
     from peract_data.sim.recorder import seeded_episode
     from peract_data.sim.world import HAND_LINK, sim_config_of
@@ -201,8 +194,6 @@ def run_episode(policy, task: str, episode: int, seed: int, config: EvalConfig,
             voxels, proprio, sparse = policy.observe(images, world.gripper_open, world.finger_positions(), step)
             out = policy.act_on_goal(voxels, proprio, goal)
             pos, quat = out["position"][0], out["quaternion"][0]
-            if config.half_turn:
-                quat = nearer_half_turn(quat, world.tool_pose()[1], 0.0 if world.gripper_open else HOLDING_MARGIN)
             g_open, ignore = bool(out["gripper_open"][0]), bool(out["ignore_collisions"][0])
             q, ti, rb = out.get("q_trans"), out.get("trans_index"), out.get("rot_bins")  # absent for regressors
             record = {"step": step, "position": [round(float(x), 4) for x in pos],

@@ -87,8 +87,6 @@ class TrainConfig:
     """Centre the Gaussian translation target on the continuous position, and decode within the argmax voxel."""
     rot_label_sigma: float = 0.0
     """Std in bins of a circular Gaussian rotation target per Euler axis (0 = the paper's one-hot)."""
-    rot_half_turn: bool = False
-    """For a sample whose hand is empty, either grasp of the gripper's half turn about its axis is right: its rotation loss is the smaller of the two (evaluate with ``half_turn``)."""
     no_language: bool = False
     """Train with the language features zeroed (the paper's w/o-language ablation)."""
     bf16: bool | None = None
@@ -133,8 +131,6 @@ class TrainConfig:
         if self.augment_translation < 0 or self.augment_yaw_degrees < 0:
             raise ArtifactError(f"--augment-translation and --augment-yaw-degrees must be >= 0, got "
                                 f"{self.augment_translation} and {self.augment_yaw_degrees}")
-        if self.rot_half_turn and self.method != "peract":
-            raise ArtifactError(f"--rot-half-turn is PerAct's (method peract), not {self.method}'s; drop it")
         if self.log not in LOGGERS:
             raise ArtifactError(f"--log must be one of {', '.join(LOGGERS)}, got {self.log!r}")
         from peract_model.device import bf16_native, check_device, resolve_device

@@ -145,7 +145,7 @@ def test_top_down_grasps():
 
 
 def test_half_turn_is_the_same_grasp_with_the_fingers_swapped():
-    from peract_data.actions import half_turn, half_turn_rotation_bins, nearer_half_turn
+    from peract_data.actions import half_turn, half_turn_rotation_bins
 
     rng = np.random.default_rng(3)
     qs = rng.normal(size=(50, 4))
@@ -162,11 +162,3 @@ def test_half_turn_is_the_same_grasp_with_the_fingers_swapped():
     bins = quaternion_to_rotation_bins(top_down_quat(np.radians(20.0)))
     np.testing.assert_array_equal(half_turn_rotation_bins(bins), [bins[0], bins[1], (bins[2] + 36) % 72])
     assert quat_angle_between(half_turn(top_down_quat(0.3)), top_down_quat(0.3 + np.pi)) < 1e-9
-    # acting takes the equivalent that the wrist reaches with the smaller turn
-    hand = top_down_quat(np.radians(170.0))
-    for yaw, expected, held in ((-175.0, -175.0, -175.0), (10.0, 190.0, 10.0), (100.0, 100.0, -80.0)):
-        got = nearer_half_turn(top_down_quat(np.radians(yaw)), hand)
-        assert quat_angle_between(got, top_down_quat(np.radians(expected))) < 1e-9, yaw
-        # holding, only a turn of over 135 degrees is taken as the other grasp's (a lid's 130 stays)
-        got = nearer_half_turn(top_down_quat(np.radians(yaw)), top_down_quat(np.radians(-90.0)), np.pi / 2)
-        assert quat_angle_between(got, top_down_quat(np.radians(held))) < 1e-9, yaw

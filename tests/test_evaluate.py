@@ -1,5 +1,4 @@
 """Closed-loop evaluation: the observe-act loop, validation over checkpoints, results files."""
-import dataclasses
 import json
 import os
 from dataclasses import asdict
@@ -326,37 +325,3 @@ def test_variation_table_lists_variations_in_numeric_order():
     per_variation = {v: {"success_rate": 50.0, "episodes": 2} for v in ("10", "2", "0")}   # as read back from JSON
     text = variation_table({"per_task": {"push_buttons": {"per_variation": per_variation}}})
     assert text == "- push_buttons: 0: 50 (2), 2: 50 (2), 10: 50 (2)\n"
-
-
-def test_half_turn_acts_with_the_equivalent_grasp_the_wrist_turns_less_to(run):
-    from peract_data.actions import half_turn, rotation_bins_to_quaternion
-    from peract_data.geometry import quat_angle_between
-
-    policy = load_policy(run / "checkpoints/last")
-    plain = run_episode(policy, TASK, 0, 1_000_123, EvalConfig(episode_length=3))
-    turned = run_episode(policy, TASK, 0, 1_000_123, EvalConfig(episode_length=3, half_turn=True))
-    assert turned.actions[0]["rotation_bins"] == plain.actions[0]["rotation_bins"]   # the same prediction,
-    for a in turned.actions:                                                          # acted as itself or its half turn
-        q = rotation_bins_to_quaternion(np.array(a["rotation_bins"]))
-        assert min(quat_angle_between(np.array(a["quaternion"]), x) for x in (q, half_turn(q))) < 1e-3
-    # the oracle's plan with every pose turned by half: acted as the oracle's own poses, and it succeeds
-    from peract_data.sim.recorder import make_task, variation_for_seed
-    from peract_data.sim.world import World
-
-    seed = 1_000_007
-    t = make_task(TASK)
-    variation, rng = variation_for_seed(type(t), seed)
-    w = World()
-    t.reset(w, variation, rng)
-    w.step(t.settle_steps)
-    plan = list(t.oracle(w))
-    w.close()
-    policy = OraclePolicy(100)
-    policy.plan = [dataclasses.replace(wp, quaternion=half_turn(wp.quaternion)) for wp in plan]
-    res = run_episode(policy, TASK, 0, seed, EvalConfig(episode_length=25, half_turn=True))
-    assert res.success
-    for a, wp in zip(res.actions, plan):
-        assert quat_angle_between(np.array(a["quaternion"]), wp.quaternion) < np.radians(5)
-    policy.plan = [dataclasses.replace(wp, quaternion=half_turn(wp.quaternion)) for wp in plan]
-    res = run_episode(policy, TASK, 0, seed, EvalConfig(episode_length=25))
-    assert quat_angle_between(np.array(res.actions[0]["quaternion"]), plan[0].quaternion) > np.radians(175)

@@ -237,21 +237,3 @@ def test_subvoxel_refine_reads_the_point_back_from_its_target(sigma):
     out = subvoxel_refine(q, idx, sigma)
     assert ((out - idx.float()).abs() <= 0.5 + 1e-6).all()
     assert ((out - idx.float()).abs() > 1e-3).any()
-
-
-def test_half_turn_rotation_loss_is_the_smaller_of_the_two_grasps():
-    from peract_model.losses import per_sample_rotation_loss
-
-    t = _targets(seed=7)
-    alt = t["rot_bins"].clone()
-    alt[:, 2] = (alt[:, 2] + 36) % BINS
-    at_label, at_alt = _one_hot_outputs(t, scale=5.0), _one_hot_outputs({**t, "rot_bins": alt}, scale=5.0)
-    for sigma in (0.0, 1.5):
-        plain_label = peract_loss(at_label, t, rot_sigma=sigma)["loss_rot"]
-        plain_alt = peract_loss(at_alt, t, rot_sigma=sigma)["loss_rot"]
-        assert plain_alt > plain_label + 1.0                           # without it the other grasp is a miss
-        both = {**t, "rot_bins_half_turn": alt}
-        torch.testing.assert_close(peract_loss(at_alt, both, rot_sigma=sigma)["loss_rot"], plain_label)
-        torch.testing.assert_close(peract_loss(at_label, both, rot_sigma=sigma)["loss_rot"], plain_label)
-        # per sample it is the plain loss, summed over the axes
-        torch.testing.assert_close(per_sample_rotation_loss(at_label["rot"], t["rot_bins"], sigma).mean(), plain_label)

@@ -6,7 +6,6 @@ import shutil
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
@@ -260,31 +259,6 @@ def test_subvoxel_targets_reach_the_loss_and_the_checkpoint(shards, tmp_path):
 
     assert PerActPolicy.from_checkpoint(tmp_path / "sub").subvoxel_sigma == 1.0   # decoding follows the targets
     assert PerActPolicy.from_checkpoint(tmp_path / "soft").subvoxel_sigma == 0.0
-
-
-def test_half_turn_reaches_the_loss_and_the_policy(shards, tmp_path):
-    train(shards, tmp_path / "plain", TrainConfig(iterations=2, rot_label_sigma=1.5, **SMOKE), progress=False)
-    train(shards, tmp_path / "half", TrainConfig(iterations=2, rot_label_sigma=1.5, rot_half_turn=True, **SMOKE),
-          progress=False)
-    plain = [r["loss_rot"] for r in read_metrics(tmp_path / "plain/metrics.jsonl")]
-    half = [r["loss_rot"] for r in read_metrics(tmp_path / "half/metrics.jsonl")]
-    assert half[0] < plain[0]                   # same weights and batch at step 1: the nearer grasp counts
-    from peract_data.dataset import VoxelShards, loss_targets
-
-    batch = VoxelShards(shards).batch(np.arange(6))
-    t = loss_targets(batch, half_turn=True)
-    empty = batch["proprio"][:, 0] >= 0.5
-    assert empty.any() and (~empty).any()
-    torch.testing.assert_close(t["rot_bins_half_turn"][~empty], batch["rotation"][~empty])    # holding: the label
-    from peract_data.actions import half_turn_rotation_bins
-
-    turned = t["rot_bins_half_turn"][empty].numpy()
-    np.testing.assert_array_equal(turned, half_turn_rotation_bins(batch["rotation"][empty].numpy()))
-    assert (turned != batch["rotation"][empty].numpy()).any(1).all()
-    r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "bad"), "--method", "c2farm_bc",
-                                 "--rot-half-turn"])
-    assert r.exit_code != 0 and "--rot-half-turn" in r.output and len(r.output.strip().splitlines()) == 1
-    assert not (tmp_path / "bad").exists()
 
 
 def test_resume_keeps_the_network_the_run_started_with(shards, tmp_path, monkeypatch):
