@@ -67,6 +67,12 @@ def _other_goal(lang_index: np.ndarray, task_goals: np.ndarray) -> np.ndarray:
     return task_goals[(np.searchsorted(task_goals, lang_index) + 1) % len(task_goals)]
 
 
+def _circular_bin_distance(a: np.ndarray, b: np.ndarray, bins: int) -> np.ndarray:
+    """Per Euler axis, bins between ``a`` and ``b`` the short way round (bin 0 and ``bins - 1`` are neighbours)."""
+    d = np.abs(a - b)
+    return np.minimum(d, bins - d)
+
+
 def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[str, dict]:
     from peract_data.actions import ActionSpace, half_turn_rotation_bins
     from peract_data.dataset import VoxelShards
@@ -98,11 +104,9 @@ def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[st
                     acted = voxel_center(res["trans_coord"].double().numpy(), ds.bounds, n)
                     errors += np.linalg.norm(acted - b["target_pose"][:, :3].numpy(), axis=1).tolist()
                     hits["rot_exact"] += int((res["rot_bins"] == b["rotation"]).all(1).sum())
-                    d = (res["rot_bins"] - b["rotation"]).abs().numpy()
-                    rot_errors.append(np.minimum(d, bins - d))
-                    alt = half_turn_rotation_bins(b["rotation"].numpy(), ActionSpace(rotation_bins=bins))
-                    d = np.abs(res["rot_bins"].numpy() - alt)
-                    d = np.minimum(d, bins - d)
+                    acted, label = res["rot_bins"].numpy(), b["rotation"].numpy()
+                    rot_errors.append(_circular_bin_distance(acted, label, bins))
+                    d = _circular_bin_distance(acted, half_turn_rotation_bins(label, ActionSpace(rotation_bins=bins)), bins)
                     nearer = d.max(1) < rot_errors[-1].max(1)
                     half_turn_errors.append(np.where(nearer[:, None], d, rot_errors[-1]))
                     hits["grip"] += int((res["grip"] == b["gripper_open"]).sum())
