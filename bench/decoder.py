@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import peract_model.perceiver as perceiver  # noqa: E402
+import peract_model.peract.modeling as perceiver  # noqa: E402
 from train_step import _setup  # noqa: E402
 
 FAST_UPSAMPLE = perceiver.upsample_trilinear
@@ -69,7 +69,8 @@ def compare(name: str, model, step, rounds: int, reps: int) -> None:
 def main() -> None:
     from pytorch_optimizer import Lamb
 
-    from peract_model import PerActPolicy, peract_loss
+    from peract_model.losses import peract_loss
+    from peract_model.peract.modeling import PerActPolicy
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="cpu")

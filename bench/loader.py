@@ -125,8 +125,8 @@ def main() -> None:
         sizes = [int(v) for v in args.voxel_sizes.split(",")]
     else:
         try:
-            from peract_model.presets import get_preset
-            cpu_v = int(get_preset("cpu").voxel_size)
+            from peract_model.peract.config import CPU
+            cpu_v = int(CPU.voxel_size)
         except Exception:  # noqa: BLE001 - the model package may be absent
             cpu_v = 40
         sizes = [100, cpu_v]

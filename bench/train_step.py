@@ -19,7 +19,7 @@ each clock read; the allocator variants are then moot, so glibc only) and report
 memory and the inference rate (calls per second at batch 1 = frames per second of the agent's
 network). The paper reports 2.23 fps inference on a Titan X, RVT re-measured 4.9 fps.
 
-The baselines (``--methods``, ``peract_model.methods``) get the same train step (forward + their
+The baselines (``--methods``, ``peract_model.registry``) get the same train step (forward + their
 loss + backward + LAMB) and inference (eval forward) on synthetic inputs shaped as the ``default``
 recipe's data, at ``--method-preset`` (cpu), and a table of ratios against PerAct's ``cpu`` preset
 measured in the same run (on ``--device`` too).
@@ -70,10 +70,19 @@ def _rss_mb() -> float:
 # Worker: one configuration in this process
 # ----------------------------------------------------------------------------------------------
 
+def get_preset(name: str, **overrides):
+    """PerAct's preset ``name`` (``peract_model.peract.config.PRESETS``) with ``overrides``, validated."""
+    from peract_model.peract.config import PRESETS
+
+    if name not in PRESETS:
+        raise KeyError(f"unknown model preset {name!r}; known: {sorted(PRESETS)}")
+    return PRESETS[name].replace(**overrides) if overrides else PRESETS[name].validate()
+
+
 def _setup(preset: str, batch: int, threads: int, channels_last: bool, seed: int = 0,
            overrides: dict | None = None, device: str = "cpu"):
     import torch
-    from peract_model import PerceiverActor, get_preset
+    from peract_model.peract.modeling import PerceiverActor
 
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
@@ -129,7 +138,9 @@ def _time_calls(call, spec: dict, device: str) -> tuple[list[float], list[float]
 def run_worker(spec: dict) -> dict:
     import torch
     from pytorch_optimizer import Lamb
-    from peract_model import PerActPolicy, count_parameters, peract_loss
+    from peract_model.losses import peract_loss
+    from peract_model.peract.cost import count_parameters
+    from peract_model.peract.modeling import PerActPolicy
 
     bf16 = spec["dtype"] == "bf16"
     device = spec.get("device", "cpu")
@@ -175,7 +186,7 @@ BENCH_CONTRACT = {"voxel_size": 40, "language_dim": 384, "episode_length": 25, "
 
 
 def _method_batch(method: str, cfg, batch: int, g) -> dict:
-    """A synthetic training batch of a baseline, shaped as ``peract_model.methods`` builds them."""
+    """A synthetic training batch of a baseline, shaped as ``peract_model.registry`` builds them."""
     import torch
     from peract_data.sim.world import SCENE_BOUNDS
 
@@ -207,8 +218,7 @@ def run_method_worker(spec: dict) -> dict:
 
     import torch
     from pytorch_optimizer import Lamb
-    from peract_model.methods import count_parameters, get_method
-    from stages.train import TrainConfig
+    from peract_model.registry import count_parameters, get_method
 
     torch.set_num_threads(spec["threads"])
     torch.manual_seed(0)
@@ -235,10 +245,8 @@ def run_method_worker(spec: dict) -> dict:
     rss_infer = _rss_mb()
     model.train()
     opt = Lamb(model.parameters(), lr=5e-4, weight_decay=1e-6)
-    config = TrainConfig(method=spec["method"])                    # channels_last grids for C2F-ARM, as training
-
-    def step():
-        loss = method.losses(model, batch, config, dev, autocast)["loss"]
+    def step():   # channels_last grids for C2F-ARM, as training
+        loss = method.losses(model, batch, cfg, dev, autocast, True)["loss"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -305,7 +313,8 @@ def aggregate(results: list[dict]) -> dict:
 def run_split(spec: dict) -> dict:
     """Per-submodule forward time (hooks) and decoder-conv backward time for one sample."""
     import torch
-    from peract_model import estimate_macs, peract_loss
+    from peract_model.losses import peract_loss
+    from peract_model.peract.cost import estimate_macs
 
     bf16 = spec["dtype"] == "bf16"
     device = spec.get("device", "cpu")
@@ -315,7 +324,7 @@ def run_split(spec: dict) -> dict:
     groups = {
         "voxel_encoder": ["voxel_encoder"], "patchify": ["patchify"],
         "perceiver": ["encoder_cross", "layers", "decoder_cross"],
-        # a kernel-1 post-upsampling conv runs on the patch grid (peract_model/perceiver.py)
+        # a kernel-1 post-upsampling conv runs on the patch grid (peract_model/peract/modeling.py)
         "decoder_patch": ["up_conv"] + (["full_conv"] if cfg.decoder_kernel == 1 else []),
         "decoder_full_res": (["full_conv"] if cfg.decoder_kernel > 1 else []) + ["fuse", "trans_head"],
         "heads": ["head_mlp", "rot_head", "grip_head", "collide_head"],
@@ -353,7 +362,7 @@ def run_split(spec: dict) -> dict:
                 hooks(group, name, mod, group in bwd)
 
     # the trilinear upsampling is a function, not a module: time it by wrapping the model's
-    import peract_model.perceiver as perceiver
+    import peract_model.peract.modeling as perceiver
     fwd["upsample"] = 0.0
     upsample = perceiver.upsample_trilinear
 
@@ -490,7 +499,7 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a PerceiverConfig field of every preset (repeatable), e.g. voxel_size=50")
     ap.add_argument("--methods", default="image_bc_cnn,image_bc_vit,c2farm_bc",
-                    help="baselines (peract_model.methods) measured against PerAct's cpu preset; '' = none")
+                    help="baselines (peract_model.registry) measured against PerAct's cpu preset; '' = none")
     ap.add_argument("--method-preset", default="cpu", help="the baselines' preset")
     ap.add_argument("--json", default="", help="also write all results to this file")
     ap.add_argument("--device", default="cpu",
@@ -537,7 +546,6 @@ def main(argv=None):
           f"tcmalloc: {tc or 'absent'}, iters {args.iters} after {args.warmup} warm-up, "
           f"load average {os.getloadavg()[0]:.2f} (other processes skew timings: compare ratios "
           f"of runs made together; 'x' uses minima)")
-    from peract_model import get_preset
     presets = [p for p in args.presets.split(",") if p]
     methods = [m for m in args.methods.split(",") if m]
     if methods and "cpu" not in presets:
@@ -572,7 +580,7 @@ def main(argv=None):
                   f"{spec['layout']}: {msg} (load {os.getloadavg()[0]:.2f})", flush=True)
     rows = [aggregate(res) for res in results]
     if rows:
-        from peract_model import count_parameters, get_preset
+        from peract_model.peract.cost import count_parameters
         print()
         for preset in dict.fromkeys(r["preset"] for r in rows if not r.get("method")):
             print(f"{preset}: {count_parameters(get_preset(preset, **overrides)):,} parameters"

@@ -17,6 +17,8 @@ from stages.frames import FramesConfig
 from stages.generate import GenerateConfig
 from stages.keyframe import KeyframeStageConfig
 from stages.recipes import DEFAULT_RECIPE
+from peract_model.losses import Targets
+from peract_model.optim import Optimizer
 from stages.train import TrainConfig
 from stages.voxelize import VoxelizeConfig
 
@@ -221,6 +223,8 @@ def keyframe(demos, recipe, out, overwrite, **options) -> None:
 @click.argument("shards", type=click.Path(), required=False)
 @_recipe_option
 @config_options(TrainConfig)
+@config_options(Optimizer)
+@config_options(Targets)
 @click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Run folder.")
 @click.option("--resume", is_flag=True,
               help="Continue from RUN/checkpoints/last, bit for bit, with the run's saved settings "
@@ -240,6 +244,8 @@ def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **
 
     try:
         given = given_options(TrainConfig, options)
+        # the method preset's optimiser and targets, overridden where an option is given
+        overrides = {"optimizer": given_options(Optimizer, options), "targets": given_options(Targets, options)}
         recipe_given = click.get_current_context().get_parameter_source("recipe") == ParameterSource.COMMANDLINE
         if resume and not recipe_given:
             base = run_train_config(out)      # the run's own settings: nothing to retype
@@ -252,8 +258,8 @@ def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **
             shards = run_shards(out)
             if shards is None:
                 raise ArtifactError(f"{out} does not say which data it was trained on; pass SHARDS")
-        row = train(shards, out, with_options(base, given), resume=resume, overwrite=overwrite, new_data=new_data,
-                    progress=progress)
+        row = train(shards, out, with_options(base, given), method_overrides=overrides, resume=resume,
+                    overwrite=overwrite, new_data=new_data, progress=progress)
     except ArtifactError as e:
         raise _fail(e) from None
     if row:
@@ -314,7 +320,7 @@ def eval_command(run_dir, checkpoint, recipe, out, overwrite, record, record_top
 
             recording = EvalRecording(record, top_k=record_top_k)  # checks the path before any work
         from peract_model.checkpoint import method_of  # noqa: PLC0415
-        from peract_model.methods import method_title  # noqa: PLC0415
+        from peract_model.registry import method_title  # noqa: PLC0415
 
         name = method_title(method_of(checkpoint), config.no_language)
         out = out or os.path.join(run_dir_of(checkpoint), "eval", config.split + ("-nolang" if config.no_language else ""))

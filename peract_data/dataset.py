@@ -46,7 +46,8 @@ import torch
 from .errors import ArtifactError
 from .storage import check_attributes, chunk_errors, create_array, open_group, read_manifest, verify_store
 
-__all__ = ["VoxelShards", "TaskUniformSampler", "loss_targets", "RaggedArrayWriter", "SAMPLE_COLUMNS"]
+__all__ = ["VoxelShards", "TaskUniformSampler", "loss_targets", "RaggedArrayWriter", "SAMPLE_COLUMNS", "CONTRACT_FIELDS",
+           "voxels_contract", "check_contract"]
 
 KIND = "voxels"
 SCHEMA_VERSION = 1
@@ -524,3 +525,54 @@ class RaggedArrayWriter:
     def close(self) -> int:
         self._flush(final=True)
         return self.flushed
+
+
+# ---------------------------------------------------------------------------------------------
+# The data contract: what a model trained on an artifact expects of its inputs
+# ---------------------------------------------------------------------------------------------
+
+# Fields of the data contract: what a model was trained on and what its inputs must look like.
+CONTRACT_FIELDS = ("voxel_size", "scene_bounds", "rotation_bins", "rotation_convention", "cameras", "image_size",
+                   "robot_visual_meshes", "language_encoder", "language_dim", "episode_length", "tasks")
+
+
+def voxels_contract(shards: "VoxelShards") -> dict:
+    """The data contract of a voxels artifact (:class:`VoxelShards`): what a model
+    trained on it expects of its inputs. Fields missing in older artifacts take their old values."""
+    from peract_data.actions import LEGACY_ROTATION_CONVENTION
+    from peract_data.sim.world import LEGACY_ROBOT_VISUAL_MESHES
+
+    a = shards.attrs
+    return {"voxel_size": int(a["voxel_size"]), "scene_bounds": [float(b) for b in a["scene_bounds"]],
+            "rotation_bins": int(a.get("rotation_bins", 72)),
+            "rotation_convention": a.get("rotation_convention", LEGACY_ROTATION_CONVENTION),
+            "cameras": list(a.get("cameras", [])),
+            "image_size": int(a.get("image_size", 128)), "episode_length": int(a.get("episode_length", 25)),
+            "robot_visual_meshes": a.get("robot_visual_meshes", LEGACY_ROBOT_VISUAL_MESHES),
+            "language_encoder": a["language_encoder"], "language_dim": int(a["language_dim"]),
+            "tasks": list(a["tasks"])}
+
+
+def check_contract(expected: dict, actual: dict, what: str) -> None:
+    """Raise ArtifactError naming every mismatching field of two data contracts.
+
+    ``tasks``: the checked side may use a subset of the trained tasks, never a task the model
+    has not seen."""
+    bad = []
+    for k in CONTRACT_FIELDS:
+        if k not in expected or k not in actual:
+            continue
+        a, b = expected[k], actual[k]
+        if k == "tasks":
+            unknown = sorted(set(b) - set(a))
+            if unknown:
+                bad.append(f"tasks {unknown} not trained")
+            continue
+        if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and all(
+                isinstance(x, (int, float)) for x in [*a, *b]):
+            if len(a) != len(b) or any(abs(float(x) - float(y)) > 1e-9 for x, y in zip(a, b)):
+                bad.append(f"{k} {list(b)} vs {list(a)}")
+        elif (list(a) if isinstance(a, tuple) else a) != (list(b) if isinstance(b, tuple) else b):
+            bad.append(f"{k} {b!r} vs {a!r}")
+    if bad:
+        raise ArtifactError(f"{what} does not match the checkpoint's data contract: {'; '.join(bad)}")

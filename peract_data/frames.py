@@ -147,7 +147,7 @@ class FrameSamples:
 
 
 def frames_contract(frames: FrameSamples) -> dict:
-    """The data contract (``peract_model.checkpoint.CONTRACT_FIELDS``, less the voxel size, which
+    """The data contract (``peract_data.dataset.CONTRACT_FIELDS``, less the voxel size, which
     is the model's) of a frames artifact."""
     a = frames.attrs
     return {"scene_bounds": [float(b) for b in a["scene_bounds"]], "rotation_bins": int(a["rotation_bins"]),

@@ -37,65 +37,76 @@ RUN_CONFIG = "train_config.json"
 """RUN/train_config.json: the run's model config, data contract, resolved train config and shards."""
 RESUME_FREE_FIELDS = ("device", "log")
 """TrainConfig fields a resumed run may change: where it runs and what it logs to, not what it computes."""
+TRAINING_GROUPS = ("optimizer", "targets")
+"""The groups of a method's config that say how it is trained (the rest is its network)."""
 
 
-def training_settings(train_config: dict) -> dict:
-    """What a run computes, for hashing: ``train_config`` without the RESUME_FREE_FIELDS."""
-    return {k: v for k, v in train_config.items() if k not in RESUME_FREE_FIELDS}
+def training_settings(train_config: dict, model_config: dict) -> dict:
+    """What a run computes, as one flat dict for hashing (the pipeline's train key, results'
+    config_id): the loop's settings but the RESUME_FREE_FIELDS, and the method's training groups."""
+    flat = {k: v for k, v in train_config.items() if k not in RESUME_FREE_FIELDS}
+    for group in TRAINING_GROUPS:
+        flat.update(model_config.get(group, {}))
+    return flat
+
+
+# ----------------------------------------------------------------------------------------------
+# Older layouts: one converter
+# ----------------------------------------------------------------------------------------------
+
+_RENAMED_TRAIN_FIELDS = {"preset": "model"}
+_FLAT_EXTENSIONS = ("lang_film", "action_index_conditioning", "head_proprio", "head_hidden", "subpatch_logits")
+_MOVED_TO_MODEL_CONFIG = {"optimizer": ("lr", "lr_schedule", "weight_decay"),
+                          "targets": ("trans_label_sigma", "rot_label_sigma", "subvoxel_targets")}
+"""Method settings the train config held before each method's config carried them."""
+_WITHOUT_TARGETS = ("image_bc_cnn", "image_bc_vit")
+"""Methods of that time whose config has no targets (they regress the action)."""
+
+
+def upgrade_meta(meta: dict) -> dict:
+    """A checkpoint.json or RUN/train_config.json of any earlier layout in today's: renamed train
+    fields, the method named ("peract" before there were several), PerAct's flat extensions and
+    renamed network fields, and the optimiser and targets moved from the train config into the
+    method's model config (missing ones take the defaults they had). Today's layout is unchanged."""
+    meta = dict(meta)
+    train = {_RENAMED_TRAIN_FIELDS.get(k, k): v for k, v in dict(meta.get("train_config") or {}).items()}
+    train.setdefault("method", "peract")
+    model = dict(meta.get("model_config") or {})
+    if train["method"] == "peract":
+        model = _upgrade_perceiver_config(model)
+    for group, names in _MOVED_TO_MODEL_CONFIG.items():
+        moved = {k: train.pop(k) for k in names if k in train}
+        if group == "targets" and train["method"] in _WITHOUT_TARGETS:
+            continue
+        model[group] = {**moved, **model.get(group, {})}
+    meta["train_config"], meta["model_config"] = train, model
+    return meta
+
+
+def _upgrade_perceiver_config(d: dict) -> dict:
+    d = dict(d)
+    ext = dict(d.pop("extensions", None) or {})
+    if "time_steps" in d:
+        d["episode_length"] = d.pop("time_steps")
+    d.pop("subvoxel_sigma", None)  # a decoding setting: the targets say it now
+    for name in _FLAT_EXTENSIONS:
+        if name in d:
+            ext[name] = d.pop(name)
+    if "head_pool" in d:
+        pool = d.pop("head_pool")
+        if pool not in ("voxel", "patch-keypoints"):
+            raise ArtifactError(f"head_pool {pool!r} was removed (only 'voxel' and 'patch-keypoints' remain); "
+                                "retrain the checkpoint")
+        ext["patch_keypoints"] = pool == "patch-keypoints"
+    d["extensions"] = ext
+    return d
 
 
 FILES = "files"
 """checkpoint.json field: {file name: sha256} of the weights and optimizer files."""
 
-# Fields of the data contract: what a model was trained on and what its inputs must look like.
-CONTRACT_FIELDS = ("voxel_size", "scene_bounds", "rotation_bins", "rotation_convention", "cameras", "image_size",
-                   "robot_visual_meshes", "language_encoder", "language_dim", "episode_length", "tasks")
-
-
-def data_contract(shards) -> dict:
-    """The data contract of a voxels artifact (``peract_data.dataset.VoxelShards``): what a model
-    trained on it expects of its inputs. Fields missing in older artifacts take their old values."""
-    from peract_data.actions import LEGACY_ROTATION_CONVENTION
-    from peract_data.sim.world import LEGACY_ROBOT_VISUAL_MESHES
-
-    a = shards.attrs
-    return {"voxel_size": int(a["voxel_size"]), "scene_bounds": [float(b) for b in a["scene_bounds"]],
-            "rotation_bins": int(a.get("rotation_bins", 72)),
-            "rotation_convention": a.get("rotation_convention", LEGACY_ROTATION_CONVENTION),
-            "cameras": list(a.get("cameras", [])),
-            "image_size": int(a.get("image_size", 128)), "episode_length": int(a.get("episode_length", 25)),
-            "robot_visual_meshes": a.get("robot_visual_meshes", LEGACY_ROBOT_VISUAL_MESHES),
-            "language_encoder": a["language_encoder"], "language_dim": int(a["language_dim"]),
-            "tasks": list(a["tasks"])}
-
-
 def step_name(step: int) -> str:
     return f"step-{step:07d}"
-
-
-def check_contract(expected: dict, actual: dict, what: str) -> None:
-    """Raise ArtifactError naming every mismatching field of two data contracts.
-
-    ``tasks``: the checked side may use a subset of the trained tasks, never a task the model
-    has not seen."""
-    bad = []
-    for k in CONTRACT_FIELDS:
-        if k not in expected or k not in actual:
-            continue
-        a, b = expected[k], actual[k]
-        if k == "tasks":
-            unknown = sorted(set(b) - set(a))
-            if unknown:
-                bad.append(f"tasks {unknown} not trained")
-            continue
-        if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and all(
-                isinstance(x, (int, float)) for x in [*a, *b]):
-            if len(a) != len(b) or any(abs(float(x) - float(y)) > 1e-9 for x, y in zip(a, b)):
-                bad.append(f"{k} {list(b)} vs {list(a)}")
-        elif (list(a) if isinstance(a, tuple) else a) != (list(b) if isinstance(b, tuple) else b):
-            bad.append(f"{k} {b!r} vs {a!r}")
-    if bad:
-        raise ArtifactError(f"{what} does not match the checkpoint's data contract: {'; '.join(bad)}")
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -205,14 +216,15 @@ def _read_json(path: Path) -> dict:
 
 
 def read_checkpoint_meta(path: str | os.PathLike) -> dict:
-    """checkpoint.json, checked to hold what loading needs (step, model config, data contract)."""
+    """checkpoint.json in today's layout (:func:`upgrade_meta`), checked to hold what loading needs
+    (step, model config, data contract)."""
     file = resolve_checkpoint(path) / CHECKPOINT_JSON
     meta = _read_json(file)
     for key, kind in (("step", int), ("model_config", dict), ("data_contract", dict)):
         if not isinstance(meta.get(key), kind):
             raise ArtifactError(f"{file} has no valid {key}; the checkpoint is damaged or not from peract train: "
                                 "use another checkpoint of the run or retrain")
-    return meta
+    return upgrade_meta(meta)
 
 
 def _verified(ckpt: Path, name: str) -> Path:
@@ -266,22 +278,5 @@ def load_state(model: torch.nn.Module, path: str | os.PathLike, device: str | to
 
 
 def method_of(path: str | os.PathLike) -> str:
-    """The method (``peract_model.methods``) a checkpoint was trained as; "peract" for checkpoints
-    written before there were several."""
-    return read_checkpoint_meta(path).get("train_config", {}).get("method", "peract")
-
-
-def load_model(path: str | os.PathLike, device: str | torch.device = "cpu"):
-    """(model in eval mode, checkpoint meta) from a checkpoint of any method."""
-    from peract_model.methods import get_method
-
-    meta = read_checkpoint_meta(path)
-    method = get_method(meta.get("train_config", {}).get("method", "peract"))
-    try:
-        cfg = method.config_from_dict(meta["model_config"])
-    except (TypeError, ValueError, KeyError) as e:
-        raise ArtifactError(f"the model_config of {resolve_checkpoint(path)} is invalid ({e}); "
-                            "the checkpoint is damaged: use another one or retrain") from None
-    model = method.build(cfg)
-    load_state(model, path, device)
-    return model.to(device).eval(), meta
+    """The method (``peract_model.registry``) a checkpoint was trained as."""
+    return read_checkpoint_meta(path)["train_config"]["method"]

@@ -11,7 +11,7 @@ With uniform logits the loss is ``log(N^3) + 3 log(bins) + log(2) + log(2)``.
 
 Conventions
 -----------
-``outputs`` is the dict returned by :class:`peract_model.perceiver.PerceiverActor`:
+``outputs`` is the dict returned by :class:`peract_model.peract.modeling.PerceiverActor`:
 ``trans`` (B, 1, N, N, N) or (B, N, N, N), ``rot`` (B, 3, bins), ``grip`` (B, 2), ``collide`` (B, 2).
 
 ``targets`` is a dict of int tensors:
@@ -33,6 +33,45 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+
+from peract_data.errors import ArtifactError
+from peract_model.optim import check_finite
+
+
+@dataclass(frozen=True)
+class Targets:
+    """The translation and rotation targets of the loss, which fix the decoding; the defaults are the
+    paper's one-hot targets."""
+
+    trans_label_sigma: float = 0.0
+    """Std in voxels of a Gaussian translation target (0 = the paper's one-hot voxel)."""
+    rot_label_sigma: float = 0.0
+    """Std in bins of a circular Gaussian rotation target per Euler axis (0 = the paper's one-hot)."""
+    subvoxel_targets: bool = False
+    """Centre the Gaussian translation target on the continuous position, and decode within the argmax voxel."""
+
+    def validate(self) -> "Targets":
+        """``self``; ArtifactError naming the option for a bad value."""
+        for name in ("trans_label_sigma", "rot_label_sigma"):
+            check_finite(getattr(self, name), name)
+        if self.trans_label_sigma < 0 or self.rot_label_sigma < 0:
+            raise ArtifactError(f"--trans-label-sigma and --rot-label-sigma must be >= 0, got "
+                                f"{self.trans_label_sigma} and {self.rot_label_sigma}")
+        if not isinstance(self.subvoxel_targets, bool):
+            raise ArtifactError(f"--subvoxel-targets must be true or false, got {self.subvoxel_targets!r}")
+        if self.subvoxel_targets and self.trans_label_sigma <= 0:
+            raise ArtifactError("--subvoxel-targets needs Gaussian translation targets; add --trans-label-sigma 1")
+        return self
+
+    @property
+    def subvoxel_sigma(self) -> float:
+        """The std that sub-voxel decoding inverts (:func:`subvoxel_refine`), 0 = voxel centres."""
+        return float(self.trans_label_sigma) if self.subvoxel_targets else 0.0
+
+    def loss_options(self) -> dict:
+        """The keyword arguments of :func:`peract_loss` for these targets."""
+        return {"trans_sigma": self.trans_label_sigma, "rot_sigma": self.rot_label_sigma,
+                "subvoxel": self.subvoxel_targets}
 
 
 @dataclass(frozen=True)
@@ -235,11 +274,47 @@ def metrics(outputs: dict, targets: dict) -> dict[str, torch.Tensor]:
 def uniform_loss_value(voxel_size: int, rotation_bins: int = 72, grip_classes: int = 2,
                        collide_classes: int = 2) -> float:
     """The loss of uniform logits: log(N^3) + 3 log(bins) + log(grip) + log(collide)."""
-    import math
     return (3 * math.log(voxel_size) + 3 * math.log(rotation_bins) + math.log(grip_classes)
             + math.log(collide_classes))
 
 
-__all__ = ["LossWeights", "peract_loss", "metrics", "translation_loss", "rotation_loss",
+# ----------------------------------------------------------------------------------------------
+# Decoding the Gaussian sub-voxel targets
+# ----------------------------------------------------------------------------------------------
+
+def _truncated_gaussian_mean(delta: torch.Tensor, sigma: float, r: int) -> torch.Tensor:
+    """Mean of ``k`` in -r..r under weights ``exp(-(k - delta)^2 / (2 sigma^2))``, elementwise."""
+    k = torch.arange(-r, r + 1, dtype=torch.float64)
+    w = torch.exp(-(k - delta.double()[..., None]) ** 2 / (2 * sigma ** 2))
+    return (w * k).sum(-1) / w.sum(-1)
+
+
+def subvoxel_refine(q: torch.Tensor, index: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Continuous voxel coordinates (B, 3) of a translation Q (B, N, N, N) trained against
+    Gaussian targets of std ``sigma`` centred on continuous positions (``soft_translation_loss``
+    with ``centre``): the softmax of Q over the ``ceil(2 sigma)`` box around ``index`` (B, 3), the
+    argmax voxel, has per axis the mean of the target's truncated Gaussian; that mean is inverted
+    (it is monotone in the offset) and the offset kept within half a voxel, so the result always
+    lies in the argmax voxel. Where the grid's faces cut the box the inversion is approximate."""
+    b, n = q.shape[0], q.shape[-1]
+    offsets, _ = _gaussian_offsets(sigma, 3)                               # the loss's box
+    offsets = offsets.to(q.device)
+    r = int(offsets.max())
+    _, flat, inside = _box_cells(index, offsets, n)
+    logits = q.reshape(b, -1).float().gather(1, flat).masked_fill(~inside, float("-inf"))
+    p = logits.softmax(-1).double()
+    mean = (p[..., None] * offsets[None].double()).sum(1)                 # (B, 3), in (-r, r)
+    # invert the monotone mean(delta) on a fine table of delta in [-0.5, 0.5]
+    table_delta = torch.linspace(-0.5, 0.5, 1001, dtype=torch.float64)
+    table_mean = _truncated_gaussian_mean(table_delta, sigma, r)
+    pos = torch.searchsorted(table_mean, mean.cpu().contiguous().clamp(table_mean[0], table_mean[-1]))
+    pos = pos.clamp(1, len(table_delta) - 1)
+    lo_m, hi_m = table_mean[pos - 1], table_mean[pos]
+    t = ((mean.cpu() - lo_m) / (hi_m - lo_m).clamp_min(1e-12)).clamp(0, 1)
+    delta = table_delta[pos - 1] + t * (table_delta[pos] - table_delta[pos - 1])
+    return (index.double().cpu() + delta).float().to(q.device)
+
+
+__all__ = ["Targets", "subvoxel_refine", "LossWeights", "peract_loss", "metrics", "translation_loss", "rotation_loss",
            "soft_translation_loss", "soft_rotation_loss",
            "flat_voxel_index", "unflatten_voxel_index", "uniform_loss_value"]

@@ -157,21 +157,17 @@ def episode_length_of(config: EvalConfig, contract: dict) -> int:
 
 
 def load_policy(checkpoint: str | os.PathLike, no_language: bool = False, device: str = "cpu"):
-    """The checkpoint's policy (its method's: ``peract_model.methods``) on ``device`` (auto, cpu,
+    """The checkpoint's policy (its method's: ``peract_model.registry``) on ``device`` (auto, cpu,
     cuda[:i]); on the CPU with one thread (one per evaluation worker)."""
     import torch
 
-    from peract_model.checkpoint import load_model
     from peract_model.device import resolve_device
-    from peract_model.methods import get_method
+    from peract_model.registry import load_policy as load_method_policy
 
     dev = resolve_device(device)
     if dev.type == "cpu":
         torch.set_num_threads(1)
-    model, meta = load_model(checkpoint, dev)
-    policy = get_method(meta.get("train_config", {}).get("method", "peract")).policy(model, meta, no_language)
-    policy.meta = meta
-    return policy
+    return load_method_policy(checkpoint, no_language=no_language, device=dev)
 
 
 def run_episode(policy, task: str, episode: int, seed: int, config: EvalConfig,
@@ -267,7 +263,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, pr
     calls) instead of starting ``config.workers`` new ones; the results are the same."""
     from peract_data.tasks import TASKS
     from peract_data.actions import check_rotation_convention
-    from peract_model.checkpoint import check_contract, read_checkpoint_meta, verify_checkpoint
+    from peract_data.dataset import check_contract
+    from peract_model.checkpoint import read_checkpoint_meta, verify_checkpoint
     from peract_model.device import resolve_device
 
     config = config.validated()
@@ -580,7 +577,7 @@ def run_identity(meta: dict) -> dict:
     from peract_model.checkpoint import training_settings
 
     train = dict(meta.get("train_config", {}))
-    settings = {k: v for k, v in training_settings(train).items() if k != "seed"}
+    settings = {k: v for k, v in training_settings(train, meta.get("model_config", {})).items() if k != "seed"}
     config_id = canonical_sha256(settings)[:12] if train else None
     return {"run_id": meta.get("run_id"), "seed": train.get("seed"), "iterations": train.get("iterations"),
             "config_id": config_id}
@@ -602,7 +599,7 @@ def paper_table(results: Sequence[dict], paper: bool = False) -> str:
     configurations of one method are told apart by their steps (or config id). ``paper`` adds the
     paper's 10-demo row and PerAct's distance to it (to the last PerAct configuration's seed mean; the
     last row's when there is no PerAct)."""
-    from peract_model.methods import PAPER_ORDER, method_title
+    from peract_model.registry import PAPER_ORDER, method_title
 
     def run(r):
         return r.get("run") or {}
@@ -641,12 +638,12 @@ def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: 
                         pool: SpawnPool | None = None, overwrite: bool = False) -> dict:
     """Evaluate one checkpoint (usually RUN/best) and write results.json + results.md into ``out``
     (its paths relative to ``out``; its row named ``name``, by default the method's:
-    :func:`peract_model.methods.method_title`); an ``out`` that already holds results is refused
+    peract_model.registry.method_title); an ``out`` that already holds results is refused
     unless ``overwrite``. ``recording``: also log every step (see :func:`evaluate_checkpoint`).
     ``out`` is checked (a folder, not overlapping the checkpoint, writable) before any episode runs."""
     from peract_data.storage import check_writable
     from peract_model.checkpoint import resolve_checkpoint
-    from peract_model.methods import method_title
+    from peract_model.registry import method_title
 
     out = Path(out)
     if out.exists() and not out.is_dir():

@@ -64,7 +64,7 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
     from stages.keyframe import extract_keyframes
     from stages.train import train
     from peract_model.checkpoint import training_settings
-    from peract_model.methods import get_method
+    from peract_model.registry import get_method
     from stages.frames import extract_frames
     from stages.voxelize import voxelize_demos
 
@@ -103,7 +103,8 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
     timed("keyframe", kf_key, keyframe)
 
     train_config = recipe.train.validated()
-    if get_method(train_config.method).data_kind == "voxels":
+    method = get_method(train_config.method)
+    if method.data_kind == "voxels":
         data, data_config, make = vox, recipe.voxelize.validated(), voxelize_demos
         kw = {"progress": progress}
     else:
@@ -123,7 +124,7 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
     if tag:
         run = out / f"run-{train_config.method}"
     # where it runs and what it logs to do not change what is trained: not part of the key
-    train_key = _key(training_settings(asdict(train_config)),
+    train_key = _key(training_settings(asdict(train_config), method.preset(train_config.model).to_dict()),
                      read_manifest(data)["content_id"])
 
     def training():
@@ -173,7 +174,7 @@ def report_text(recipe: Recipe, report: dict) -> str:
     """Table 1's layout (tasks as columns, mean last) with the ablation and the paper's 10-demo row,
     success per variation, the machine and each stage's time."""
     from peract_data.machine import cpu_kind
-    from peract_model.methods import method_title
+    from peract_model.registry import method_title
     from stages.evaluate import results_table, variation_table
 
     test = report["test"]

@@ -1,5 +1,7 @@
 """``train``: fit PerAct on a voxels artifact, or a baseline on a frames artifact (``--method``;
-``peract_model.methods``), in one nanoGPT-style loop.
+``peract_model.registry``), in one nanoGPT-style loop. The method's settings (network, targets,
+optimiser) come with its model preset (``peract_model/<method>/config.py``); this module's
+:class:`TrainConfig` says how the loop runs.
 
 - Task-uniform batches (draw a task, then a sample of it), on-the-fly SE(3) augmentation, LAMB.
 - Every random draw of step ``s`` on rank ``r`` comes from generators seeded with ``(seed, r, s)``
@@ -32,45 +34,37 @@ from pathlib import Path
 
 import numpy as np
 
+import torch
+
+from peract_data.augmentation import AugmentConfig
+from peract_data.dataset import TaskUniformSampler, check_contract
+from peract_data.actions import check_rotation_convention
 from peract_data.errors import ArtifactError, option_int
-from peract_model.checkpoint import RUN_CONFIG, training_settings  # RUN/train_config.json
-LR_SCHEDULES = ("constant", "wsd")
-WSD_DECAY_FRACTION = 0.25
-"""Share of the iterations over which the "wsd" schedule decays linearly to 0."""
-LEGACY_FIELDS = {"preset": "model"}
-"""TrainConfig fields renamed since older checkpoints were written: old name -> new name."""
+from peract_data.storage import (check_no_overlap, check_writable, locked_folder, make_dirs, read_manifest,
+                                 remove_stale, write_error)
+from peract_model.checkpoint import (RUN_CONFIG, load_optimizer_state, load_state, read_checkpoint_meta,
+                                     resolve_checkpoint, save_checkpoint, step_of, training_settings, upgrade_meta)
+from peract_model.device import bf16_native, check_device, resolve_device
+from peract_model.registry import METHODS, get_method
+
 LOGGERS = ("jsonl", "tensorboard")
 TENSORBOARD_DIR = "tensorboard"
-FLOAT_FIELDS = ("lr", "weight_decay", "augment_translation", "augment_yaw_degrees", "trans_label_sigma",
-                "rot_label_sigma")
-
-
-def learning_rate(config: "TrainConfig", step: int) -> float:
-    """The learning rate of 0-based ``step``."""
-    if config.lr_schedule == "wsd":
-        decay_steps = max(1, round(WSD_DECAY_FRACTION * config.iterations))
-        return config.lr * min(1.0, (config.iterations - step) / decay_steps)
-    return config.lr
+FLOAT_FIELDS = ("augment_translation", "augment_yaw_degrees")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Training settings; the defaults are the paper's (the reference code's) where it has one."""
+    """The training loop's settings; the method's own (network, targets, optimiser) come with its model
+    preset. The defaults are the paper's protocol where it has one."""
 
     method: str = "peract"
-    """The agent (``peract_model.methods``): peract (on voxels) or a baseline, image_bc_cnn, image_bc_vit or c2farm_bc (on frames)."""
+    """The agent (``peract_model.registry``): peract (on voxels) or a baseline, image_bc_cnn, image_bc_vit or c2farm_bc (on frames)."""
     model: str = "cpu"
-    """Model preset of the method (``peract_model.presets``); PerAct's voxel size must equal the shards'."""
+    """Model preset of the method (its ``config.py``): network, targets and optimiser; PerAct's voxel size must equal the shards'."""
     iterations: int = 2000
     """Optimiser steps in total (a resumed run continues up to this)."""
     batch_size: int = 4
     """Samples per step and per rank."""
-    lr: float = 5e-4
-    """LAMB learning rate (the reference's)."""
-    lr_schedule: str = "constant"
-    """"constant" (the reference's) or "wsd": constant, then linear to 0 over the last quarter."""
-    weight_decay: float = 1e-6
-    """LAMB weight decay (the reference's)."""
     checkpoint_every: int = 500
     """Steps between checkpoints; the last step is always checkpointed."""
     seed: int = 0
@@ -81,18 +75,12 @@ class TrainConfig:
     """Augmentation: +- metres per axis (paper 0.125)."""
     augment_yaw_degrees: float = 45.0
     """Augmentation: +- degrees of yaw about world z, in 5-degree steps (paper 45; 0 = none)."""
-    trans_label_sigma: float = 0.0
-    """Std in voxels of a Gaussian translation target (0 = the paper's one-hot voxel)."""
-    subvoxel_targets: bool = False
-    """Centre the Gaussian translation target on the continuous position, and decode within the argmax voxel."""
-    rot_label_sigma: float = 0.0
-    """Std in bins of a circular Gaussian rotation target per Euler axis (0 = the paper's one-hot)."""
     no_language: bool = False
     """Train with the language features zeroed (the paper's w/o-language ablation)."""
     bf16: bool | None = None
     """bfloat16 autocast on the training device; unset = where it is native (a CUDA GPU with bf16, a CPU with AVX512-BF16 or AMX; emulated bf16 is slower)."""
     channels_last: bool = True
-    """Feed the voxel grid as channels_last_3d (faster 3D convs on CPU, same results up to rounding)."""
+    """Feed voxel grids as channels_last_3d (faster 3D convs on CPU, same results up to rounding)."""
     threads: int = 0
     """torch threads (0 = torch's default)."""
     device: str = "auto"
@@ -102,9 +90,7 @@ class TrainConfig:
 
     def validated(self) -> "TrainConfig":
         """A copy with ``bf16`` resolved; ArtifactError (one line naming the option) for a bad value.
-        Every number is checked before anything is written (a NaN would train to NaN weights)."""
-        from peract_model.methods import METHODS
-
+        Every number is checked before anything is written."""
         if self.method not in METHODS:
             raise ArtifactError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
         for name in ("iterations", "batch_size", "checkpoint_every"):
@@ -115,52 +101,41 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ArtifactError(f"--{name.replace('_', '-')} must be a finite number, got {value!r}")
-        if self.weight_decay < 0:
-            raise ArtifactError(f"--weight-decay must be >= 0, got {self.weight_decay}")
         if self.augment_yaw_degrees > 180:
             raise ArtifactError(f"--augment-yaw-degrees must be <= 180 (a full turn either way), got {self.augment_yaw_degrees}")
-        if self.lr <= 0:
-            raise ArtifactError(f"--lr must be > 0, got {self.lr}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ArtifactError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {self.lr_schedule!r}")
-        if self.trans_label_sigma < 0 or self.rot_label_sigma < 0:
-            raise ArtifactError(f"--trans-label-sigma and --rot-label-sigma must be >= 0, got "
-                                f"{self.trans_label_sigma} and {self.rot_label_sigma}")
-        if self.subvoxel_targets and self.trans_label_sigma <= 0:
-            raise ArtifactError("--subvoxel-targets needs Gaussian translation targets; add --trans-label-sigma 1")
         if self.augment_translation < 0 or self.augment_yaw_degrees < 0:
             raise ArtifactError(f"--augment-translation and --augment-yaw-degrees must be >= 0, got "
                                 f"{self.augment_translation} and {self.augment_yaw_degrees}")
         if self.log not in LOGGERS:
             raise ArtifactError(f"--log must be one of {', '.join(LOGGERS)}, got {self.log!r}")
-        from peract_model.device import bf16_native, check_device, resolve_device
-
         config = dataclasses.replace(self, device=check_device(self.device))
         if config.bf16 is None:
             config = dataclasses.replace(config, bf16=bf16_native(resolve_device(config.device)))
         return config
 
 
-def cpu_has_native_bf16() -> bool:
-    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX tiles); elsewhere torch
-    emulates it, slower than fp32."""
-    from peract_model.device import bf16_native
-
-    return bf16_native("cpu")
+def with_method_overrides(cfg, overrides: dict | None):
+    """A method config with command-line ``overrides`` of its training groups ({"optimizer": {...},
+    "targets": {...}}) applied and validated; ArtifactError where the method has no such group."""
+    for group, values in (overrides or {}).items():
+        if not values:
+            continue
+        if not hasattr(cfg, group):
+            raise ArtifactError(f"--{next(iter(values)).replace('_', '-')}: {type(cfg).__name__} has no {group} "
+                                "(the method regresses its action); drop the option")
+        cfg = cfg.replace(**{group: dataclasses.replace(getattr(cfg, group), **values)})
+    return cfg
 
 
 def run_train_config(run: str | os.PathLike) -> TrainConfig:
     """The settings a run was trained with (``RUN/train_config.json``, else its last checkpoint's),
-    renamed fields mapped and fields added since then at their defaults: what ``--resume`` starts from."""
-    from peract_model.checkpoint import read_checkpoint_meta
-
+    in today's layout, fields added since then at their defaults: what ``--resume`` starts from."""
     path = Path(run) / RUN_CONFIG
     if path.is_file():
-        saved = json.loads(path.read_text())["train_config"]
+        saved = upgrade_meta(json.loads(path.read_text()))["train_config"]
     else:
         saved = read_checkpoint_meta(run)["train_config"]   # ArtifactError when there is no run
     known = {f.name for f in dataclasses.fields(TrainConfig)}
-    saved = {LEGACY_FIELDS.get(k, k): v for k, v in saved.items()}
     return TrainConfig(**{k: v for k, v in saved.items() if k in known})
 
 
@@ -179,16 +154,13 @@ def _dist_env() -> tuple[int, int]:
 
 
 def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainConfig = TrainConfig(), *,
-          resume: bool = False, overwrite: bool = False, new_data: bool = False, progress: bool = True) -> dict:
+          method_overrides: dict | None = None, resume: bool = False, overwrite: bool = False,
+          new_data: bool = False, progress: bool = True) -> dict:
     """Train ``config.method`` on ``shards_path`` (a voxels artifact for PerAct, a frames artifact
     for the baselines) into ``run``; returns the final metrics row. The run folder is locked while
-    training. ``resume``: continue from ``RUN/checkpoints/last`` (with ``overwrite``: discarding the
-    run's later checkpoints); ``new_data``: allow resuming on data other than the run's (same data contract)."""
-    from peract_data.actions import check_rotation_convention
-    from peract_data.storage import check_no_overlap, check_writable, locked_folder, make_dirs, read_manifest, write_error
-    from peract_model.device import resolve_device
-    from peract_model.methods import get_method
-
+    training. ``method_overrides``: see :func:`with_method_overrides`. ``resume``: continue from
+    ``RUN/checkpoints/last`` (with ``overwrite``: discarding the run's later checkpoints);
+    ``new_data``: allow resuming on data other than the run's (same data contract)."""
     config = config.validated()
     method = get_method(config.method)
     method.preset(config.model)
@@ -207,16 +179,14 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
     contract = method.contract(shards)
     check_rotation_convention(contract["rotation_convention"], f"{kind} {shards_path}",
                               f"rerun peract {method.data_stage} on its demos")
-    model_cfg = method.model_config(config.model, contract)
+    model_cfg = with_method_overrides(method.model_config(config.model, contract), method_overrides)
     if kind == "voxels":
         check_batch_memory(config.batch_size, contract["voxel_size"])
-    args = (method, shards_path, shards, contract, model_cfg, run, config, resume, overwrite, new_data, progress,
-            device, summary_writer)
+    args = (method, shards_path, shards, contract, model_cfg, method_overrides, run, config,
+            _Mode(resume, overwrite, new_data, progress), device, summary_writer)
     if rank != 0:
         return _train(*args)
     if resume:
-        from peract_model.checkpoint import resolve_checkpoint
-
         resolve_checkpoint(run)  # a missing run is refused before anything is written
     elif run.exists() and not run.is_dir():
         raise ArtifactError(f"--out {run} is a file; choose a folder for the run")
@@ -236,6 +206,24 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
         raise
 
 
+@dataclass(frozen=True)
+class _Mode:
+    resume: bool
+    overwrite: bool
+    new_data: bool
+    progress: bool
+
+
+@dataclass(frozen=True)
+class _Start:
+    """Where a run starts: its first step, id, data lineage, network and the checkpoint it resumes."""
+    step: int
+    run_id: str
+    lineage: list
+    model_cfg: object
+    checkpoint: Path | None
+
+
 def check_batch_memory(batch_size: int, voxel_size: int) -> None:
     """Refuse a batch whose dense voxel grids alone (10 float32 channels of V^3) exceed this
     machine's memory: it would only hang in allocation."""
@@ -247,6 +235,72 @@ def check_batch_memory(batch_size: int, voxel_size: int) -> None:
     if need > have:
         raise ArtifactError(f"--batch-size {batch_size} needs {need / 2**30:.1f} GiB for the {voxel_size}^3 voxel grids "
                             f"alone, more than this machine's {have / 2**30:.1f} GiB; use a smaller --batch-size")
+
+
+def _plan_start(method, shards_path, shards, contract: dict, model_cfg, overrides, run: Path, config: TrainConfig,
+                mode: _Mode, rank: int) -> _Start:
+    """A new run, or where ``--resume`` continues (checked against the saved settings, data and
+    later checkpoints); rank 0 clears what the new start replaces."""
+    ckpt_dir = run / "checkpoints"
+    if rank == 0:
+        remove_stale(ckpt_dir, r"\.(?:step-\d+|last)\.tmp-(?P<pid>\d+)")
+        remove_stale(run, r"\.best\.tmp-(?P<pid>\d+)")
+    if not mode.resume:
+        if rank == 0:
+            _clear_for_new_run(run, ckpt_dir, mode.overwrite)
+        return _Start(0, secrets.token_hex(8), [{"shards": shards.content_id, "from_step": 0}], model_cfg, None)
+    last = resolve_checkpoint(run)
+    meta = read_checkpoint_meta(last)
+    check_contract(meta["data_contract"], contract, f"{method.data_kind} {shards_path}")
+    # the run keeps the network it was started with, even if its preset has changed since
+    model_cfg = with_method_overrides(method.config_from_dict(meta["model_config"]), overrides)
+    _check_same_settings(meta, config, model_cfg)
+    start_step = int(meta["step"])
+    trained_on = meta.get("shards", {}).get("content_id")
+    lineage = meta.get("data_lineage") or [{"shards": trained_on, "from_step": 0}]
+    if trained_on != shards.content_id:
+        if not mode.new_data:
+            raise ArtifactError(f"--resume on other voxels: the run trained on shards {trained_on}, {shards_path} "
+                                f"is {shards.content_id}; resume with the run's voxels, or pass --new-data to "
+                                "continue on these (e.g. fine-tuning; the run records it)")
+        lineage = [*lineage, {"shards": shards.content_id, "from_step": start_step}]
+    later = sorted(p for p in ckpt_dir.glob("step-*") if (step_of(p) or 0) > start_step)
+    if later and not mode.overwrite:
+        raise ArtifactError(f"{ckpt_dir / 'last'} is step {start_step} but the run holds later checkpoints "
+                            f"({', '.join(p.name for p in later)}) that resuming would replace; pass --overwrite "
+                            "to discard them, or point last at the newest")
+    if mode.overwrite and not later:
+        raise ArtifactError(f"--overwrite with --resume discards checkpoints after the resumed one, and {run} has "
+                            f"none after step {start_step}; drop --overwrite (or --resume, to start over)")
+    if rank == 0:
+        _discard_after(run, start_step, later)
+        _truncate_metrics(run / "metrics.jsonl", start_step)
+    return _Start(start_step, meta.get("run_id") or secrets.token_hex(8), lineage, model_cfg, last)
+
+
+def _check_same_settings(meta: dict, config: TrainConfig, model_cfg) -> None:
+    """Refuse a resume that would compute something else than the run did (fields added since the
+    checkpoint was written count as their defaults); a constant lr may run longer."""
+    saved_train = {**asdict(TrainConfig()), **meta["train_config"]}
+    free = ("iterations",) if model_cfg.optimizer.lr_schedule == "constant" else ()
+    saved = {k: v for k, v in training_settings(saved_train, meta["model_config"]).items() if k not in free}
+    now = {k: v for k, v in training_settings(asdict(config), model_cfg.to_dict()).items() if k not in free}
+    if saved != now:
+        diff = sorted(k for k in now if saved.get(k) != now[k])
+        raise ArtifactError(f"--resume with a different config ({', '.join(diff)}); use the original options")
+
+
+def _clear_for_new_run(run: Path, ckpt_dir: Path, overwrite: bool) -> None:
+    if ckpt_dir.exists() and any(ckpt_dir.iterdir()) and not overwrite:
+        raise ArtifactError(f"{run} already holds checkpoints; pass --resume to continue or --overwrite to start over")
+    if overwrite and run.exists():
+        # what the old run made, its validation results and best link included (they would be taken for this run's)
+        for name in ("checkpoints", "metrics.jsonl", "loss.png", TENSORBOARD_DIR, "eval", "best"):
+            p = run / name
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            elif p.exists() or p.is_symlink():
+                p.unlink()
 
 
 def _discard_after(run: Path, step: int, later: list[Path]) -> None:
@@ -279,95 +333,28 @@ def _truncate_metrics(path: Path, step: int) -> None:
     os.replace(tmp, path)
 
 
-def _train(method, shards_path, shards, contract: dict, model_cfg, run: Path, config: TrainConfig, resume: bool,
-           overwrite: bool, new_data: bool, progress: bool, device, summary_writer) -> dict:
-    """The training loop of :func:`train` (rank 0: with the run folder locked); ``method``:
-    :func:`peract_model.methods.get_method` of ``config.method``."""
-    import torch
-    from pytorch_optimizer import Lamb
-
-    from peract_data.storage import remove_stale
-    from peract_model.checkpoint import (check_contract, load_optimizer_state, load_state, read_checkpoint_meta,
-                                         resolve_checkpoint, save_checkpoint, step_of)
-
-    from peract_data.augmentation import AugmentConfig
-    from peract_data.dataset import TaskUniformSampler
-
+def _train(method, shards_path, shards, contract: dict, model_cfg, overrides, run: Path, config: TrainConfig,
+           mode: _Mode, device, summary_writer) -> dict:
+    """The training loop of :func:`train` (rank 0: with the run folder locked)."""
     rank, world = _dist_env()
-    ckpt_dir = run / "checkpoints"
-    start_step = 0
-    run_id = secrets.token_hex(8)
-    lineage = [{"shards": shards.content_id, "from_step": 0}]
-    if rank == 0:
-        remove_stale(ckpt_dir, r"\.(?:step-\d+|last)\.tmp-(?P<pid>\d+)")
-        remove_stale(run, r"\.best\.tmp-(?P<pid>\d+)")
-    if resume:
-        last = resolve_checkpoint(run)
-        meta = read_checkpoint_meta(last)
-        check_contract(meta["data_contract"], contract, f"{method.data_kind} {shards_path}")
-        # fields added since the checkpoint was written count as their defaults
-        saved = {LEGACY_FIELDS.get(k, k): v for k, v in meta["train_config"].items()}
-        saved = {**asdict(TrainConfig()), **saved}
-        # a constant lr can run longer on resume; a wsd schedule is tied to its length
-        free = ("iterations",) if config.lr_schedule == "constant" else ()
-        saved = {k: v for k, v in training_settings(saved).items() if k not in free}
-        now = {k: v for k, v in training_settings(asdict(config)).items() if k not in free}
-        if saved != now:
-            diff = sorted(k for k in now if saved.get(k) != now[k])
-            raise ArtifactError(f"--resume with a different config ({', '.join(diff)}); use the original options")
-        start_step = int(meta["step"])
-        trained_on = meta.get("shards", {}).get("content_id")
-        lineage = meta.get("data_lineage") or [{"shards": trained_on, "from_step": 0}]
-        if trained_on != shards.content_id:
-            if not new_data:
-                raise ArtifactError(f"--resume on other voxels: the run trained on shards {trained_on}, {shards_path} "
-                                    f"is {shards.content_id}; resume with the run's voxels, or pass --new-data to "
-                                    "continue on these (e.g. fine-tuning; the run records it)")
-            lineage = [*lineage, {"shards": shards.content_id, "from_step": start_step}]
-        later = sorted(p for p in ckpt_dir.glob("step-*") if (step_of(p) or 0) > start_step)
-        if later and not overwrite:
-            raise ArtifactError(f"{ckpt_dir / 'last'} is step {start_step} but the run holds later checkpoints "
-                                f"({', '.join(p.name for p in later)}) that resuming would replace; pass --overwrite "
-                                "to discard them, or point last at the newest")
-        if overwrite and not later:
-            raise ArtifactError(f"--overwrite with --resume discards checkpoints after the resumed one, and {run} has "
-                                f"none after step {start_step}; drop --overwrite (or --resume, to start over)")
-        run_id = meta.get("run_id") or run_id
-        # the run keeps the network it was started with, even if its preset has changed since
-        model_cfg = method.config_from_dict(meta["model_config"])
-        if rank == 0:
-            _discard_after(run, start_step, later)
-            _truncate_metrics(run / "metrics.jsonl", start_step)
-    elif rank == 0:
-        if ckpt_dir.exists() and any(ckpt_dir.iterdir()) and not overwrite:
-            raise ArtifactError(f"{run} already holds checkpoints; pass --resume to continue or --overwrite to start over")
-        if overwrite and run.exists():
-            # what the old run made, its validation results and best link included (they would
-            # be taken for this run's)
-            for name in ("checkpoints", "metrics.jsonl", "loss.png", TENSORBOARD_DIR, "eval", "best"):
-                p = run / name
-                if p.is_dir() and not p.is_symlink():
-                    shutil.rmtree(p)
-                elif p.exists() or p.is_symlink():
-                    p.unlink()
-
+    start = _plan_start(method, shards_path, shards, contract, model_cfg, overrides, run, config, mode, rank)
+    model_cfg = start.model_cfg
     if config.threads:
         torch.set_num_threads(config.threads)
     ddp = world > 1
     if ddp:
-        import torch.distributed as dist
+        import torch.distributed as dist  # only for torchrun
 
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-
     torch.manual_seed(config.seed)
     model = method.build(model_cfg).to(device)
-    optimizer = Lamb(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    if resume:
-        load_state(model, last, device)
-        optimizer.load_state_dict(load_optimizer_state(last))
+    optimizer = model_cfg.optimizer.build(model.parameters())
+    if start.checkpoint is not None:
+        load_state(model, start.checkpoint, device)
+        optimizer.load_state_dict(load_optimizer_state(start.checkpoint))
     net = model
     if ddp:
-        from torch.nn.parallel import DistributedDataParallel
+        from torch.nn.parallel import DistributedDataParallel  # only for torchrun
 
         net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     sampler = TaskUniformSampler(shards.task_ids, config.batch_size, seed=config.seed)
@@ -375,89 +362,116 @@ def _train(method, shards_path, shards, contract: dict, model_cfg, run: Path, co
                             yaw_degrees=config.augment_yaw_degrees) if config.augment else None
     meta_base = {"model_config": model_cfg.to_dict(), "data_contract": contract, "train_config": asdict(config),
                  "shards": {"path": str(shards_path), "content_id": shards.content_id}, "world_size": world,
-                 "run_id": run_id, "data_lineage": lineage}
+                 "run_id": start.run_id, "data_lineage": start.lineage}
+    log = _RunLog(run, config, method.name, start.step, summary_writer, mode.progress) if rank == 0 else None
     if rank == 0:
         (run / RUN_CONFIG).write_text(json.dumps(meta_base, indent=2, sort_keys=True))
 
     def autocast():
         return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bool(config.bf16))
 
-    metrics_file = open(run / "metrics.jsonl", "a") if rank == 0 else None
-    tb = None
-    if summary_writer is not None and rank == 0:
-        # purge_step: a resumed run's events replace those a crash left after its checkpoint
-        tb = summary_writer(str(run / TENSORBOARD_DIR), purge_step=start_step + 1 if start_step else None)
-    plotted = False
-    bar = None
-    if progress and rank == 0:
-        from tqdm import tqdm
-
-        bar = tqdm(total=config.iterations, initial=start_step, desc=f"train {method.name}", unit="step")
     row: dict = {}
-    saved_step = start_step if resume else None
+    saved_step = start.step if mode.resume else None
     model.train()
     try:
-        for step in range(start_step, config.iterations):
+        for step in range(start.step, config.iterations):
             t0 = time.perf_counter()
             idx = sampler.draw(np.random.default_rng(_step_seed(config.seed, rank, step, 0)))
             batch = method.batch(shards, idx, model_cfg, augment,
                                  np.random.default_rng(_step_seed(config.seed, rank, step, 1)))
             if config.no_language:
-                lang, mask = torch.zeros_like(batch["lang_tokens"]), torch.zeros_like(batch["lang_mask"])
-                mask[:, 0] = True  # one neutral token so attention has something to attend to
-                batch["lang_tokens"], batch["lang_mask"] = lang, mask
+                _zero_language(batch)
             t1 = time.perf_counter()
             torch.manual_seed(_step_seed(config.seed, rank, step, 2))
-            lr = learning_rate(config, step)
+            lr = model_cfg.optimizer.learning_rate(step, config.iterations)
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            losses = method.losses(net, batch, config, device, autocast)
+            losses = method.losses(net, batch, model_cfg, device, autocast, config.channels_last)
             loss = losses["loss"]
             if not torch.isfinite(loss):
                 raise ArtifactError(f"loss became {loss.item()} at step {step}; training stopped, "
-                                    + _last_good(ckpt_dir, saved_step))
+                                    + _last_good(run / "checkpoints", saved_step))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             t2 = time.perf_counter()
             row = {"step": step + 1, **{k: float(v.detach()) for k, v in losses.items()}, "lr": lr,
                    "step_time": t2 - t1, "data_time": t1 - t0}
-            if rank == 0:
-                metrics_file.write(json.dumps(row) + "\n")
-                metrics_file.flush()
-                if tb is not None:
-                    _log_tensorboard(tb, row)
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{row['loss']:.3f}")
+            if log is not None:
+                log.write(row)
                 done = step + 1
                 if done % config.checkpoint_every == 0 or done == config.iterations:
-                    if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
-                        raise ArtifactError(f"the weights became non-finite at step {done}; training stopped, "
-                                            + _last_good(ckpt_dir, saved_step))
-                    save_checkpoint(run, done, model, optimizer, {**meta_base, "metrics": row})
-                    plot_loss_curve(run / "metrics.jsonl", run / "loss.png")   # the picture follows the run
-                    plotted = True
-                    if tb is not None:
-                        tb.flush()
+                    _save(run, done, model, optimizer, {**meta_base, "metrics": row}, saved_step)
+                    log.checkpointed()
                     saved_step = done
         if ddp and row:
             row["replica_max_diff"] = _replica_max_diff(model)
             row["last_indices"] = [int(i) for i in idx]
     finally:
-        if bar is not None:
-            bar.close()
-        if metrics_file is not None:
-            metrics_file.close()
-        if tb is not None:
-            tb.close()
+        if log is not None:
+            log.close()
         if ddp:
-            import torch.distributed as dist
+            import torch.distributed as dist  # only for torchrun
 
             dist.destroy_process_group()
-    if rank == 0 and not plotted:
+    if log is not None and not log.plotted:
         plot_loss_curve(run / "metrics.jsonl", run / "loss.png")
     return row
+
+
+def _zero_language(batch: dict) -> None:
+    """The w/o-language ablation: zero features and one neutral token, so attention has something to attend to."""
+    lang, mask = torch.zeros_like(batch["lang_tokens"]), torch.zeros_like(batch["lang_mask"])
+    mask[:, 0] = True
+    batch["lang_tokens"], batch["lang_mask"] = lang, mask
+
+
+def _save(run: Path, step: int, model, optimizer, meta: dict, saved_step: int | None) -> None:
+    """A checkpoint of ``step``; non-finite weights are never checkpointed."""
+    if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
+        raise ArtifactError(f"the weights became non-finite at step {step}; training stopped, "
+                            + _last_good(run / "checkpoints", saved_step))
+    save_checkpoint(run, step, model, optimizer, meta)
+
+
+class _RunLog:
+    """Rank 0's outputs of a run while it trains: metrics.jsonl, TensorBoard events, the progress
+    bar, and the loss picture redrawn at every checkpoint."""
+
+    def __init__(self, run: Path, config: TrainConfig, name: str, start_step: int, summary_writer, progress: bool):
+        self.run = run
+        self.metrics = open(run / "metrics.jsonl", "a")
+        # purge_step: a resumed run's events replace those a crash left after its checkpoint
+        self.tb = None if summary_writer is None else summary_writer(
+            str(run / TENSORBOARD_DIR), purge_step=start_step + 1 if start_step else None)
+        self.bar = None
+        if progress:
+            from tqdm import tqdm  # the progress bar only
+
+            self.bar = tqdm(total=config.iterations, initial=start_step, desc=f"train {name}", unit="step")
+        self.plotted = False
+
+    def write(self, row: dict) -> None:
+        self.metrics.write(json.dumps(row) + "\n")
+        self.metrics.flush()
+        if self.tb is not None:
+            _log_tensorboard(self.tb, row)
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(loss=f"{row['loss']:.3f}")
+
+    def checkpointed(self) -> None:
+        plot_loss_curve(self.run / "metrics.jsonl", self.run / "loss.png")   # the picture follows the run
+        self.plotted = True
+        if self.tb is not None:
+            self.tb.flush()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        self.metrics.close()
+        if self.tb is not None:
+            self.tb.close()
 
 
 def _tensorboard_writer_class():
@@ -491,8 +505,7 @@ def _last_good(ckpt_dir: Path, step: int | None) -> str:
 
 def _replica_max_diff(model) -> float:
     """Largest difference of any parameter between DDP replicas (0.0 when they agree)."""
-    import torch
-    import torch.distributed as dist
+    import torch.distributed as dist  # only for torchrun
 
     flat = torch.cat([p.detach().reshape(-1).float().cpu() for p in model.parameters()])
     gathered = [torch.empty_like(flat) for _ in range(dist.get_world_size())]
@@ -571,5 +584,5 @@ def plot_loss_curve(metrics_path: Path, png: Path) -> None:
     os.replace(tmp, png)
 
 
-__all__ = ["TrainConfig", "train", "learning_rate", "LR_SCHEDULES", "LOGGERS", "read_metrics", "cpu_has_native_bf16",
-           "run_train_config", "run_shards", "loss_figure", "plot_loss_curve"]
+__all__ = ["TrainConfig", "train", "with_method_overrides", "LOGGERS", "read_metrics", "run_train_config", "run_shards",
+           "loss_figure", "plot_loss_curve"]

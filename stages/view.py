@@ -310,13 +310,14 @@ def load_checkpoint_for(checkpoint: str | os.PathLike, shards, what: str):
     """(PerActPolicy, checkpoint meta) of ``checkpoint``, after checking that its data contract
     matches the voxels artifact ``shards`` (a ``VoxelShards``): voxel size, scene bounds, language
     encoder, … (``check_contract``; one-line ArtifactError naming every mismatching field)."""
-    from peract_model.checkpoint import check_contract, data_contract, read_checkpoint_meta, resolve_checkpoint  # noqa: PLC0415
-    from peract_model.policy import PerActPolicy  # noqa: PLC0415
+    from peract_data.dataset import check_contract, voxels_contract  # noqa: PLC0415
+    from peract_model.checkpoint import read_checkpoint_meta, resolve_checkpoint  # noqa: PLC0415
+    from peract_model.registry import load_policy  # noqa: PLC0415
 
     ckpt = resolve_checkpoint(checkpoint)
     meta = read_checkpoint_meta(ckpt)
-    check_contract(meta["data_contract"], data_contract(shards), what)
-    policy = PerActPolicy.from_checkpoint(ckpt)
+    check_contract(meta["data_contract"], voxels_contract(shards), what)
+    policy = load_policy(ckpt, method="peract")
     return policy, {**policy.meta, "path": str(ckpt)}
 
 
@@ -490,8 +491,8 @@ def view_demo_prediction(demos: str | os.PathLike, checkpoint: str | os.PathLike
     from peract_data.sim.cameras import CameraImage  # noqa: PLC0415
     import torch  # noqa: PLC0415
 
-    from peract_model.checkpoint import check_contract  # noqa: PLC0415
-    from peract_model.policy import PerActPolicy  # noqa: PLC0415
+    from peract_data.dataset import check_contract  # noqa: PLC0415
+    from peract_model.registry import load_policy  # noqa: PLC0415
 
     config = config.validated()
     reader = DemoReader(demos)
@@ -502,7 +503,7 @@ def view_demo_prediction(demos: str | os.PathLike, checkpoint: str | os.PathLike
         raise ArtifactError(f"frame {frame} out of range: episode {episode} has {n} frames (0 … {n - 1}); fix --frame")
     top_k = _check_top_k(top_k)
     torch.set_num_threads(1)  # as evaluation acts
-    policy = PerActPolicy.from_checkpoint(checkpoint)
+    policy = load_policy(checkpoint, method="peract")
     check_contract(policy.contract, {"cameras": list(reader.cameras), "image_size": int(reader.image_size),
                                      "tasks": [meta["task"]]}, f"demos {demos}")
     if save is None and not spawn and not connect:

@@ -11,7 +11,7 @@ from safetensors.torch import load_file
 
 from peract_cli.main import cli
 from peract_data.errors import ArtifactError
-from peract_model.policy import PerActPolicy
+from peract_model.registry import load_policy
 from stages.evaluate import EvalConfig, evaluate_checkpoint, evaluate_test_split, paper_table
 from stages.frames import FramesConfig, extract_frames
 from stages.train import TrainConfig, read_metrics, train
@@ -38,15 +38,18 @@ def _digest(ckpt):
 
 def _config(method, iterations):
     return TrainConfig(method=method, model="smoke", iterations=iterations, batch_size=2, checkpoint_every=2,
-                       bf16=False, lr=1e-3)
+                       bf16=False)
+
+
+LR = {"optimizer": {"lr": 1e-3}}
 
 
 @pytest.mark.parametrize("method", BASELINES)
 def test_baseline_trains_resumes_bit_for_bit_and_is_evaluated(frames, tmp_path, method):
     torch.set_num_threads(1)
-    train(frames, tmp_path / "straight", _config(method, 4), progress=False)
-    train(frames, tmp_path / "resumed", _config(method, 2), progress=False)
-    train(frames, tmp_path / "resumed", _config(method, 4), resume=True, progress=False)
+    train(frames, tmp_path / "straight", _config(method, 4), method_overrides=LR, progress=False)
+    train(frames, tmp_path / "resumed", _config(method, 2), method_overrides=LR, progress=False)
+    train(frames, tmp_path / "resumed", _config(method, 4), method_overrides=LR, resume=True, progress=False)
     a, b = (tmp_path / name / "checkpoints/step-0000004" for name in ("straight", "resumed"))
     assert _digest(a) == _digest(b)
     la = [r["loss"] for r in read_metrics(tmp_path / "straight/metrics.jsonl")]
@@ -57,8 +60,8 @@ def test_baseline_trains_resumes_bit_for_bit_and_is_evaluated(frames, tmp_path, 
 
     with pytest.raises(ArtifactError, match="--record logs PerAct's"):
         evaluate_checkpoint(a, EvalConfig(split="test", episodes=1), recording=object())
-    with pytest.raises(ArtifactError, match="not PerAct's"):
-        PerActPolicy.from_checkpoint(a)
+    with pytest.raises(ArtifactError, match="not a peract one"):
+        load_policy(a, method="peract")
     res = evaluate_test_split(a, EvalConfig(split="test", episodes=1, episode_length=2), tmp_path / "eval")
     assert res["method"] == method and res["per_task"][TASK]["episodes"] == 1
     episode = res["per_episode"][0]
@@ -102,7 +105,7 @@ def test_wrong_inputs_are_refused_with_the_fix(frames, small_demos, small_keyfra
 
 def test_image_bc_targets_decode_back_to_the_pose():
     from peract_data.sim.world import SCENE_BOUNDS
-    from peract_model.baselines.image_bc import action_targets, decode_action
+    from peract_model.image_bc.modeling import action_targets, decode_action
 
     # a top-down grasp with w slightly negative, one with w slightly positive: one target quaternion
     poses = torch.tensor([[0.4, 0.1, 0.2, 0.98, 0.2, 0.0, -1e-7], [0.3, -0.2, 0.5, -0.98, -0.2, 0.0, 1e-7]],
@@ -119,7 +122,7 @@ def test_image_bc_targets_decode_back_to_the_pose():
 def test_c2farm_levels_zoom_in_on_the_target(frames):
     from peract_data.frames import FrameSamples
     from peract_data.voxels import voxel_center
-    from peract_model.methods import get_method
+    from peract_model.registry import get_method
 
     m = get_method("c2farm_bc")
     fs = FrameSamples(frames)

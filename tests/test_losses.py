@@ -4,8 +4,10 @@ import math
 import pytest
 import torch
 
-from peract_model import (MODEL_PRESETS, LossWeights, PerceiverActor, flat_voxel_index, peract_loss,
-                          uniform_loss_value, unflatten_voxel_index)
+from peract_model.losses import (LossWeights, flat_voxel_index, peract_loss, uniform_loss_value,
+                                 unflatten_voxel_index)
+from peract_model.peract.config import PRESETS as MODEL_PRESETS
+from peract_model.peract.modeling import PerceiverActor
 from peract_model.losses import soft_rotation_loss, soft_translation_loss
 
 torch.set_num_threads(1)
@@ -220,7 +222,7 @@ def test_subvoxel_translation_loss_centres_the_gaussian_on_the_point():
 
 @pytest.mark.parametrize("sigma", [0.7, 1.0, 1.5])
 def test_subvoxel_refine_reads_the_point_back_from_its_target(sigma):
-    from peract_model.policy import subvoxel_refine
+    from peract_model.losses import subvoxel_refine
 
     n = 16
     g = torch.Generator().manual_seed(int(sigma * 10))

@@ -5,8 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from peract_model import (MODEL_PRESETS, Extensions, PerActPolicy, PerceiverActor, PerceiverConfig,
-                          count_parameters, estimate_macs, get_preset, peract_loss)
+from peract_model.losses import peract_loss
+from peract_model.peract.config import PRESETS as MODEL_PRESETS, Extensions, PerceiverConfig
+from peract_model.peract.cost import count_parameters, estimate_macs
+from peract_model.peract.modeling import PerActPolicy, PerceiverActor
 
 torch.set_num_threads(1)
 
@@ -178,7 +180,7 @@ def test_single_output_conv_gradients_are_exact_in_float64():
 
 
 def test_spatial_softmax_keypoints_find_the_peak():
-    from peract_model.perceiver import grid_coordinates, spatial_softmax_keypoints
+    from peract_model.layers import grid_coordinates, spatial_softmax_keypoints
 
     n = 9
     coords = grid_coordinates(n)
@@ -247,13 +249,18 @@ def test_validate_rejects_bad_configs():
 
 
 def test_config_roundtrip_and_presets():
-    cfg = get_preset("cpu", num_layers=3)
-    assert cfg.num_layers == 3 and get_preset("cpu").num_layers == 2
+    cfg = MODEL_PRESETS["cpu"].replace(num_layers=3)
+    assert cfg.num_layers == 3 and MODEL_PRESETS["cpu"].num_layers == 2
     assert PerceiverConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match="unknown"):
         PerceiverConfig.from_dict({**cfg.to_dict(), "bogus": 1})
-    with pytest.raises(KeyError, match="known"):
-        get_preset("nope")
+    with pytest.raises(ValueError, match="unknown"):
+        PerceiverConfig.from_dict({**cfg.to_dict(), "optimizer": {"learning_rate": 1}})
+    from peract_model.registry import get_method
+    from peract_data.errors import ArtifactError
+
+    with pytest.raises(ArtifactError, match="known"):
+        get_method("peract").preset("nope")
 
 
 def test_presets_are_the_paper_plus_named_deviations():
@@ -265,18 +272,27 @@ def test_presets_are_the_paper_plus_named_deviations():
     assert paper_cpu.extensions == Extensions() and paper_cpu.dropout == paper.dropout
     scale = ("voxel_size", "patch_size", "voxel_channels", "num_latents", "latent_dim", "num_layers", "head_dim")
     assert all(getattr(paper_cpu, f) == getattr(cpu, f) for f in scale)
-    assert cpu == paper_cpu.replace(dropout=0.0, trans_kernel=3, extensions=cpu.extensions)
+    assert paper_cpu.targets == paper.targets and paper_cpu.optimizer == paper.optimizer   # the paper's training
+    assert cpu == paper_cpu.replace(dropout=0.0, trans_kernel=3, extensions=cpu.extensions, targets=cpu.targets,
+                                    optimizer=cpu.optimizer)
 
 
 def test_checkpoints_of_the_flat_config_layout_still_load():
-    """A model_config written before the extensions were grouped reads as the same network."""
+    """A model_config written before the extensions were grouped (and before the targets and the
+    optimiser moved into it) reads through the one converter as the same config."""
+    from peract_data.errors import ArtifactError
+    from peract_model.checkpoint import upgrade_meta
+
     cpu = MODEL_PRESETS["cpu"]
-    flat = {k: v for k, v in cpu.to_dict().items() if k not in ("extensions", "episode_length")}
+    flat = {k: v for k, v in cpu.to_dict().items() if k not in ("extensions", "episode_length", "targets", "optimizer")}
     flat.update(time_steps=cpu.episode_length, subvoxel_sigma=1.0, head_pool="patch-keypoints",
                 **{k: v for k, v in cpu.to_dict()["extensions"].items() if k != "patch_keypoints"})
-    assert PerceiverConfig.from_dict(flat) == cpu
-    with pytest.raises(ValueError, match="head_pool 'keypoints' was removed"):
-        PerceiverConfig.from_dict({**flat, "head_pool": "keypoints"})
+    train = {"preset": "cpu", **cpu.to_dict()["targets"], **cpu.to_dict()["optimizer"]}
+    meta = upgrade_meta({"model_config": flat, "train_config": train})
+    assert PerceiverConfig.from_dict(meta["model_config"]) == cpu
+    assert meta["train_config"] == {"model": "cpu", "method": "peract"}
+    with pytest.raises(ArtifactError, match="head_pool 'keypoints' was removed"):
+        upgrade_meta({"model_config": {**flat, "head_pool": "keypoints"}, "train_config": train})
 
 
 def test_paper_parameter_count_on_meta():
@@ -436,7 +452,7 @@ def test_lang_film_conditions_the_voxel_encoding_on_the_valid_goal_tokens():
 
 
 def test_film_and_masked_mean():
-    from peract_model.perceiver import film, masked_mean
+    from peract_model.layers import film, masked_mean
 
     x = torch.randn(2, 3, 4, 4, 4)
     ss = torch.randn(2, 6)
@@ -491,7 +507,7 @@ def test_action_index_conditioning_reaches_the_translation(path):
 
 
 def test_action_index_one_hot_inverts_the_proprio_time():
-    from peract_model.perceiver import action_index_one_hot
+    from peract_model.layers import action_index_one_hot
     from peract_data.observation import proprio_vector
 
     steps = [0, 1, 2, 12, 24, 30]                                            # 30: past the budget, clipped

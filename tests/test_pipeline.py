@@ -10,7 +10,7 @@ from click.testing import CliRunner
 from safetensors.torch import load_file
 
 from peract_cli.main import cli
-from peract_model.presets import MODEL_PRESETS
+from peract_model.peract.config import PRESETS as MODEL_PRESETS
 from stages.recipes import load_recipe, recipe_names
 
 STAGES = Path(__file__).resolve().parents[1] / "stages"
@@ -43,7 +43,9 @@ def test_every_shipped_recipe_loads_and_names_known_parts():
         assert (r.voxelize.voxel_size, r.voxelize.patch_size) == (model.voxel_size, model.patch_size), name
         assert len(r.description.split(". ")) <= 2, f"{name}: the description is at most two sentences"
     paper = load_recipe("paper").train
-    assert (paper.lr, paper.lr_schedule, paper.augment_yaw_degrees, paper.trans_label_sigma) == (5e-4, "constant", 45.0, 0.0)
+    preset = MODEL_PRESETS[paper.model]
+    assert (preset.optimizer.lr, preset.optimizer.lr_schedule, paper.augment_yaw_degrees,
+            preset.targets.trans_label_sigma) == (5e-4, "constant", 45.0, 0.0)
 
 
 def test_recipe_errors_are_one_line(tmp_path):

@@ -13,11 +13,16 @@ from safetensors.torch import load_file
 
 from peract_cli.main import cli
 from peract_data.errors import ArtifactError
-from peract_model.checkpoint import check_contract, load_model, read_checkpoint_meta
+from peract_data.dataset import check_contract
+from peract_model.checkpoint import read_checkpoint_meta
+from peract_model.optim import Optimizer
+from peract_model.registry import load_model, load_policy
 from stages.train import TrainConfig, read_metrics, train
 from stages.voxelize import VoxelizeConfig, voxelize_demos
 
 SMOKE = dict(model="smoke", batch_size=2, checkpoint_every=4)
+WSD = Optimizer(lr=1e-3, lr_schedule="wsd")
+WSD_OVERRIDES = {"optimizer": {"lr": 1e-3, "lr_schedule": "wsd"}}
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +93,8 @@ def test_bad_input_is_refused(shards, tmp_path):
     with pytest.raises(ArtifactError, match="already holds checkpoints"):
         train(shards, tmp_path / "run", TrainConfig(iterations=2, **SMOKE), progress=False)
     with pytest.raises(ArtifactError, match="different config"):
-        train(shards, tmp_path / "run", TrainConfig(iterations=4, **{**SMOKE, "lr": 1e-3}), resume=True, progress=False)
+        train(shards, tmp_path / "run", TrainConfig(iterations=4, **SMOKE), method_overrides={"optimizer": {"lr": 1e-3}},
+              resume=True, progress=False)
     r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "y"), "--model", "nope"])
     assert r.exit_code != 0 and "unknown model preset" in r.output and len(r.output.strip().splitlines()) == 1
     r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "z"), "--model", "smoke",
@@ -119,24 +125,20 @@ def test_augmentation_ranges_are_config_and_old_checkpoints_resume(shards, tmp_p
 
 
 def test_wsd_schedule_holds_then_decays_linearly_over_the_last_quarter(shards, tmp_path):
-    from stages.train import learning_rate
-
-    cfg = TrainConfig(iterations=8, lr=1e-3, lr_schedule="wsd", **SMOKE)
-    lrs = [learning_rate(cfg, s) for s in range(8)]
+    cfg = TrainConfig(iterations=8, **SMOKE)
+    lrs = [WSD.learning_rate(s, 8) for s in range(8)]
     assert lrs[:6] == [1e-3] * 6 and lrs[6:] == pytest.approx([1e-3, 5e-4])
-    long = [learning_rate(TrainConfig(iterations=1600, lr=4e-3, lr_schedule="wsd"), s) for s in (1199, 1200, 1400, 1599)]
+    long = [Optimizer(lr=4e-3, lr_schedule="wsd").learning_rate(s, 1600) for s in (1199, 1200, 1400, 1599)]
     assert long == pytest.approx([4e-3, 4e-3, 2e-3, 1e-5])
-    train(shards, tmp_path / "run", cfg, progress=False)
+    train(shards, tmp_path / "run", cfg, method_overrides=WSD_OVERRIDES, progress=False)
     assert [r["lr"] for r in read_metrics(tmp_path / "run/metrics.jsonl")] == lrs
 
 
 def test_wsd_run_resumes_bit_for_bit_and_is_tied_to_its_length(shards, tmp_path):
-    from stages.train import learning_rate
-
-    cfg = TrainConfig(iterations=8, lr=1e-3, lr_schedule="wsd", **SMOKE)
-    lrs = [learning_rate(cfg, s) for s in range(8)]
-    assert {learning_rate(TrainConfig(lr=1e-3), s) for s in range(8)} == {1e-3}
-    train(shards, tmp_path / "straight", cfg, progress=False)
+    cfg = TrainConfig(iterations=8, **SMOKE)
+    lrs = [WSD.learning_rate(s, 8) for s in range(8)]
+    assert {Optimizer(lr=1e-3).learning_rate(s, 8) for s in range(8)} == {1e-3}
+    train(shards, tmp_path / "straight", cfg, method_overrides=WSD_OVERRIDES, progress=False)
     rows = read_metrics(tmp_path / "straight/metrics.jsonl")
     assert [r["lr"] for r in rows] == lrs                        # the optimiser really used them
     # a crash after step 4: only that checkpoint and its metrics are left
@@ -147,12 +149,12 @@ def test_wsd_run_resumes_bit_for_bit_and_is_tied_to_its_length(shards, tmp_path)
     os.symlink("step-0000004", ckpts / "last")
     metrics = tmp_path / "resumed/metrics.jsonl"
     metrics.write_text("".join(metrics.read_text().splitlines(keepends=True)[:4]))
-    train(shards, tmp_path / "resumed", cfg, resume=True, progress=False)
+    train(shards, tmp_path / "resumed", cfg, method_overrides=WSD_OVERRIDES, resume=True, progress=False)
     assert _weights_digest(ckpts / "step-0000008") == _weights_digest(tmp_path / "straight/checkpoints/step-0000008")
     assert [r["lr"] for r in read_metrics(metrics)] == lrs
     # a wsd run is tied to its length: a longer resume would change the schedule
     with pytest.raises(ArtifactError, match="different config \\(iterations\\)"):
-        train(shards, tmp_path / "straight", TrainConfig(iterations=12, lr=1e-3, lr_schedule="wsd", **SMOKE),
+        train(shards, tmp_path / "straight", TrainConfig(iterations=12, **SMOKE), method_overrides=WSD_OVERRIDES,
               resume=True, progress=False)
     r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "z"), "--model", "smoke",
                                  "--lr-schedule", "linear"])
@@ -184,7 +186,7 @@ def test_voxels_with_floored_rotation_bins_are_refused(shards, tmp_path):
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(shards, tmp_path, monkeypatch):
-    import peract_model.losses as losses
+    import peract_model.peract.modeling as losses   # where the method calls the loss
 
     real = losses.peract_loss
     calls = {"n": 0}
@@ -234,40 +236,39 @@ def test_ddp_two_cpu_processes_keep_replicas_equal(shards, tmp_path):
 def test_native_bf16_probe_agrees_with_the_cpu_flags():
     # Presets turn bf16 on only where it pays (emulated bf16 is ~2x slower than fp32), so the
     # probe must match what the kernel reports about this CPU.
-    from stages.train import cpu_has_native_bf16
+    from peract_model.device import bf16_native
     flags = set()
     for line in open("/proc/cpuinfo"):
         if line.startswith("flags"):
             flags |= set(line.split(":", 1)[1].split())
-    assert cpu_has_native_bf16() == bool(flags & {"avx512_bf16", "amx_bf16", "amx_tile"})
+    assert bf16_native("cpu") == bool(flags & {"avx512_bf16", "amx_bf16", "amx_tile"})
 
 
 def test_subvoxel_targets_reach_the_loss_and_the_checkpoint(shards, tmp_path):
     with pytest.raises(ArtifactError, match="--subvoxel-targets needs Gaussian translation targets"):
-        train(shards, tmp_path / "bad", TrainConfig(iterations=1, subvoxel_targets=True, **SMOKE), progress=False)
+        train(shards, tmp_path / "bad", TrainConfig(iterations=1, **SMOKE),
+              method_overrides={"targets": {"subvoxel_targets": True}}, progress=False)
     assert not (tmp_path / "bad" / "checkpoints").exists()
     r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "bad2"), "--model", "smoke",
                                  "--subvoxel-targets", "--trans-label-sigma", "0"])
     assert r.exit_code != 0 and "--trans-label-sigma" in r.output and len(r.output.strip().splitlines()) == 1
-    train(shards, tmp_path / "soft", TrainConfig(iterations=2, trans_label_sigma=1.0, **SMOKE), progress=False)
-    train(shards, tmp_path / "sub", TrainConfig(iterations=2, trans_label_sigma=1.0, subvoxel_targets=True, **SMOKE),
-          progress=False)
+    train(shards, tmp_path / "soft", TrainConfig(iterations=2, **SMOKE),
+          method_overrides={"targets": {"trans_label_sigma": 1.0}}, progress=False)
+    train(shards, tmp_path / "sub", TrainConfig(iterations=2, **SMOKE),
+          method_overrides={"targets": {"trans_label_sigma": 1.0, "subvoxel_targets": True}}, progress=False)
     soft = [r["loss_trans"] for r in read_metrics(tmp_path / "soft/metrics.jsonl")]
     sub = [r["loss_trans"] for r in read_metrics(tmp_path / "sub/metrics.jsonl")]
     assert soft[0] != sub[0]                              # same weights and batch at step 1: other targets
-    from peract_model.policy import PerActPolicy
-
-    assert PerActPolicy.from_checkpoint(tmp_path / "sub").subvoxel_sigma == 1.0   # decoding follows the targets
-    assert PerActPolicy.from_checkpoint(tmp_path / "soft").subvoxel_sigma == 0.0
+    assert load_policy(tmp_path / "sub").subvoxel_sigma == 1.0   # decoding follows the targets
+    assert load_policy(tmp_path / "soft").subvoxel_sigma == 0.0
 
 
 def test_resume_keeps_the_network_the_run_started_with(shards, tmp_path, monkeypatch):
-    from peract_model import presets
+    from peract_model.peract import config as presets
 
     train(shards, tmp_path / "run", TrainConfig(iterations=2, **SMOKE), progress=False)
     # the preset loses a layer after the run started: the resumed run still loads and trains its own
-    monkeypatch.setitem(presets.MODEL_PRESETS, "smoke",
-                        presets.MODEL_PRESETS["smoke"].with_extensions(subpatch_logits=False))
+    monkeypatch.setitem(presets.PRESETS, "smoke", presets.PRESETS["smoke"].with_extensions(subpatch_logits=False))
     train(shards, tmp_path / "run", TrainConfig(iterations=3, **SMOKE), resume=True, progress=False)
     model, meta = load_model(tmp_path / "run")
     assert meta["step"] == 3 and model.subpatch is not None and model.cfg.extensions.subpatch_logits
@@ -317,22 +318,29 @@ def test_recipe_from_a_path_and_resume_from_the_runs_saved_config(shards, tmp_pa
     that alters the computation is still refused."""
     monkeypatch.chdir(tmp_path)
     (tmp_path / "mine.json").write_text(json.dumps({"description": "mine", "train": {
-        "model": "smoke", "iterations": 2, "batch_size": 2, "checkpoint_every": 2, "lr": 1e-3, "seed": 3}}))
+        "model": "smoke", "iterations": 2, "batch_size": 2, "checkpoint_every": 2, "seed": 3}}))
     run = tmp_path / "run"
-    r = CliRunner().invoke(cli, ["train", str(shards), "--recipe", "./mine.json", "--out", str(run), "--no-progress"])
+    r = CliRunner().invoke(cli, ["train", str(shards), "--recipe", "./mine.json", "--out", str(run), "--lr", "1e-3",
+                                 "--no-progress"])
     assert r.exit_code == 0, r.output
-    saved = json.loads((run / "train_config.json").read_text())["train_config"]
-    assert (saved["lr"], saved["seed"], saved["iterations"]) == (1e-3, 3, 2)
+    saved = json.loads((run / "train_config.json").read_text())
+    assert (saved["model_config"]["optimizer"]["lr"], saved["train_config"]["seed"],
+            saved["train_config"]["iterations"]) == (1e-3, 3, 2)
     # no SHARDS, no recipe, no option but the new length: the run's own settings
     r = CliRunner().invoke(cli, ["train", "--out", str(run), "--resume", "--iterations", "4", "--no-progress"])
     assert r.exit_code == 0, r.output
     meta = read_checkpoint_meta(run)
-    assert meta["step"] == 4 and meta["train_config"]["lr"] == 1e-3 and meta["train_config"]["seed"] == 3
+    assert meta["step"] == 4 and meta["model_config"]["optimizer"]["lr"] == 1e-3 and meta["train_config"]["seed"] == 3
     r = CliRunner().invoke(cli, ["train", "--out", str(run), "--resume", "--lr", "2e-3", "--iterations", "5",
                                  "--no-progress"])
     assert r.exit_code != 0 and "different config (lr)" in r.output and len(r.output.strip().splitlines()) == 1
     r = CliRunner().invoke(cli, ["train", "--out", str(tmp_path / "new")])
     assert r.exit_code != 0 and "missing SHARDS" in r.output
+    # a method setting in a recipe's train section is refused, naming where it lives
+    (tmp_path / "old.json").write_text(json.dumps({"train": {"model": "smoke", "lr": 1e-3}}))
+    r = CliRunner().invoke(cli, ["train", str(shards), "--recipe", "./old.json", "--out", str(tmp_path / "old")])
+    assert r.exit_code != 0 and "model preset" in r.output and "--lr" in r.output
+    assert len(r.output.strip().splitlines()) == 1
 
 
 def test_tensorboard_log_beside_the_metrics(shards, tmp_path):

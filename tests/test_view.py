@@ -354,7 +354,7 @@ def test_view_sample_with_checkpoint_logs_q_map_prediction_and_distributions(tin
     import torch
 
     from peract_data.dataset import VoxelShards
-    from peract_model.policy import PerActPolicy
+    from peract_model.registry import load_policy
 
     shards, run = tiny_run
     i, k = 1, 300
@@ -374,7 +374,7 @@ def test_view_sample_with_checkpoint_logs_q_map_prediction_and_distributions(tin
     # the logged values are the model's: recompute independently
     ds = VoxelShards(shards)
     b = ds.batch([i])
-    o = PerActPolicy.from_checkpoint(run).act_continuous(b["voxels"], b["proprio"], b["lang_tokens"], b["lang_mask"],
+    o = load_policy(run, method="peract").act_continuous(b["voxels"], b["proprio"], b["lang_tokens"], b["lang_mask"],
                                                          bounds=ds.bounds)
     V, bounds = ds.voxel_size, ds.bounds
     p = torch.softmax(o["q_trans"][0].reshape(-1).double(), 0).numpy()

@@ -77,9 +77,9 @@ def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[st
     from peract_data.actions import ActionSpace, half_turn_rotation_bins
     from peract_data.dataset import VoxelShards
     from peract_data.voxels import voxel_center
-    from peract_model.policy import PerActPolicy
+    from peract_model.registry import load_policy
 
-    agent = PerActPolicy.from_checkpoint(checkpoint)
+    agent = load_policy(checkpoint, method="peract")
     ds = VoxelShards(voxels)
     n = int(ds.attrs["voxel_size"])
     out = {}

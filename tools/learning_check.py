@@ -19,7 +19,7 @@ import torch
 
 def heldout_metrics(checkpoint: Path, shards_path: Path, batch: int = 8) -> dict:
     from peract_data.dataset import VoxelShards, loss_targets
-    from peract_model.checkpoint import load_model
+    from peract_model.registry import load_model
     from peract_model.losses import peract_loss
 
     model, _ = load_model(checkpoint)
@@ -40,7 +40,7 @@ def heldout_metrics(checkpoint: Path, shards_path: Path, batch: int = 8) -> dict
 
 
 def main() -> None:
-    from peract_model.presets import get_preset
+    from peract_model.peract.config import PRESETS
     from stages.generate import GenerateConfig, generate_demos
     from stages.keyframe import extract_keyframes
     from stages.train import TrainConfig, train
@@ -58,7 +58,7 @@ def main() -> None:
     ap.add_argument("--out", default="runs/learning_check")
     args = ap.parse_args()
     out = Path(args.out)
-    model = get_preset(args.preset)
+    model = PRESETS[args.preset]
     vcfg = VoxelizeConfig(voxel_size=model.voxel_size, patch_size=model.patch_size)
     for split, n in (("train", args.train_demos), ("val", args.val_demos)):
         demos = out / f"demos_{split}"
@@ -70,9 +70,8 @@ def main() -> None:
     run = out / f"run-lr{args.lr:g}"
     start = time.perf_counter()
     train(out / "voxels_train", run, TrainConfig(model=args.preset, iterations=args.iterations,
-                                                 checkpoint_every=args.checkpoint_every, bf16=args.bf16,
-                                                 lr=args.lr),
-          overwrite=True, progress=False)
+                                                 checkpoint_every=args.checkpoint_every, bf16=args.bf16),
+          method_overrides={"optimizer": {"lr": args.lr}}, overwrite=True, progress=False)
     train_s = time.perf_counter() - start
     rows = [json.loads(l) for l in open(run / "metrics.jsonl")]
     step_time = float(np.median([r["step_time"] + r["data_time"] for r in rows]))

@@ -1,16 +1,18 @@
 """Recipes: the settings of a whole run (data, model, training, evaluation) as data.
 
-A recipe is a JSON file here (``default``, ``paper``, ``smoke``) or anywhere (a path), nested by
-stage; each section holds overrides of that stage's config dataclass, which declares every
-setting once with its default and doc::
+A recipe is a JSON file here (``default``, ``suite``, ``paper``, ``smoke``) or anywhere (a path),
+nested by stage; each section holds overrides of that stage's config dataclass, which declares every
+setting once with its default and doc; ``base`` names a recipe whose fields this one starts from
+(section by section)::
 
-    {"description": "...", "tasks": [...],
+    {"description": "...", "base": "default", "tasks": [...],
      "generate": {GenerateConfig fields}, "keyframe": {KeyframeStageConfig fields},
      "voxelize": {VoxelizeConfig fields}, "frames": {FramesConfig fields}, "train": {TrainConfig fields},
      "eval": {EvalConfig fields},
      "val_episodes": 5, "test_episodes": 25}
 
-The voxel grid follows the train section's model preset unless the voxelize section sets it.
+The voxel grid follows the train section's model preset unless the voxelize section sets it; the
+method's own settings (network, targets, optimiser) are its model preset's, not a recipe's.
 Every stage command takes ``--recipe`` (default ``default``); an explicit option overrides the field.
 """
 from __future__ import annotations
@@ -23,11 +25,14 @@ from pathlib import Path
 from typing import Any
 
 from peract_data.errors import ArtifactError
-from stages.evaluate import EvalConfig
 from stages.frames import FramesConfig
 from stages.generate import GenerateConfig
 from stages.keyframe import KeyframeStageConfig
 from stages.train import TrainConfig
+from peract_model.losses import Targets
+from peract_model.optim import Optimizer
+from peract_model.peract.config import PRESETS as PERACT_PRESETS
+from stages.evaluate import EvalConfig
 from stages.voxelize import VoxelizeConfig
 
 RECIPE_DIR = Path(__file__).parent
@@ -71,6 +76,11 @@ def recipe_names() -> list[str]:
 def _section(cls, values: dict, where: str, **defaults):
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - known)
+    method_fields = {f.name for group in (Optimizer, Targets) for f in dataclasses.fields(group)}
+    if cls is TrainConfig and unknown and set(unknown) <= method_fields:
+        raise ArtifactError(f"{where} sets {', '.join(unknown)}, which the method's model preset declares "
+                            "(peract_model/<method>/config.py): choose another model preset, or pass the option "
+                            f"(--{unknown[0].replace('_', '-')}) to peract train")
     if unknown:
         raise ArtifactError(f"{where} has unknown fields {unknown}; known: {sorted(known)}")
     kw = {**defaults, **values}
@@ -83,13 +93,10 @@ def _section(cls, values: dict, where: str, **defaults):
 def load_recipe(name_or_path: str | os.PathLike = DEFAULT_RECIPE) -> Recipe:
     """The recipe named ``name_or_path`` (a file in ``stages/recipes/``) or at that path."""
     text = str(name_or_path)
-    path = Path(text) if text.endswith(".json") or os.sep in text else RECIPE_DIR / f"{text}.json"
+    path = _recipe_path(text)
     if not path.is_file():
         raise ArtifactError(f"unknown recipe {text!r}; available: {', '.join(recipe_names())}, or a path to a .json")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ArtifactError(f"recipe {path} is not valid JSON: {e}") from None
+    data = _read_with_base(path, ())
     top = {"description", "tasks", *SECTIONS, "val_episodes", "test_episodes"}
     unknown = sorted(set(data) - top)
     if unknown:
@@ -102,9 +109,7 @@ def load_recipe(name_or_path: str | os.PathLike = DEFAULT_RECIPE) -> Recipe:
     tasks = tuple(tasks)
     sec = {k: dict(data.get(k, {})) for k in SECTIONS}
     train = _section(TrainConfig, sec["train"], f"recipe {path} section train")
-    from peract_model.presets import MODEL_PRESETS
-
-    model = MODEL_PRESETS.get(train.model)
+    model = PERACT_PRESETS.get(train.model)
     grid = {} if model is None else {"voxel_size": model.voxel_size, "patch_size": model.patch_size}
     voxelize = _section(VoxelizeConfig, sec["voxelize"], f"recipe {path} section voxelize", **grid)
     return Recipe(
@@ -118,6 +123,32 @@ def load_recipe(name_or_path: str | os.PathLike = DEFAULT_RECIPE) -> Recipe:
         train=train,
         eval=_section(EvalConfig, sec["eval"], f"recipe {path} section eval"),
         val_episodes=int(data.get("val_episodes", 5)), test_episodes=int(data.get("test_episodes", 25)))
+
+
+def _read_with_base(path: Path, seen: tuple) -> dict:
+    """A recipe file's fields over those of its ``base`` recipe (section by section)."""
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ArtifactError(f"recipe {path} is not valid JSON: {e}") from None
+    base = data.pop("base", None)
+    if base is None:
+        return data
+    base_path = _recipe_path(str(base), relative_to=path.parent)
+    if base_path.resolve() in seen:
+        raise ArtifactError(f"recipe {path} has a base cycle through {base_path}; remove one of the base fields")
+    merged = _read_with_base(base_path, (*seen, path.resolve()))
+    for key, value in data.items():
+        merged[key] = {**merged.get(key, {}), **value} if key in SECTIONS else value
+    return merged
+
+
+def _recipe_path(text: str, relative_to: Path | None = None) -> Path:
+    """The file of a recipe name (``stages/recipes/NAME.json``) or path (relative to ``relative_to``)."""
+    if text.endswith(".json") or os.sep in text:
+        path = Path(text)
+        return path if path.is_absolute() or relative_to is None or path.is_file() else relative_to / path
+    return RECIPE_DIR / f"{text}.json"
 
 
 def with_options(config, options: dict):

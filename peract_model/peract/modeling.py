@@ -1,4 +1,5 @@
-"""PerAct's Perceiver-Actor network (Shridhar et al. 2022, §3.3 and Appendix B).
+"""PerAct's Perceiver-Actor (Shridhar et al. 2022, §3.3 and Appendix B): the network, its greedy
+policy and the method (batch and loss) the shared training loop drives.
 
 Data flow (``C = voxel_channels``, ``P = patch_size``, ``G = voxel_size / P``, ``D = 2C``;
 [brackets]: an extension, off in the paper's network)::
@@ -29,224 +30,26 @@ a residual and an MLP, zero instead of replicate padding (docs/stages.md, "Where
 """
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
-from typing import Any, Mapping
+from contextlib import nullcontext
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from peract_data.actions import ActionSpace, DiscreteAction, continuous
+from peract_data.dataset import VoxelShards, loss_targets, voxels_contract
+from peract_data.errors import ArtifactError
+from peract_data.observation import observe_cameras, proprio_vector
+from peract_data.voxels import VoxelGridBuffer, voxel_center
 from peract_model.attention import Block
 from peract_model.fast_ops import ConcatConv3d, SingleOutputConv3d, pixel_shuffle_3d, upsample_trilinear
-
-KEYPOINT_TEMPERATURE = 0.01
-"""Softmax temperature of the spatial keypoints (the reference's ``SpatialSoftmax3D``)."""
-
-
-@dataclass(frozen=True)
-class Extensions:
-    """Deviations from the paper's network, each one switch; all off is the paper's method."""
-
-    lang_film: bool = False
-    """The mean goal token scales and shifts each channel of the 1x1x1 voxel encoding (FiLM)."""
-    action_index_conditioning: bool = False
-    """The one-hot action index joins the proprio encoder's input (and the FiLM's, with lang_film)."""
-    head_proprio: bool = False
-    """The global heads also read the proprio vector and the one-hot action index."""
-    patch_keypoints: bool = False
-    """The global heads also read the spatial-softmax keypoints and the max-pool of the patch features."""
-    head_hidden: int = 0
-    """Width of a ReLU layer between the pooled features and the three linear heads (0 = none)."""
-    subpatch_logits: bool = False
-    """A zero-initialised per-patch linear layer adds its own logit for each voxel of the patch to Q."""
-
-
-LEGACY_FLAT_EXTENSIONS = ("lang_film", "action_index_conditioning", "head_proprio", "head_hidden", "subpatch_logits")
-
-
-@dataclass(frozen=True)
-class PerceiverConfig:
-    """Architecture of :class:`PerceiverActor`; the defaults are the paper's (Appendix B)."""
-
-    voxel_size: int = 100
-    """N: voxels per side of the input grid (N^3 translation classes); a multiple of patch_size."""
-    in_channels: int = 10
-    """Channels of the voxel grid (mean xyz, mean RGB, occupancy, normalised index)."""
-    proprio_dim: int = 4
-    """Proprioception: gripper open, two finger positions, normalised time."""
-    patch_size: int = 5
-    """Kernel and stride of the patchify conv: (N / patch_size)^3 voxel tokens."""
-    voxel_channels: int = 64
-    """C: channels of the voxel encoding, patch and proprio features and decoded voxel features."""
-    num_latents: int = 2048
-    """Number of learned Perceiver latents."""
-    latent_dim: int = 512
-    """Width of each latent."""
-    num_layers: int = 6
-    """Self-attention layers on the latents."""
-    num_heads: int = 8
-    """Heads of the latent self-attention."""
-    head_dim: int = 64
-    """Width of each self-attention head."""
-    cross_heads: int = 1
-    """Heads of the input and output cross-attentions."""
-    cross_head_dim: int = 64
-    """Width of each cross-attention head."""
-    ff_mult: int = 4
-    """Hidden width of the GEGLU MLPs, as a multiple of the block width."""
-    lang_dim: int = 512
-    """Width of the language token features (set from the data: 512 CLIP, 384 MiniLM)."""
-    lang_tokens: int = 77
-    """Maximum number of language tokens (size of the language positional embedding)."""
-    rotation_bins: int = 72
-    """Bins per Euler axis (72 = 5 degrees)."""
-    grip_classes: int = 2
-    """Gripper classes (closed, open)."""
-    collide_classes: int = 2
-    """Collision classes (avoid, ignore)."""
-    dropout: float = 0.1
-    """Attention dropout of the encoder cross-attention and the latent self-attention."""
-    decoder_patch_kernel: int = 5
-    """Kernel of the conv on the patch grid before the upsampling, 2C -> C (reference 5)."""
-    decoder_kernel: int = 5
-    """Kernel of the conv after the upsampling, C -> C (reference 5; kernel 1 runs on the patch grid)."""
-    fuse_kernel: int = 1
-    """Kernel of the conv fusing [skip, decoded] 2C -> C (paper 1, reference 3)."""
-    trans_kernel: int = 1
-    """Kernel of the translation head C -> 1 (paper 1, reference 3)."""
-    episode_length: int = 25
-    """Actions per episode, which the proprio time is normalised by (set from the data contract)."""
-    extensions: Extensions = field(default_factory=Extensions)
-    """Deviations from the paper's network (:class:`Extensions`)."""
-
-    # ------------------------------------------------------------------------------------------
-    @property
-    def grid_size(self) -> int:
-        """Patches per side, N / patch_size."""
-        return self.voxel_size // self.patch_size
-
-    @property
-    def num_patches(self) -> int:
-        return self.grid_size ** 3
-
-    @property
-    def token_dim(self) -> int:
-        """Width of the input tokens (patch features + proprio features)."""
-        return 2 * self.voxel_channels
-
-    def validate(self) -> "PerceiverConfig":
-        """Raise ValueError with a clear message if the configuration cannot be built."""
-        def whole(name, v, minimum):
-            if not isinstance(v, int) or isinstance(v, bool) or v < minimum:
-                raise ValueError(f"PerceiverConfig.{name} must be an int >= {minimum}, got {v!r}")
-
-        for name in ("voxel_size", "in_channels", "patch_size", "voxel_channels", "num_latents",
-                     "latent_dim", "num_heads", "head_dim", "cross_heads", "cross_head_dim",
-                     "ff_mult", "lang_dim", "lang_tokens", "rotation_bins", "grip_classes",
-                     "collide_classes", "decoder_patch_kernel", "decoder_kernel", "fuse_kernel", "trans_kernel"):
-            whole(name, getattr(self, name), 1)
-        for name in ("num_layers", "proprio_dim"):
-            whole(name, getattr(self, name), 0)
-        whole("episode_length", self.episode_length, 2)
-        if not isinstance(self.extensions, Extensions):
-            raise ValueError(f"PerceiverConfig.extensions must be an Extensions, got {self.extensions!r}")
-        whole("extensions.head_hidden", self.extensions.head_hidden, 0)
-        if self.voxel_size % self.patch_size != 0:
-            raise ValueError(
-                f"PerceiverConfig.voxel_size ({self.voxel_size}) must be divisible by patch_size "
-                f"({self.patch_size}); e.g. voxel_size "
-                f"{max(self.patch_size, self.voxel_size // self.patch_size * self.patch_size)} or "
-                f"{(self.voxel_size // self.patch_size + 1) * self.patch_size}")
-        for name in ("decoder_patch_kernel", "decoder_kernel", "fuse_kernel", "trans_kernel"):
-            if getattr(self, name) % 2 == 0:
-                raise ValueError(f"PerceiverConfig.{name} must be odd (same padding), got {getattr(self, name)}")
-        if not (0.0 <= float(self.dropout) < 1.0):
-            raise ValueError(f"PerceiverConfig.dropout must be in [0, 1), got {self.dropout!r}")
-        return self
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "PerceiverConfig":
-        """Inverse of :meth:`to_dict`; also reads the flat layout of checkpoints written before the
-        extensions were grouped. Unknown keys raise ValueError (catches stale configs)."""
-        d = dict(d)
-        ext = dict(d.pop("extensions", None) or {})
-        if "time_steps" in d:
-            d["episode_length"] = d.pop("time_steps")
-        d.pop("subvoxel_sigma", None)  # a decoding setting: read from the train config now
-        for name in LEGACY_FLAT_EXTENSIONS:
-            if name in d:
-                ext[name] = d.pop(name)
-        if "head_pool" in d:
-            pool = d.pop("head_pool")
-            if pool not in ("voxel", "patch-keypoints"):
-                raise ValueError(f"head_pool {pool!r} was removed (only 'voxel' and 'patch-keypoints' remain); "
-                                 "retrain the checkpoint")
-            ext["patch_keypoints"] = pool == "patch-keypoints"
-        ext_names = {f.name for f in dataclasses.fields(Extensions)}
-        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)}) + \
-            sorted(f"extensions.{k}" for k in set(ext) - ext_names)
-        if unknown:
-            raise ValueError(f"unknown PerceiverConfig fields: {unknown}")
-        return cls(**d, extensions=Extensions(**ext)).validate()
-
-    def replace(self, **changes) -> "PerceiverConfig":
-        return dataclasses.replace(self, **changes).validate()
-
-    def with_extensions(self, **changes) -> "PerceiverConfig":
-        """This config with some extension switches changed."""
-        return self.replace(extensions=dataclasses.replace(self.extensions, **changes))
-
-
-# ----------------------------------------------------------------------------------------------
-# Small functions of the forward pass
-# ----------------------------------------------------------------------------------------------
-
-def action_index_one_hot(proprio: torch.Tensor, episode_length: int) -> torch.Tensor:
-    """(B, proprio_dim) with the normalised time last -> (B, episode_length) one-hot of the action index
-    ``t`` (the inverse of time = (1 - t / (episode_length - 1)) * 2 - 1, rounded and clipped)."""
-    if proprio.shape[-1] == 0:
-        return proprio.new_zeros(proprio.shape[0], episode_length)
-    t = torch.round((1.0 - (proprio[:, -1].float() + 1.0) / 2.0) * (episode_length - 1))
-    return F.one_hot(t.clamp(0, episode_length - 1).long(), episode_length).float()
-
-
-def masked_mean(tokens: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-    """(B, L, D) token features, (B, L) bool mask (True = valid; None = all) -> (B, D) mean of the
-    valid tokens (zeros where a row has none)."""
-    if mask is None:
-        return tokens.mean(dim=1)
-    w = mask.to(tokens.dtype)[..., None]
-    return (tokens * w).sum(dim=1) / w.sum(dim=1).clamp(min=1.0)
-
-
-def film(x: torch.Tensor, scale_shift: torch.Tensor) -> torch.Tensor:
-    """Feature-wise affine modulation of (B, C, ...) features by (B, 2C) = [scale ; shift] as
-    ``x * (1 + scale) + shift`` (so zero parameters leave x unchanged)."""
-    b, c = x.shape[:2]
-    scale, shift = scale_shift.view(b, 2, c, *([1] * (x.dim() - 2))).unbind(1)
-    return torch.addcmul(shift, x, 1 + scale)
-
-
-def grid_coordinates(n: int) -> torch.Tensor:
-    """(n^3, 3) float32 coordinates in [-1, 1] of the cells of an n^3 grid, flattened in the
-    grid convention (i along x slowest, k fastest)."""
-    t = torch.linspace(-1.0, 1.0, n)
-    return torch.stack(torch.meshgrid(t, t, t, indexing="ij"), dim=-1).reshape(n ** 3, 3)
-
-
-def spatial_softmax_keypoints(x: torch.Tensor, coords: torch.Tensor,
-                              temperature: float = KEYPOINT_TEMPERATURE) -> torch.Tensor:
-    """(B, C, n, n, n) features -> (B, 3C): per channel, the softmax-weighted mean grid position
-    (``coords`` from :func:`grid_coordinates`), channel-major (x, y, z of channel 0 first).
-    Computed in float32: at temperature 0.01 bf16 logits lose the position information."""
-    b, c = x.shape[:2]
-    p = torch.softmax(x.flatten(2).float() / temperature, dim=-1)     # (B, C, n^3)
-    return (p @ coords.to(p.device)).reshape(b, 3 * c)
-
+from peract_model.layers import (action_index_one_hot, film, grid_coordinates, masked_mean,
+                                 spatial_softmax_keypoints)
+from peract_model.losses import peract_loss, subvoxel_refine, unflatten_voxel_index
+from peract_model.method import Method
+from peract_model.peract.config import PRESETS, PerceiverConfig
+from peract_model.policy import GoalPolicy
 
 def _conv(cin: int, cout: int, k: int, stride: int = 1, padding: int | None = None) -> nn.Conv3d:
     return nn.Conv3d(cin, cout, k, stride=stride, padding=k // 2 if padding is None else padding)
@@ -465,4 +268,156 @@ def head_input_dim(cfg: PerceiverConfig) -> int:
     return pooled + (cfg.proprio_dim + cfg.episode_length if ext.head_proprio else 0)
 
 
-__all__ = ["PerceiverConfig", "Extensions", "PerceiverActor", "head_input_dim", "action_index_one_hot"]
+# ----------------------------------------------------------------------------------------------
+# The policy: observe -> act -> decode, greedy over each Q-function (§3.3)
+# ----------------------------------------------------------------------------------------------
+
+class PerActPolicy(GoalPolicy):
+    """A :class:`PerceiverActor` acting greedily. ``act`` runs it in eval mode without grad (and
+    restores the previous mode); ``autocast_dtype`` (e.g. ``torch.bfloat16``) runs it under
+    autocast. ``contract``: the checkpoint's data contract (needed by :meth:`observe` and goals)."""
+
+    def __init__(self, model: PerceiverActor, *, contract: dict | None = None, subvoxel_sigma: float = 0.0,
+                 no_language: bool = False, autocast_dtype: torch.dtype | None = None):
+        super().__init__(contract, no_language)
+        self.model = model
+        self.cfg = model.cfg
+        self.subvoxel_sigma = float(subvoxel_sigma)
+        self.autocast_dtype = autocast_dtype
+        self._grid = None
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    # --- acting on tensors ---------------------------------------------------------------------
+    @torch.no_grad()
+    def q_values(self, voxels, proprio, lang_tokens, lang_mask=None) -> dict[str, torch.Tensor]:
+        """The model's raw outputs (float32), in eval mode."""
+        was_training = self.model.training
+        self.model.eval()
+        dev = self.device
+        ctx = torch.autocast(dev.type, dtype=self.autocast_dtype) if self.autocast_dtype else nullcontext()
+        try:
+            with ctx:
+                out = self.model(voxels.to(dev), proprio.to(dev), lang_tokens.to(dev),
+                                 None if lang_mask is None else lang_mask.to(dev))
+        finally:
+            self.model.train(was_training)
+        return {k: v.float() for k, v in out.items()}
+
+    @torch.no_grad()
+    def act(self, voxels, proprio, lang_tokens, lang_mask=None) -> dict[str, torch.Tensor]:
+        """Greedy discrete action for a batch.
+
+        Returns ``trans_index`` (B, 3) long, voxel (i, j, k), i along x (``peract_data.voxels``);
+        ``trans_coord`` (B, 3) float, the position in voxel coordinates (voxel i's centre at i):
+        the index itself, or its sub-voxel refinement; ``rot_bins`` (B, 3) long, Euler bins;
+        ``grip`` (B,) long, 1 = open; ``collide`` (B,) long, 1 = ignore collisions; and the raw
+        float32 ``q_trans`` (B, N, N, N), ``rot_logits`` (B, 3, bins), ``grip_logits``,
+        ``collide_logits`` (B, 2).
+        """
+        out = self.q_values(voxels, proprio, lang_tokens, lang_mask)
+        q = out["trans"][:, 0]
+        b, n = q.shape[0], q.shape[-1]
+        trans_index = unflatten_voxel_index(q.reshape(b, -1).argmax(dim=1), n)
+        sigma = self.subvoxel_sigma
+        coord = subvoxel_refine(q, trans_index, sigma) if sigma > 0 else trans_index.float()
+        return {
+            "trans_index": trans_index, "trans_coord": coord,
+            "rot_bins": out["rot"].argmax(dim=-1), "grip": out["grip"].argmax(dim=-1),
+            "collide": out["collide"].argmax(dim=-1),
+            "q_trans": q, "rot_logits": out["rot"], "grip_logits": out["grip"], "collide_logits": out["collide"],
+        }
+
+    def action_space(self, bounds=None):
+        """``peract_data.actions.ActionSpace`` of the model (voxel_size, rotation_bins) over
+        ``bounds`` (default: the contract's, else ``peract_data``'s scene bounds)."""
+        if bounds is None and self.contract is not None:
+            bounds = self.contract["scene_bounds"]
+        kw = {} if bounds is None else {"bounds": tuple(float(x) for x in bounds)}
+        return ActionSpace(voxel_size=self.cfg.voxel_size, rotation_bins=self.cfg.rotation_bins, **kw)
+
+    @torch.no_grad()
+    def act_continuous(self, voxels, proprio, lang_tokens, lang_mask=None, bounds=None, space=None) -> dict:
+        """``act`` plus the decoded poses (numpy): ``position`` (B, 3) metres, ``quaternion``
+        (B, 4) xyzw of the bin centres (w >= 0), ``gripper_open`` and ``ignore_collisions`` (B,)
+        int, and ``discrete``: a list of ``DiscreteAction``. ``bounds`` must be those the voxel
+        grid was built with (or pass ``space``)."""
+        space = space if space is not None else self.action_space(bounds)
+        if space.voxel_size != self.cfg.voxel_size or space.rotation_bins != self.cfg.rotation_bins:
+            raise ValueError(f"action space ({space.voxel_size}^3, {space.rotation_bins} bins) does not "
+                             f"match the model ({self.cfg.voxel_size}^3, {self.cfg.rotation_bins} bins)")
+        res = self.act(voxels, proprio, lang_tokens, lang_mask)
+        t = res["trans_index"].cpu().numpy()
+        pos = voxel_center(res["trans_coord"].cpu().double().numpy(), space.bounds, space.voxel_size)
+        r, g, c = (res[k].cpu().numpy() for k in ("rot_bins", "grip", "collide"))
+        discrete = [DiscreteAction(tuple(int(v) for v in t[i]), tuple(int(v) for v in r[i]), int(g[i]), int(c[i]))
+                    for i in range(t.shape[0])]
+        quat = np.stack([continuous(a, space)[1] for a in discrete])
+        res.update(position=pos, quaternion=quat, gripper_open=g.astype(np.int64),
+                   ignore_collisions=c.astype(np.int64), discrete=discrete)
+        return res
+
+    # --- the closed loop (needs the data contract) -----------------------------------------------
+    def observe(self, images: dict, gripper_open: bool, finger_positions, step: int):
+        """(voxels (1, 10, N, N, N) on the model's device, proprio (1, 4), sparse voxels) of rendered
+        cameras and the robot's state, exactly as the voxelize stage stores a training sample."""
+        c = self.contract
+        bounds, V = tuple(c["scene_bounds"]), int(c["voxel_size"])
+        sparse = observe_cameras(images, c["cameras"], bounds, V)
+        if self._grid is None:   # on the model's device: the torch path builds the grid on a GPU
+            self._grid = VoxelGridBuffer(1, V, bounds, device=self.device)
+        voxels = self._grid.densify([sparse])  # the buffer is reused: act before the next observe
+        proprio = proprio_vector(gripper_open, finger_positions, step, int(c.get("episode_length", 25)))
+        return voxels, torch.from_numpy(proprio)[None], sparse
+
+    def act_on_goal(self, voxels, proprio, goal: str) -> dict:
+        """:meth:`act_continuous` for the goal sentence, over the contract's scene bounds."""
+        tokens, mask = self.language(goal)
+        return self.act_continuous(voxels, proprio, tokens, mask, bounds=self.contract["scene_bounds"])
+
+
+# ----------------------------------------------------------------------------------------------
+# The method: data, batch and loss for the shared training loop
+# ----------------------------------------------------------------------------------------------
+
+class PerActMethod(Method):
+    name, title, data_kind, data_stage = "peract", "PerAct (peract)", "voxels", "voxelize"
+    config_class, presets = PerceiverConfig, PRESETS
+
+    def build(self, cfg):
+        return PerceiverActor(cfg)
+
+    def open_data(self, path, device=None):
+        return VoxelShards(path, device=device)
+
+    def contract(self, data):
+        return voxels_contract(data)
+
+    def model_config(self, preset, contract):
+        cfg = self.preset(preset)
+        if cfg.voxel_size != contract["voxel_size"]:
+            raise ArtifactError(f"model {preset!r} expects {cfg.voxel_size}^3 voxels but the shards have "
+                                f"{contract['voxel_size']}^3; voxelize with --voxel-size {cfg.voxel_size} "
+                                f"--patch-size {cfg.patch_size} (or --recipe with this model)")
+        return cfg.replace(lang_dim=contract["language_dim"], episode_length=contract["episode_length"])
+
+    def batch(self, data, indices, cfg, augment, rng):
+        return data.batch(indices, augment=augment, rng=rng)
+
+    def losses(self, net, batch, cfg, device, autocast, channels_last):
+        voxels = batch["voxels"].to(device)
+        if channels_last:
+            voxels = voxels.contiguous(memory_format=torch.channels_last_3d)
+        with autocast():
+            out = net(voxels, batch["proprio"].to(device), batch["lang_tokens"].to(device),
+                      batch["lang_mask"].to(device))
+        return peract_loss(out, {k: v.to(device) for k, v in loss_targets(batch).items()}, **cfg.targets.loss_options())
+
+    def policy(self, model, meta, no_language):
+        return PerActPolicy(model, contract=meta["data_contract"], no_language=no_language,
+                            subvoxel_sigma=model.cfg.targets.subvoxel_sigma)
+
+
+__all__ = ["PerceiverActor", "PerActPolicy", "PerActMethod", "head_input_dim"]

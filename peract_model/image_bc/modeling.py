@@ -18,109 +18,25 @@ tokens as a feature map, three FiLM-conditioned 1x1 convs, a global max-pool and
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from peract_data.actions import ActionSpace, quaternion_to_rotation_bins
+from peract_data.errors import ArtifactError
+from peract_data.frames import FrameSamples, frames_contract
+from peract_data.observation import image_observation, proprio_vector
 from peract_model.attention import Block
-from peract_model.baselines import check_ints, config_from_dict
-from peract_model.perceiver import film, masked_mean
+from peract_model.image_bc.config import CNN_PRESETS, VIT_PRESETS, ImageBCCNNConfig, ImageBCViTConfig
+from peract_model.layers import film, masked_mean
+from peract_model.method import Method, fit_config
 from peract_model.policy import GoalPolicy
 
 ACTION_DIM = 9
 TOP_DOWN = (1.0, 0.0, 0.0, 0.0)
 """xyzw of the top-down grasp: the regressed quaternion keeps a non-negative dot product with it
 (w >= 0, the usual rule, flips the sign of every top-down target, whose w is ~0, at random)."""
-
-
-@dataclass(frozen=True)
-class ImageBCCNNConfig:
-    """Image-BC (CNN); the defaults are the reference's ``bc_lang`` network."""
-
-    camera: str = "front"
-    """The one camera it sees (the paper stresses single-view; front sees the whole workspace)."""
-    image_size: int = 128
-    """Pixels per side of the camera image (set from the data contract)."""
-    stem_channels: int = 16
-    """Channels of each stream's first conv (RGB and point map)."""
-    stem_kernel: int = 5
-    """Kernel of the stream convs."""
-    filters: tuple[int, ...] = (32, 64, 64)
-    """Channels of the FiLM-conditioned 3x3 stride-2 convs."""
-    fc: tuple[int, ...] = (128, 64)
-    """Hidden widths of the MLP after the global max-pool."""
-    proprio_dim: int = 4
-    """Proprioception: gripper open, two finger positions, normalised time."""
-    lang_dim: int = 512
-    """Width of the language features (set from the data: 512 CLIP, 384 MiniLM)."""
-
-    def validate(self) -> "ImageBCCNNConfig":
-        check_ints(self, ("image_size", "stem_channels", "stem_kernel", "filters", "fc", "lang_dim"))
-        check_ints(self, ("proprio_dim",), 0)
-        return self
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d) -> "ImageBCCNNConfig":
-        return config_from_dict(cls, d)
-
-
-@dataclass(frozen=True)
-class ImageBCViTConfig:
-    """Image-BC (ViT); the defaults are the reference's ``vit_bc_lang`` network."""
-
-    camera: str = "front"
-    """The one camera it sees (the paper stresses single-view; front sees the whole workspace)."""
-    image_size: int = 128
-    """Pixels per side of the camera image (set from the data contract); a multiple of patch_size."""
-    patch_size: int = 8
-    """Pixels per side of a ViT patch (16 x 16 patches at 128 px)."""
-    dim: int = 64
-    """Width of the patch tokens."""
-    depth: int = 6
-    """Transformer layers."""
-    heads: int = 8
-    """Attention heads."""
-    head_dim: int = 64
-    """Width of each attention head."""
-    ff_mult: int = 1
-    """Hidden width of the MLPs as a multiple of dim (the reference's mlp_dim 64)."""
-    dropout: float = 0.1
-    """Attention dropout."""
-    emb_dropout: float = 0.1
-    """Dropout on the patch embeddings."""
-    filters: tuple[int, ...] = (64, 96, 128)
-    """Channels of the FiLM-conditioned 1x1 convs on the token map."""
-    fc: tuple[int, ...] = (128, 64)
-    """Hidden widths of the MLP after the global max-pool."""
-    proprio_dim: int = 4
-    """Proprioception: gripper open, two finger positions, normalised time."""
-    lang_dim: int = 512
-    """Width of the language features (set from the data: 512 CLIP, 384 MiniLM)."""
-
-    def validate(self) -> "ImageBCViTConfig":
-        check_ints(self, ("image_size", "patch_size", "dim", "depth", "heads", "head_dim", "ff_mult", "filters",
-                          "fc", "lang_dim"))
-        check_ints(self, ("proprio_dim",), 0)
-        if self.image_size % self.patch_size:
-            raise ValueError(f"ImageBCViTConfig.image_size ({self.image_size}) must be a multiple of patch_size "
-                             f"({self.patch_size}); render the demos at a multiple of it or change patch_size")
-        for name in ("dropout", "emb_dropout"):
-            if not 0.0 <= float(getattr(self, name)) < 1.0:
-                raise ValueError(f"ImageBCViTConfig.{name} must be in [0, 1), got {getattr(self, name)!r}")
-        return self
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d) -> "ImageBCViTConfig":
-        return config_from_dict(cls, d)
 
 
 def _mlp(widths: list[int]) -> nn.Sequential:
@@ -275,8 +191,6 @@ class ImageBCPolicy(GoalPolicy):
         self.cfg = model.cfg
 
     def observe(self, images: dict, gripper_open: bool, finger_positions, step: int):
-        from peract_data.observation import image_observation, proprio_vector
-
         im = images[self.cfg.camera]
         obs = image_observation(im.rgb[None], im.depth[None], im.intrinsics[None], im.extrinsics[None],
                                 self.contract["scene_bounds"])
@@ -285,8 +199,6 @@ class ImageBCPolicy(GoalPolicy):
 
     @torch.no_grad()
     def act_on_goal(self, obs, proprio, goal: str) -> dict:
-        from peract_data.actions import ActionSpace, quaternion_to_rotation_bins
-
         tokens, mask = self.language(goal)
         self.model.eval()
         dev = next(self.model.parameters()).device      # the network's device; decoding on the CPU
@@ -297,5 +209,52 @@ class ImageBCPolicy(GoalPolicy):
         return {**out, "rot_bins": torch.from_numpy(bins), "action": pred.float()}
 
 
-__all__ = ["ImageBCCNNConfig", "ImageBCViTConfig", "ImageBCCNN", "ImageBCViT", "ImageBCPolicy", "action_targets",
-           "image_bc_loss", "decode_action", "ACTION_DIM"]
+# ----------------------------------------------------------------------------------------------
+# The method: trained on frames, each batch built into its one camera's image
+# ----------------------------------------------------------------------------------------------
+
+class ImageBCMethod(Method):
+    data_kind, data_stage = "frames", "frames"
+
+    def __init__(self, name: str, title: str, vit: bool):
+        self.name, self.title, self.vit = name, title, vit
+        self.config_class = ImageBCViTConfig if vit else ImageBCCNNConfig
+        self.presets = VIT_PRESETS if vit else CNN_PRESETS
+
+    def build(self, cfg):
+        return (ImageBCViT if self.vit else ImageBCCNN)(cfg)
+
+    def open_data(self, path, device=None):
+        return FrameSamples(path)
+
+    def contract(self, data):
+        return frames_contract(data)
+
+    def model_config(self, preset, contract):
+        cfg = self.preset(preset)
+        if cfg.camera not in contract["cameras"]:
+            raise ArtifactError(f"{self.title} sees the {cfg.camera} camera but the frames hold "
+                                f"{', '.join(contract['cameras'])}; rerun peract frames with --cameras {cfg.camera}")
+        return fit_config(cfg, lang_dim=contract["language_dim"], image_size=contract["image_size"])
+
+    def batch(self, data, indices, cfg, augment, rng):
+        b = data.batch(indices, cameras=[cfg.camera])
+        c = cfg.camera
+        image = image_observation(b[f"{c}_rgb"], b[f"{c}_depth"], b[f"{c}_intrinsics"], b[f"{c}_extrinsics"],
+                                  data.bounds)
+        return {"image": image, "proprio": b["proprio"], "lang_tokens": b["lang_tokens"], "lang_mask": b["lang_mask"],
+                "target": action_targets(b["target_pose"], b["gripper_open"], b["ignore_collisions"], data.bounds),
+                "bounds": data.bounds, "index": b["index"]}
+
+    def losses(self, net, batch, cfg, device, autocast, channels_last):
+        with autocast():
+            pred = net(batch["image"].to(device), batch["proprio"].to(device), batch["lang_tokens"].to(device),
+                       batch["lang_mask"].to(device))
+        return image_bc_loss(pred, batch["target"].to(device), batch["bounds"])
+
+    def policy(self, model, meta, no_language):
+        return ImageBCPolicy(model, contract=meta["data_contract"], no_language=no_language)
+
+
+__all__ = ["ImageBCCNN", "ImageBCViT", "ImageBCPolicy", "ImageBCMethod", "action_targets", "image_bc_loss",
+           "decode_action", "ACTION_DIM"]

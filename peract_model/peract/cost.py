@@ -1,9 +1,10 @@
-"""Size and cost of a :class:`~peract_model.perceiver.PerceiverActor` without allocating it."""
+"""Size and cost of a :class:`~peract_model.peract.modeling.PerceiverActor` without allocating it."""
 from __future__ import annotations
 
 import torch
 
-from peract_model.perceiver import PerceiverActor, PerceiverConfig, head_input_dim
+from peract_model.peract.config import PerceiverConfig
+from peract_model.peract.modeling import PerceiverActor, head_input_dim
 
 
 def count_parameters(cfg: PerceiverConfig) -> int:

@@ -13,63 +13,23 @@ reference); in the closed loop on the previous level's argmax.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from peract_model.baselines import check_ints, config_from_dict
+from peract_data.actions import ActionSpace, quaternion_to_rotation_bins, rotation_bins_to_quaternion
+from peract_data.augmentation import augment_sample
+from peract_data.frames import FrameSamples, frames_contract
+from peract_data.observation import crop_bounds, fused_point_cloud, proprio_vector
+from peract_data.voxels import (point_to_voxel_coordinate, point_to_voxel_index, points_from_cameras, voxel_center,
+                                voxelize_points)
+from peract_model import losses as L
+from peract_model.c2farm.config import PRESETS, C2FARMConfig
 from peract_model.fast_ops import upsample_trilinear
-from peract_model.perceiver import grid_coordinates, masked_mean, spatial_softmax_keypoints
-from peract_model.policy import GoalPolicy, subvoxel_refine, subvoxel_sigma_of
-
-
-@dataclass(frozen=True)
-class C2FARMConfig:
-    """C2F-ARM-BC; the defaults are the paper's (two 32^3 levels, a 0.15 m cube) and the reference's
-    network (64 channels, 32-channel Inception bottlenecks, 128-wide MLP)."""
-
-    voxel_sizes: tuple[int, ...] = (32, 32)
-    """Voxels per side of each level's grid (multiples of 8: four U-Net scales)."""
-    crop_size: float = 0.15
-    """Side in metres of the cube every level after the first voxelizes around the previous one's voxel."""
-    kernels: int = 64
-    """Channels of the U-Net's first scale (a multiple of 4: the Inception branches)."""
-    inception_latent: int = 32
-    """Channels of the Inception blocks' 1x1 bottlenecks."""
-    dense_feats: int = 128
-    """Width of the MLP of the rotation / gripper / collide heads."""
-    in_channels: int = 10
-    """Channels of the voxel grids (mean xyz, mean RGB, occupancy, normalised index)."""
-    proprio_dim: int = 4
-    """Proprioception: gripper open, two finger positions, normalised time."""
-    lang_dim: int = 512
-    """Width of the language features (set from the data: 512 CLIP, 384 MiniLM)."""
-    rotation_bins: int = 72
-    """Bins per Euler axis (72 = 5 degrees)."""
-    lang_dropout: float = 0.0
-    """Dropout after the language products (the reference's lingunet_dropout)."""
-
-    def validate(self) -> "C2FARMConfig":
-        check_ints(self, ("voxel_sizes", "kernels", "inception_latent", "dense_feats", "in_channels", "lang_dim",
-                          "rotation_bins"))
-        check_ints(self, ("proprio_dim",), 0)
-        if any(n % 8 for n in self.voxel_sizes) or len(self.voxel_sizes) < 1:
-            raise ValueError(f"C2FARMConfig.voxel_sizes must be multiples of 8, got {self.voxel_sizes}")
-        if self.kernels % 4:
-            raise ValueError(f"C2FARMConfig.kernels must be a multiple of 4, got {self.kernels}")
-        if not self.crop_size > 0:
-            raise ValueError(f"C2FARMConfig.crop_size must be > 0, got {self.crop_size}")
-        return self
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d) -> "C2FARMConfig":
-        return config_from_dict(cls, d)
+from peract_model.layers import grid_coordinates, masked_mean, spatial_softmax_keypoints
+from peract_model.method import Method, fit_config
+from peract_model.policy import GoalPolicy
 
 
 def _conv(cin: int, cout: int, k: int) -> nn.Conv3d:
@@ -192,22 +152,16 @@ class C2FARMBC(nn.Module):
 
 def level_bounds(cfg: C2FARMConfig, scene_bounds, centre=None, level: int = 0) -> tuple[float, ...]:
     """Bounds of ``level``: the scene, or the crop cube around ``centre`` (3,)."""
-    from peract_data.observation import crop_bounds
-
     return tuple(float(b) for b in scene_bounds) if level == 0 else crop_bounds(centre, cfg.crop_size)
 
 
 def voxel_grid(points: torch.Tensor, rgb: torch.Tensor, bounds, n: int) -> torch.Tensor:
     """(1, 10, n, n, n) grid of one sample's points (P, 3) and uint8 RGB (P, 3) over ``bounds``."""
-    from peract_data.voxels import voxelize_points
-
     return voxelize_points(points[None].float(), rgb[None], bounds, n)
 
 
 def next_centre(index, bounds, n: int) -> np.ndarray:
     """Centre (3,) of voxel ``index`` of an n^3 grid over ``bounds``: where the next level zooms in."""
-    from peract_data.voxels import voxel_center
-
     return voxel_center(np.asarray(index), bounds, n)
 
 
@@ -219,14 +173,7 @@ class C2FARMPolicy(GoalPolicy):
         self.model, self.cfg = model, model.cfg
         self.subvoxel_sigma = float(subvoxel_sigma)
 
-    @classmethod
-    def from_meta(cls, model, meta: dict, no_language: bool) -> "C2FARMPolicy":
-        return cls(model, contract=meta["data_contract"], no_language=no_language,
-                   subvoxel_sigma=subvoxel_sigma_of(meta.get("train_config", {})))
-
     def observe(self, images: dict, gripper_open: bool, finger_positions, step: int):
-        from peract_data.observation import fused_point_cloud, proprio_vector
-
         cams = self.contract["cameras"]
         pts, rgb = fused_point_cloud(*([getattr(images[c], n) for c in cams]
                                        for n in ("depth", "intrinsics", "extrinsics", "rgb")))
@@ -235,10 +182,6 @@ class C2FARMPolicy(GoalPolicy):
 
     @torch.no_grad()
     def act_on_goal(self, cloud, proprio, goal: str) -> dict:
-        from peract_data.actions import ActionSpace, rotation_bins_to_quaternion
-        from peract_data.voxels import voxel_center
-        from peract_model.losses import unflatten_voxel_index
-
         pts, rgb = cloud
         tokens, mask = self.language(goal)
         self.model.eval()
@@ -251,9 +194,9 @@ class C2FARMPolicy(GoalPolicy):
             out = level(voxel_grid(pts, rgb, bounds, n).to(dev), proprio, g)
             out = {k: v.cpu() if isinstance(v, torch.Tensor) else v for k, v in out.items()}
             q = out["trans"][:, 0].float()
-            index = unflatten_voxel_index(q.reshape(1, -1).argmax(dim=1), n)
+            index = L.unflatten_voxel_index(q.reshape(1, -1).argmax(dim=1), n)
             centre = next_centre(index[0].numpy(), bounds, n)
-        coord = subvoxel_refine(q, index, self.subvoxel_sigma) if self.subvoxel_sigma > 0 else index.float()
+        coord = L.subvoxel_refine(q, index, self.subvoxel_sigma) if self.subvoxel_sigma > 0 else index.float()
         position = voxel_center(coord.double().numpy(), bounds, n)
         rot, grip, coll = out["rot"].argmax(-1), out["grip"].argmax(-1), out["collide"].argmax(-1)
         quat = rotation_bins_to_quaternion(rot[0].numpy(), ActionSpace(rotation_bins=self.cfg.rotation_bins))
@@ -262,5 +205,93 @@ class C2FARMPolicy(GoalPolicy):
                 "bounds": bounds}
 
 
-__all__ = ["C2FARMConfig", "C2FARMBC", "C2FARMPolicy", "LingUNet3d", "Inception3d", "level_bounds", "voxel_grid",
+# ----------------------------------------------------------------------------------------------
+# The method: trained on frames, each batch voxelized level by level
+# ----------------------------------------------------------------------------------------------
+
+class C2FARMMethod(Method):
+    name, title, data_kind, data_stage = "c2farm_bc", "C2F-ARM-BC", "frames", "frames"
+    config_class, presets = C2FARMConfig, PRESETS
+
+    def build(self, cfg):
+        return C2FARMBC(cfg)
+
+    def open_data(self, path, device=None):
+        return FrameSamples(path)
+
+    def contract(self, data):
+        return frames_contract(data)
+
+    def model_config(self, preset, contract):
+        return fit_config(self.preset(preset), lang_dim=contract["language_dim"],
+                         rotation_bins=contract["rotation_bins"])
+
+    def batch(self, data, indices, cfg, augment, rng):
+        """Every level's grid, centred (after the first) on the previous level's voxel holding the
+        target; targets in each level's own voxel coordinates."""
+        b = data.batch(indices)
+        cams = data.cameras
+        pts = points_from_cameras(*(torch.from_numpy(np.stack([b[f"{c}_{n}"] for c in cams], 1)).float()
+                                    for n in ("depth", "intrinsics", "extrinsics")))
+        rgb = torch.from_numpy(np.stack([b[f"{c}_rgb"] for c in cams], 1)).reshape(pts.shape[0], -1, 3)
+        poses = b["target_pose"].numpy()
+        levels = range(len(cfg.voxel_sizes))
+        grids: list[list] = [[] for _ in levels]
+        index = np.zeros((len(levels), len(poses), 3), np.int64)
+        coord = np.zeros((len(levels), len(poses), 3), np.float32)
+        quats = np.zeros((len(poses), 4))
+        for s, pose in enumerate(poses):
+            p, pos, quat = pts[s], pose[:3], pose[3:]
+            if augment is not None:
+                p, pos, quat, _ = augment_sample(p, pos, quat, rng, augment, data.bounds)
+            quats[s] = quat
+            centre = None
+            for i, n in zip(levels, cfg.voxel_sizes):
+                lb = level_bounds(cfg, data.bounds, centre, i)
+                grids[i].append(voxel_grid(p, rgb[s], lb, n))
+                index[i, s] = point_to_voxel_index(pos, lb, n)
+                coord[i, s] = point_to_voxel_coordinate(pos, lb, n)
+                centre = next_centre(index[i, s], lb, n)
+        bins = quaternion_to_rotation_bins(quats, ActionSpace(rotation_bins=cfg.rotation_bins))
+        out = {"grids": [torch.cat(g) for g in grids], "proprio": b["proprio"], "lang_tokens": b["lang_tokens"],
+               "lang_mask": b["lang_mask"], "rot_bins": torch.from_numpy(bins), "grip": b["gripper_open"],
+               "collide": b["ignore_collisions"], "index": b["index"]}
+        for i in levels:
+            out[f"trans_index{i}"] = torch.from_numpy(index[i])
+            out[f"trans_coord{i}"] = torch.from_numpy(coord[i])
+        return out
+
+    def losses(self, net, batch, cfg, device, autocast, channels_last):
+        fmt = torch.channels_last_3d if channels_last else torch.contiguous_format
+        with autocast():
+            out = net([g.to(device).contiguous(memory_format=fmt) for g in batch["grids"]], batch["proprio"].to(device),
+                      batch["lang_tokens"].to(device), batch["lang_mask"].to(device))
+        last = len(batch["grids"]) - 1
+        t = {k: batch[k].to(device) for k in ("rot_bins", "grip", "collide")}
+        fine = L.peract_loss({"trans": out[f"trans{last}"], "rot": out["rot"], "grip": out["grip"],
+                              "collide": out["collide"]},
+                             {**t, "trans_index": batch[f"trans_index{last}"].to(device),
+                              "trans_coord": batch[f"trans_coord{last}"].to(device)},
+                             **cfg.targets.loss_options())
+        res = dict(fine)
+        res[f"loss_trans{last}"] = fine["loss_trans"]
+        for i in range(last):
+            logits, n = L._trans_logits(out[f"trans{i}"])
+            target = batch[f"trans_index{i}"].to(device)
+            centre = batch[f"trans_coord{i}"].to(device) if cfg.targets.subvoxel_targets else None
+            li = L.soft_translation_loss(logits, L.flat_voxel_index(target, n), n, cfg.targets.trans_label_sigma, centre)
+            res[f"loss_trans{i}"] = li
+            res["loss"] = res["loss"] + li
+            res["loss_trans"] = res["loss_trans"] + li
+            with torch.no_grad():
+                err = (L.unflatten_voxel_index(logits.argmax(1), n) - target).abs().amax(-1)
+                res[f"acc_trans{i}_1vox"] = (err <= 1).float().mean()
+        return res
+
+    def policy(self, model, meta, no_language):
+        return C2FARMPolicy(model, contract=meta["data_contract"], no_language=no_language,
+                            subvoxel_sigma=model.cfg.targets.subvoxel_sigma)
+
+
+__all__ = ["C2FARMBC", "C2FARMPolicy", "C2FARMMethod", "LingUNet3d", "Inception3d", "level_bounds", "voxel_grid",
            "next_centre"]
