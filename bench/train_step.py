@@ -480,7 +480,7 @@ def print_split(r: dict):
         print(f"    {k:<17}{v / 1e9:9.2f} {100 * v / m['total']:6.2f} %")
 
 
-def main(argv=None):
+def _arguments(argv):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--presets", default="smoke,cpu", help="comma-separated; '' = none (e.g. with --split)")
     ap.add_argument("--batch-sizes", default="1,4")
@@ -506,7 +506,11 @@ def main(argv=None):
                     help="cpu, cuda, cuda:i or auto (cuda when torch sees a GPU): where the network runs")
     ap.add_argument("--worker", default="", help=argparse.SUPPRESS)
     ap.add_argument("--split-worker", default="", help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv=None):
+    args = _arguments(argv)
 
     if args.worker:
         spec = json.loads(args.worker)

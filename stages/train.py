@@ -346,17 +346,7 @@ def _train(method, shards_path, shards, contract: dict, model_cfg, overrides, ru
         import torch.distributed as dist  # only for torchrun
 
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    torch.manual_seed(config.seed)
-    model = method.build(model_cfg).to(device)
-    optimizer = model_cfg.optimizer.build(model.parameters())
-    if start.checkpoint is not None:
-        load_state(model, start.checkpoint, device)
-        optimizer.load_state_dict(load_optimizer_state(start.checkpoint))
-    net = model
-    if ddp:
-        from torch.nn.parallel import DistributedDataParallel  # only for torchrun
-
-        net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+    model, optimizer, net = _build(method, model_cfg, config.seed, device, start.checkpoint, ddp)
     sampler = TaskUniformSampler(shards.task_ids, config.batch_size, seed=config.seed)
     augment = AugmentConfig(translation=config.augment_translation,
                             yaw_degrees=config.augment_yaw_degrees) if config.augment else None
@@ -417,6 +407,22 @@ def _train(method, shards_path, shards, contract: dict, model_cfg, overrides, ru
     if log is not None and not log.plotted:
         plot_loss_curve(run / "metrics.jsonl", run / "loss.png")
     return row
+
+
+def _build(method, model_cfg, seed: int, device, checkpoint: Path | None, ddp: bool):
+    """(model, its optimiser, the module to call: the model or its DDP wrapper), from ``seed`` or
+    with the weights and optimiser state of ``checkpoint``."""
+    torch.manual_seed(seed)
+    model = method.build(model_cfg).to(device)
+    optimizer = model_cfg.optimizer.build(model.parameters())
+    if checkpoint is not None:
+        load_state(model, checkpoint, device)
+        optimizer.load_state_dict(load_optimizer_state(checkpoint))
+    if not ddp:
+        return model, optimizer, model
+    from torch.nn.parallel import DistributedDataParallel  # only for torchrun
+
+    return model, optimizer, DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
 
 
 def _zero_language(batch: dict) -> None:
