@@ -46,16 +46,23 @@ def synthetic_occupancy(n: int, V: int, seed: int = 0) -> np.ndarray:
     return unflatten_index(np.sort(flat), V)
 
 
-def bench_voxels(V: int, n: int, frames: int, tmp: Path) -> None:
-    idx = synthetic_occupancy(n, V)
-    colors = np.random.default_rng(1).integers(0, 256, (len(idx), 3)).astype(np.uint8)
-    empty = tmp / "empty.rrd"
+def empty_and_new_recording(tmp: Path, name: str):
+    """(bytes of an empty .rrd, the path of a new one named ``name``, its recording): what a
+    benchmark logs is measured as the new file's size beyond the empty one's."""
+    empty = tmp / f"empty-{name}.rrd"
     rec = viz.new_recording("bench")
     viz.attach_sinks(rec, save=empty)
     rec.disconnect()
-    path = tmp / "voxels.rrd"
+    path = tmp / f"{name}.rrd"
     rec = viz.new_recording("bench")
     viz.attach_sinks(rec, save=path)
+    return empty.stat().st_size, path, rec
+
+
+def bench_voxels(V: int, n: int, frames: int, tmp: Path) -> None:
+    idx = synthetic_occupancy(n, V)
+    colors = np.random.default_rng(1).integers(0, 256, (len(idx), 3)).astype(np.uint8)
+    empty_bytes, path, rec = empty_and_new_recording(tmp, "voxels")
     ts = []
     for f in range(frames):
         rec.set_time("frame", sequence=f)
@@ -66,7 +73,7 @@ def bench_voxels(V: int, n: int, frames: int, tmp: Path) -> None:
     rec.flush()
     rec.disconnect()
     t_flush = time.perf_counter() - t
-    per_frame = (path.stat().st_size - empty.stat().st_size) / frames
+    per_frame = (path.stat().st_size - empty_bytes) / frames
     print(f"voxels: {len(idx)} occupied of {V}^3, {frames} frames: log_voxels median {np.median(ts) * 1e3:.1f} ms "
           f"(min {np.min(ts) * 1e3:.1f}), flush+close {t_flush * 1e3:.0f} ms for all; "
           f"{per_frame / 1e6:.3f} MB per voxel frame ({per_frame / len(idx):.1f} B/voxel)")
@@ -76,13 +83,7 @@ def bench_q_map(V: int, k: int, frames: int, tmp: Path) -> None:
     rng = np.random.default_rng(2)
     qs = [rng.normal(size=(V, V, V)).astype(np.float32) for _ in range(min(frames, 2))]
     rot, grip, col = rng.normal(size=(3, 72)), rng.normal(size=2), rng.normal(size=2)
-    empty = tmp / "empty_q.rrd"
-    rec = viz.new_recording("bench")
-    viz.attach_sinks(rec, save=empty)
-    rec.disconnect()
-    path = tmp / "q_map.rrd"
-    rec = viz.new_recording("bench")
-    viz.attach_sinks(rec, save=path)
+    empty_bytes, path, rec = empty_and_new_recording(tmp, "q_map")
     tq, tb = [], []
     for f in range(frames):
         rec.set_time("step", sequence=f)
@@ -94,7 +95,7 @@ def bench_q_map(V: int, k: int, frames: int, tmp: Path) -> None:
         tb.append(time.perf_counter() - t)
     rec.flush()
     rec.disconnect()
-    per_frame = (path.stat().st_size - empty.stat().st_size) / frames
+    per_frame = (path.stat().st_size - empty_bytes) / frames
     print(f"q-map: top {k} of {V}^3, {frames} frames: log_q_map median {np.median(tq) * 1e3:.1f} ms, "
           f"bar charts {np.median(tb) * 1e3:.1f} ms; {per_frame / 1e3:.1f} kB per frame "
           f"({per_frame / k:.1f} B per Q-map voxel, bar charts included)")

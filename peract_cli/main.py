@@ -282,7 +282,8 @@ def eval_command(run_dir, checkpoint, recipe, out, overwrite, record, record_top
     default to the recipe's val_episodes / test_episodes for the split."""
     import dataclasses  # noqa: PLC0415
 
-    from stages.evaluate import evaluate_test_split, results_table, run_dir_of, validate_run  # noqa: PLC0415
+    from stages.evaluate import evaluate_test_split, run_dir_of, validate_run  # noqa: PLC0415
+    from stages.report import results_table  # noqa: PLC0415
     from stages.recipes import with_options  # noqa: PLC0415
 
     try:

@@ -1,11 +1,13 @@
-"""Scale-out on Ray (``--backend ray`` of ``peract generate`` and ``peract eval``).
+"""Scale-out on Ray (``--backend ray`` of ``peract generate`` and ``peract eval``): the Ray
+:class:`peract_data.parallel.Executor`.
 
-A stage splits its work into shards by episode index (as ``--shard k/n`` does) and runs each shard
+A map splits its jobs into ``workers`` shards (job i into shard ``i % workers``) and runs each shard
 as one Ray task on the cluster that ``RAY_ADDRESS`` names (without it, an already initialised Ray
 in this process, else a local Ray instance started here and shut down at the end). A shard's task
-is a generator: it yields one result per episode, which travels back through Ray's object store,
-so the cluster's nodes need peract installed (the same version: checked) but no shared filesystem;
-the driver writes every file, exactly as the local backend does.
+is a generator: it yields one result per job, which travels back through Ray's object store, so
+the cluster's nodes need peract installed (the same version: checked) but no shared filesystem:
+the files the jobs read are shipped to them, and the driver writes every output file (the map's
+``store``), exactly as the local backend does.
 
 Ray is an optional dependency (``pip install 'peract[ray]'``); nothing here imports it until a
 stage asks for the Ray backend.
@@ -13,27 +15,19 @@ stage asks for the Ray backend.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
-from typing import Any, Callable, Iterable, Iterator, Sequence
+import re
+import socket
+import tempfile
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 from peract_data.errors import ArtifactError
+from peract_data.parallel import Store, progress_bar
+from peract_data.storage import code_version
 
-__all__ = ["BACKENDS", "check_backend", "ray_session", "imap_shards", "shard_by_index"]
-
-BACKENDS = ("local", "ray")
-
-
-def check_backend(backend: str) -> str:
-    """``backend`` if it is ``local`` or ``ray`` (and Ray is importable); ArtifactError otherwise."""
-    if backend not in BACKENDS:
-        raise ArtifactError(f"--backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    if backend == "ray":
-        try:
-            import ray  # noqa: F401
-        except ImportError as e:
-            raise ArtifactError(f"--backend ray needs the ray package ({e}); install it with "
-                                "pip install 'peract[ray]' (or make install)") from None
-    return backend
+__all__ = ["RayExecutor", "ray_session", "imap_shards", "shard_jobs"]
 
 
 @contextlib.contextmanager
@@ -41,7 +35,7 @@ def ray_session() -> Iterator[None]:
     """Connect to Ray for the duration of the block: reuse a Ray already initialised in this
     process, else ``ray.init(address=$RAY_ADDRESS)`` (a new local instance when unset), which is
     shut down again when the block ends."""
-    import ray
+    import ray  # noqa: PLC0415 - optional dependency, only for this backend
 
     if ray.is_initialized():
         yield
@@ -62,9 +56,6 @@ def ray_session() -> Iterator[None]:
 
 def _probe(address: str | None, timeout: float = 5.0) -> None:
     """Fail fast on a ``host:port`` nobody listens on (``ray.init`` would retry for minutes)."""
-    import re
-    import socket
-
     m = re.fullmatch(r"([\w.-]+):(\d+)", address or "")
     if not m:
         return  # unset, "auto", "ray://...": left to Ray
@@ -75,18 +66,77 @@ def _probe(address: str | None, timeout: float = 5.0) -> None:
                             "start one (ray start --head) or fix RAY_ADDRESS") from None
 
 
-def shard_by_index(items: Sequence[dict], shards: int, key: str) -> list[list[dict]]:
-    """``items`` split into at most ``shards`` lists by ``item[key] % shards`` (episode index),
-    keeping their order; empty shards are dropped."""
+
+
+class RayExecutor:
+    """The Ray :class:`peract_data.parallel.Executor`: ``workers`` Ray tasks a map. ``with`` it, one
+    Ray connection serves every map; a map outside the block connects for itself."""
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self._session = contextlib.ExitStack()
+
+    def runs_in_this_process(self, jobs: int) -> bool:
+        return False
+
+    def map(self, fn: Callable[[Any], Any], jobs: Sequence[Any], *, store: Store | None = None,
+            inputs: Mapping[str, Sequence[str]] | None = None, ordered: bool = True, progress: str | None = None,
+            done: int = 0) -> Iterator[Any]:
+        """:meth:`peract_data.parallel.Executor.map` on the cluster; ``store`` runs here."""
+        files = _read_inputs(jobs, inputs or {})
+        waiting: dict[int, Any] = {}   # ordered: results that arrived before an earlier job's
+        next_i = 0
+        with ray_session(), progress_bar(progress, done + len(jobs), done) as bar:
+            for i, result in imap_shards(functools.partial(_map_shard, fn), shard_jobs(jobs, self.workers),
+                                         blobs=[files]):
+                waiting[i] = result if store is None else store(jobs[i], result)
+                bar.update()
+                while waiting and (not ordered or next_i in waiting):
+                    yield waiting.pop(next_i if ordered else i)
+                    next_i += 1
+
+    def __enter__(self) -> "RayExecutor":
+        self._session.enter_context(ray_session())
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self._session.close()
+
+
+def shard_jobs(jobs: Sequence[Any], shards: int) -> list[list[tuple[int, Any]]]:
+    """``(i, job)`` pairs split into at most ``shards`` lists, job i into list ``i % shards``, keeping
+    their order; empty lists are dropped."""
     n = max(1, int(shards))
-    out = [[it for it in items if int(it[key]) % n == k] for k in range(n)]
+    out = [[(i, job) for i, job in enumerate(jobs) if i % n == k] for k in range(n)]
     return [s for s in out if s]
+
+
+def _read_inputs(jobs: Sequence[dict], inputs: Mapping[str, Sequence[str]]) -> dict[str, dict[str, dict[str, bytes]]]:
+    """{job key: {folder: {file name: bytes}}} of every folder the jobs name under the keys of ``inputs``."""
+    return {key: {folder: {name: (Path(folder) / name).read_bytes() for name in names}
+                  for folder in dict.fromkeys(str(job[key]) for job in jobs)}
+            for key, names in inputs.items()}
+
+
+def _map_shard(fn: Callable[[Any], Any], shard: list[tuple[int, dict]],
+               files: dict[str, dict[str, dict[str, bytes]]]) -> Iterator[tuple[int, Any]]:
+    """The body of one shard's Ray task: write the shipped input folders to a temporary folder
+    (removed at the end), then ``(i, fn(job))`` for every job, its input keys pointing at the copies."""
+    with tempfile.TemporaryDirectory(prefix="peract-inputs-") as tmp:
+        copies: dict[str, dict[str, str]] = {}
+        for key, folders in files.items():
+            for n, (folder, content) in enumerate(folders.items()):
+                copy = Path(tmp) / key / str(n) / Path(folder).name
+                copy.mkdir(parents=True)
+                for name, data in content.items():
+                    (copy / name).write_bytes(data)
+                copies.setdefault(key, {})[folder] = str(copy)
+        for i, job in shard:
+            yield i, fn({**job, **{key: where[str(job[key])] for key, where in copies.items()}})
 
 
 def _run_shard(fn: Callable[..., Iterable[Any]], payload: Any, *blobs: Any) -> Iterator[Any]:
     """The Ray task of one shard: first this worker's peract version, then ``fn``'s items."""
-    from peract_data.storage import code_version
-
     yield {"peract_version": code_version()}
     yield from fn(payload, *blobs)
 
@@ -107,9 +157,7 @@ def imap_shards(fn: Callable[..., Iterable[Any]], payloads: Sequence[Any], *, bl
     are put into the object store once and handed to every task. Call inside :func:`ray_session`.
     A task that fails raises here (its ArtifactError as an ArtifactError); the other tasks are
     cancelled when this generator is closed early or raises."""
-    import ray
-
-    from peract_data.storage import code_version
+    import ray  # noqa: PLC0415 - optional dependency, only for this backend
 
     refs = [ray.put(b) for b in blobs]
     remote = ray.remote(num_cpus=num_cpus)(_run_shard)

@@ -46,6 +46,7 @@ __all__ = [
     "commit_folder", "open_group", "create_array", "verify_store", "SHARD_FRAMES",
     "identity_of", "attributes_sha256", "check_attributes", "check_writable", "check_no_overlap", "write_error",
     "locked_folder", "lock_holder", "remove_stale", "remove_stale_siblings", "chunk_errors",
+    "atomic_file", "write_atomic", "write_json_atomic",
 ]
 
 MANIFEST_NAME = "manifest.json"
@@ -182,16 +183,39 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def write_json_atomic(path: Path, obj: Any) -> None:
-    """Write JSON to ``path`` through a temporary file + fsync + os.replace."""
+def _temporary_sibling(path: Path) -> Path:
+    """A name beside ``path`` no other writer uses (pid + random token), hidden, with ``path``'s
+    suffix (writers such as matplotlib pick the format from it)."""
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` for a writer that needs a file name (``savefig``, a
+    Rerun ``.rrd``); when the block succeeds the file is fsynced and ``os.replace``d onto
+    ``path``, so readers see the old file or the complete new one; on failure it is removed."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(_jsonable(obj), f, indent=2, sort_keys=True, allow_nan=False)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    tmp = _temporary_sibling(path)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:
+    """Write ``data`` (str: UTF-8) to ``path`` through :func:`atomic_file`."""
+    with atomic_file(path) as tmp:
+        tmp.write_bytes(data.encode("utf-8") if isinstance(data, str) else data)
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
+    """Write ``obj`` as indented, key-sorted JSON to ``path`` through :func:`write_atomic`."""
+    write_atomic(path, json.dumps(_jsonable(obj), indent=2, sort_keys=True, allow_nan=False) + "\n")
 
 
 def write_manifest(folder: str | os.PathLike, manifest: Mapping[str, Any]) -> Path:

@@ -17,6 +17,10 @@ The network runs on ``EvalConfig.device`` (auto = CUDA when torch sees a GPU); t
 rendering and the sparse voxels of each observation stay on the CPU, the dense grid is built on
 the device. Results record wall times (per episode and in total) and hold paths relative to the
 folder they are written to.
+
+The episodes run on the ``backend``'s executor (``peract_data.parallel``: local worker processes or
+Ray tasks, each with its own simulator and policy); the tables of ``results.md`` come from
+``stages.report``.
 """
 from __future__ import annotations
 
@@ -27,15 +31,16 @@ import time
 import dataclasses
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Protocol, Sequence
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 
 from peract_data.errors import ArtifactError, MotionError, option_int
-from peract_data.parallel import SpawnPool, imap_spawn
-from peract_data.ray_backend import check_backend
+from peract_data.parallel import Executor, check_backend, open_executor, progress_bar
 from peract_data.seeds import SPLIT_SEED_RANGES, VARIATION_MODES, balanced_variation, check_split
-from peract_data.storage import canonical_json, canonical_sha256, check_no_overlap, make_dirs, write_error, write_json_atomic
+from peract_data.storage import (canonical_json, check_no_overlap, check_writable, make_dirs, write_atomic, write_error,
+                                 write_json_atomic)
+from stages.report import plot_validation, results_markdown, run_identity
 
 
 
@@ -64,8 +69,8 @@ class EvalConfig:
     device: str = "auto"
     """Where the network runs: auto (CUDA when torch sees a GPU, else the CPU), cpu, cuda or cuda:i."""
     backend: str = "local"
-    """``local`` (worker processes on this machine) or ``ray``: ``workers`` Ray tasks, task k running
-    the episode indices ``index % workers == k``, on the cluster RAY_ADDRESS names. Same results."""
+    """``local`` (worker processes on this machine) or ``ray``: ``workers`` Ray tasks on the cluster
+    RAY_ADDRESS names. Same results."""
 
     def validated(self) -> "EvalConfig":
         """``self``, after checking every number (one-line ArtifactError naming the option) before
@@ -222,13 +227,15 @@ def run_episode(policy, task: str, episode: int, seed: int, config: EvalConfig,
 
 
 # ------------------------------------------------------------------------------------------------
-# Many episodes, in worker processes
+# Many episodes, on an executor
 # ------------------------------------------------------------------------------------------------
 
 _POLICY: dict = {}
+"""The policy a worker process last loaded, by (checkpoint, no_language, device): kept across jobs."""
 
 
 def _episode_job(job: dict) -> dict:
+    """One episode of an evaluation map (``asdict(EpisodeResult)``), in a worker or in this process."""
     device = job["config"].get("device", "cpu")
     key = f"{job['checkpoint']}\0{job['config']['no_language']}\0{device}"
     if key not in _POLICY:
@@ -257,20 +264,14 @@ def encode_goals(jobs: list[dict], encoder_name: str) -> None:
         j["goal_features"] = (np.asarray(tokens[i:i + 1], np.float32), np.asarray(mask[i:i + 1], bool))
 
 
-def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, progress: bool = True,
-                        recording: Recording | None = None, pool: SpawnPool | None = None) -> dict:
-    """Evaluate one checkpoint on ``config.episodes`` episodes per task; returns the results dict.
-
-    ``recording``: also log every step of every episode to it (``stages.view.EvalRecording``);
-    the episodes then run in this process, so it needs ``config.workers == 1``, and the results
-    are the same as without it. ``pool``: run the episodes in these worker processes (kept across
-    calls) instead of starting ``config.workers`` new ones; the results are the same."""
-    from peract_data.tasks import TASKS
+def _checked_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig,
+                        recording: Recording | None) -> tuple[Path, dict, tuple[str, ...]]:
+    """(the verified checkpoint, its metadata, the tasks to evaluate), after every check that can
+    fail before an episode runs (one-line ArtifactErrors)."""
+    from peract_data.tasks import TASKS  # noqa: PLC0415 - imports the simulator
     from peract_data.actions import check_rotation_convention
-    from peract_model.checkpoint import check_contract, read_checkpoint_meta, verify_checkpoint
-    from peract_model.device import resolve_device
+    from peract_model.checkpoint import check_contract, read_checkpoint_meta, verify_checkpoint  # noqa: PLC0415 - torch
 
-    config = config.validated()
     ckpt = verify_checkpoint(checkpoint)  # links, lineage, sha256 of the files: before any episode
     meta = read_checkpoint_meta(ckpt)
     contract = meta["data_contract"]
@@ -281,7 +282,6 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, pr
     if unknown:
         raise ArtifactError(f"unknown tasks {unknown}; the suite has: {', '.join(TASKS)}")
     check_contract(contract, {**contract, "tasks": list(tasks)}, "the evaluation's task list")
-    i, n = config.shard
     method = meta.get("train_config", {}).get("method", "peract")
     if recording is not None and method != "peract":
         raise ArtifactError(f"--record logs PerAct's voxels and Q-maps; evaluate this {method} checkpoint without it")
@@ -289,6 +289,23 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, pr
         raise ArtifactError(f"--record runs the episodes in this process: use --workers 1 (got --workers {config.workers})")
     if recording is not None and config.backend != "local":
         raise ArtifactError("--record runs the episodes in this process: use --backend local")
+    return ckpt, meta, tasks
+
+
+def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, progress: bool = True,
+                        recording: Recording | None = None, executor: Executor | None = None) -> dict:
+    """Evaluate one checkpoint on ``config.episodes`` episodes per task; returns the results dict.
+
+    ``recording``: also log every step of every episode to it (``stages.view.EvalRecording``);
+    the episodes then run in this process, so it needs ``config.workers == 1``, and the results
+    are the same as without it. ``executor``: run the episodes there (workers kept across calls)
+    instead of on a new one of ``config.backend`` with ``config.workers``; the results are the same."""
+    from peract_model.checkpoint import CHECKPOINT_JSON, WEIGHTS  # noqa: PLC0415 - imports torch
+    from peract_model.device import resolve_device  # noqa: PLC0415 - imports torch
+
+    config = config.validated()
+    ckpt, meta, tasks = _checked_checkpoint(checkpoint, config, recording)
+    i, n = config.shard
     seeds = episode_seeds(config)
     device = resolve_device(config.device)   # a one-line error before any worker starts
     # The backend only says where the episodes run: results.json is the same either way.
@@ -297,90 +314,40 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, pr
     jobs = [{"checkpoint": str(ckpt), "config": cfg_dict, "task": t, "episode": e, "seed": s,
              "variation": episode_variation(config, t, e)} for t in tasks for e, s in enumerate(seeds) if e % n == i]
     desc = f"eval {ckpt.name} {config.split}"
-    header = {"checkpoint": str(ckpt), "step": meta["step"], "method": method, "config": cfg_dict,
-              "data_contract": contract, "run": run_identity(meta)}
+    header = {"checkpoint": str(ckpt), "step": meta["step"], "method": meta.get("train_config", {}).get("method", "peract"),
+              "config": cfg_dict, "data_contract": meta["data_contract"], "run": run_identity(meta)}
     start = time.perf_counter()
-    if recording is None:
-        if config.workers > 1 or config.backend == "ray":
-            encode_goals(jobs, contract["language_encoder"])
-        if config.backend == "ray":
-            episodes = _map_ray(jobs, ckpt, config.workers, progress, desc)
-        else:
-            episodes = _map(jobs, config.workers, progress, desc=desc, pool=pool)
-        return summarize(episodes, tasks, {**header, "wall_s": round(time.perf_counter() - start, 3)})
-    results = _map_recorded(jobs, ckpt, dataclasses.replace(config, device=str(device)), recording, progress, desc)
-    return {**summarize(results, tasks, {**header, "wall_s": round(time.perf_counter() - start, 3)}),
-            "recording": recording.summary()}
+    if recording is not None:
+        episodes = _map_recorded(jobs, ckpt, dataclasses.replace(config, device=str(device)), recording, desc,
+                                 progress)
+        return {**summarize(episodes, tasks, {**header, "wall_s": round(time.perf_counter() - start, 3)}),
+                "recording": recording.summary()}
+    with _held(executor, config) as executor:
+        if not executor.runs_in_this_process(len(jobs)):  # workers get the goals' features, not the encoder
+            encode_goals(jobs, meta["data_contract"]["language_encoder"])
+        episodes = list(executor.map(_episode_job, jobs, inputs={"checkpoint": (CHECKPOINT_JSON, WEIGHTS)},
+                                     progress=desc if progress else None))
+    return summarize(episodes, tasks, {**header, "wall_s": round(time.perf_counter() - start, 3)})
 
 
-def _map_recorded(jobs: list[dict], ckpt: Path, config: EvalConfig, recording: Recording, progress: bool,
-                  desc: str) -> list[dict]:
+def _held(executor: Executor | None, config: EvalConfig) -> contextlib.AbstractContextManager[Executor]:
+    """``executor`` (left open), else a new one of ``config``'s backend and workers."""
+    return contextlib.nullcontext(executor) if executor is not None else open_executor(config.backend, config.workers)
+
+
+def _map_recorded(jobs: list[dict], ckpt: Path, config: EvalConfig, recording: Recording, desc: str,
+                  progress: bool) -> list[dict]:
     """The episodes one after another in this process, each step logged to ``recording``."""
-    from tqdm import tqdm
-
     policy = load_policy(ckpt, no_language=config.no_language, device=config.device)
-    bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress)
     out = []
-    with recording.open(desc, policy.contract):
+    with recording.open(desc, policy.contract), progress_bar(desc if progress else None, len(jobs)) as bar:
         for j in jobs:
             ep = recording.episode(j["task"], j["episode"], j["seed"])
             res = asdict(run_episode(policy, j["task"], j["episode"], j["seed"], config, recorder=ep))
             ep.end(res)
             out.append(res)
             bar.update(1)
-    bar.close()
     return out
-
-
-def _map(jobs: list[dict], workers: int, progress: bool, desc: str, pool: SpawnPool | None = None) -> list[dict]:
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress)
-    out = []
-    for r in imap_spawn(_episode_job, jobs, workers, pool=pool):
-        out.append(r)
-        bar.update(1)
-    bar.close()
-    return out
-
-
-def _ray_eval_shard(jobs: list[dict], checkpoint_files: dict[str, bytes]) -> Iterator[dict]:
-    """One Ray task (``--backend ray``): write the checkpoint sent by the driver to a temporary
-    folder (the nodes need no shared filesystem), then run the shard's episodes one by one."""
-    import shutil
-    import tempfile
-
-    tmp = Path(tempfile.mkdtemp(prefix="peract-eval-"))
-    try:
-        ckpt = tmp / Path(jobs[0]["checkpoint"]).name
-        ckpt.mkdir()
-        for name, data in checkpoint_files.items():
-            (ckpt / name).write_bytes(data)
-        for job in jobs:
-            yield {"task": job["task"], "episode": job["episode"], "result": _episode_job({**job, "checkpoint": str(ckpt)})}
-    finally:
-        _POLICY.clear()
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _map_ray(jobs: list[dict], ckpt: Path, workers: int, progress: bool, desc: str) -> list[dict]:
-    """The episodes as ``workers`` Ray tasks (split by episode index), results in job order."""
-    from tqdm import tqdm
-
-    from peract_data.ray_backend import imap_shards, ray_session, shard_by_index
-    from peract_model.checkpoint import CHECKPOINT_JSON, WEIGHTS
-
-    files = {name: (ckpt / name).read_bytes() for name in (CHECKPOINT_JSON, WEIGHTS)}
-    results: dict[tuple[str, int], dict] = {}
-    bar = tqdm(total=len(jobs), desc=desc, unit="episode", disable=not progress)
-    try:
-        with ray_session():
-            for item in imap_shards(_ray_eval_shard, shard_by_index(jobs, workers, "episode"), blobs=[files]):
-                results[(item["task"], item["episode"])] = item["result"]
-                bar.update(1)
-    finally:
-        bar.close()
-    return [results[(j["task"], j["episode"])] for j in jobs]
 
 
 def summarize(episodes: list[dict], tasks: Sequence[str], header: dict) -> dict:
@@ -426,41 +393,22 @@ def relative_paths(results: dict, folder: str | os.PathLike) -> dict:
 # ------------------------------------------------------------------------------------------------
 
 def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool = True,
-                 pool: SpawnPool | None = None) -> dict:
-    """Evaluate every checkpoint of ``run`` on ``config.split`` (in ``pool`` when given); mark the
-    best as ``RUN/best``. Returns {step: mean success}."""
-    from peract_model.checkpoint import verify_checkpoint
-
+                 executor: Executor | None = None) -> dict:
+    """Evaluate every checkpoint of ``run`` on ``config.split`` (on ``executor`` when given, else on
+    one of ``config``'s backend for all of them); mark the best as ``RUN/best``. Returns {step: mean success}."""
     config = config.validated()
     run = Path(run)
-    ckpt_root = run / "checkpoints"
-    if not ckpt_root.is_dir():
-        raise ArtifactError(f"no run at {run}: expected {ckpt_root}; train first or fix --run")
-    steps = sorted(p for p in ckpt_root.glob("step-*") if (p / "checkpoint.json").is_file())
-    if not steps:
-        raise ArtifactError(f"{ckpt_root} holds no complete checkpoint; train first")
-    for ckpt in steps:
-        verify_checkpoint(ckpt)
+    steps = _complete_checkpoints(run)
     out_dir = run / "eval" / config.split
     make_dirs(out_dir, for_out=out_dir)
     scores, per_task = {}, {}
-    if config.backend == "ray":  # one Ray connection (or local Ray instance) for every checkpoint
-        from peract_data.ray_backend import ray_session
-
-        session = ray_session()
-    else:
-        session = contextlib.nullcontext()
-    with session, SpawnPool(config.workers) if pool is None else contextlib.nullcontext(pool) as pool:  # one for all
+    identity = canonical_json(config.identity())
+    with _held(executor, config) as executor:
         for ckpt in steps:
             path = out_dir / f"{ckpt.name}.json"
-            identity = canonical_json(config.identity())
-            res = None
-            if path.exists():
-                prev = json.loads(path.read_text())
-                if prev.get("identity") == identity:
-                    res = prev
-            if res is None:
-                res = relative_paths(evaluate_checkpoint(ckpt, config, progress=progress, pool=pool), out_dir)
+            res = json.loads(path.read_text()) if path.exists() else None
+            if res is None or res.get("identity") != identity:
+                res = relative_paths(evaluate_checkpoint(ckpt, config, progress=progress, executor=executor), out_dir)
                 res["identity"] = identity
                 write_json_atomic(path, res)
             scores[ckpt.name] = res["aggregated"]["mean_success_rate"]
@@ -477,176 +425,31 @@ def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool =
     return scores
 
 
-def validation_figure(scores: dict[str, float], per_task: dict[str, dict[str, float]] | None = None,
-                      best: str | None = None, title: str = ""):
-    """Success (%) against the training step: the mean over tasks (bold) and one curve per task,
-    the best checkpoint marked; returns the matplotlib figure."""
-    import matplotlib
+def _complete_checkpoints(run: Path) -> list[Path]:
+    """``run``'s complete checkpoints in step order, each verified; ArtifactError when there are none."""
+    from peract_model.checkpoint import verify_checkpoint  # noqa: PLC0415 - imports torch
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import MaxNLocator
-
-    names = sorted(scores, key=lambda k: int(k.split("-")[1]))
-    steps = [int(k.split("-")[1]) for k in names]
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    tasks = sorted({t for v in (per_task or {}).values() for t in v})
-    for i, t in enumerate(tasks):
-        ax.plot(steps, [per_task[n].get(t, np.nan) for n in names], marker=".", lw=1, alpha=0.8, color=f"C{i + 1}",
-                label=t.replace("_", " "))
-    ax.plot(steps, [scores[n] for n in names], marker="o", lw=2.5, color="C0", label="mean over tasks")
-    if best in scores:
-        b = int(best.split("-")[1])
-        ax.axvline(b, color="0.5", ls="--", lw=1)
-        ax.annotate(f"best: step {b}, {scores[best]:.0f} %", (b, scores[best]), textcoords="offset points",
-                    xytext=(6, 6), fontsize=8)
-    ax.set_xlabel("training step (checkpoint)")
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(-2, 102)
-    ax.set_title(title or "Validation success")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
-    fig.tight_layout()
-    return fig
-
-
-def plot_validation(scores: dict[str, float], png: Path, *, per_task: dict[str, dict[str, float]] | None = None,
-                    best: str | None = None, title: str = "") -> None:
-    """Draw :func:`validation_figure` into ``png`` (replaced atomically)."""
-    import matplotlib.pyplot as plt
-
-    fig = validation_figure(scores, per_task, best, title)
-    tmp = png.with_name(f".{png.name}.tmp.png")
-    fig.savefig(tmp, dpi=100, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, png)
-
-
-PAPER_10_DEMOS = {
-    "open_drawer": 68, "slide_block_to_color_target": 32, "sweep_to_dustpan_of_size": 72, "meat_off_grill": 68,
-    "turn_tap": 72, "put_item_in_drawer": 16, "close_jar": 32, "reach_and_drag": 36, "stack_blocks": 12,
-    "light_bulb_in": 28, "put_money_in_safe": 16, "place_wine_at_rack_location": 20, "put_groceries_in_cupboard": 0,
-    "place_shape_in_shape_sorter": 16, "push_buttons": 56, "insert_onto_square_peg": 4, "stack_cups": 0,
-    "place_cups": 0,
-}
-"""PerAct's success (%) per task in the paper's Table 1, multi-task, 10 demos a task, 25 test episodes."""
-
-
-def results_table(results: dict, name: str = "PerAct (peract)", *more: tuple[str, dict], paper: bool = False) -> str:
-    """Markdown table laid out like the paper's Table 1: tasks as columns in the paper's order, success
-    % in cells; one row per (name, results), ``results`` first and then each of ``more`` (same tasks);
-    ``paper`` adds the paper's 10-demo row and the distance of ``results`` to it."""
-    return _table([(name, results), *more], distance_of=0 if paper else None)
-
-
-def _table(rows: Sequence[tuple[str, dict]], distance_of: int | None) -> str:
-    """Table 1's layout of ``rows``; ``distance_of``: the row whose distance to the paper's 10-demo row
-    is added under that row (a task the paper does not report reads "-" and is left out of the means)."""
-    order = list(PAPER_10_DEMOS)
-    tasks = sorted(rows[0][1]["per_task"], key=lambda t: order.index(t) if t in order else len(order))
-    lines = ["| Method | " + " | ".join(t.replace("_", " ") for t in tasks) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
-    for row_name, row in rows:
-        lines.append(f"| {row_name} | " + " | ".join(f"{row['per_task'][t]['success_rate']:.0f}" for t in tasks)
-                     + f" | {row['aggregated']['mean_success_rate']:.1f} |")
-    if distance_of is not None:
-        known = [t for t in tasks if t in PAPER_10_DEMOS]
-        name, ours = rows[distance_of][0], {t: rows[distance_of][1]["per_task"][t]["success_rate"] for t in known}
-        paper_mean = f"{np.mean([PAPER_10_DEMOS[t] for t in known]):.1f}" if known else "-"
-        gap_mean = f"{np.mean([ours[t] - PAPER_10_DEMOS[t] for t in known]):+.1f}" if known else "-"
-        lines.append("| paper, 10 demos | " + " | ".join(str(PAPER_10_DEMOS.get(t, "-")) for t in tasks)
-                     + f" | {paper_mean} |")
-        lines.append(f"| {name} − paper | " + " | ".join(f"{ours[t] - PAPER_10_DEMOS[t]:+.0f}" if t in ours else "-"
-                                                       for t in tasks)
-                     + f" | {gap_mean} |")
-    return "\n".join(lines) + "\n"
-
-
-def variation_table(results: dict) -> str:
-    """Success (%) per variation of every task: one line a task, ``variation: rate (episodes)``."""
-    lines = []
-    for t, d in results["per_task"].items():
-        per_variation = sorted(d.get("per_variation", {}).items(), key=lambda vx: int(vx[0]))   # JSON keys are strings
-        cells = ", ".join(f"{v}: {x['success_rate']:.0f} ({x['episodes']})" for v, x in per_variation)
-        lines.append(f"- {t}: {cells}")
-    return "\n".join(lines) + "\n"
-
-
-def run_identity(meta: dict) -> dict:
-    """Which training run a results file evaluated (from its checkpoint's metadata): ``run_id``,
-    ``seed``, ``iterations`` and ``config_id``, a hash of the training settings but the seed and
-    those that only say where it ran (``peract_model.checkpoint.training_settings``), so that tables tell
-    training seeds of one configuration from other configurations."""
-    from peract_model.checkpoint import training_settings
-
-    train = dict(meta.get("train_config", {}))
-    settings = {k: v for k, v in training_settings(train).items() if k != "seed"}
-    config_id = canonical_sha256(settings)[:12] if train else None
-    return {"run_id": meta.get("run_id"), "seed": train.get("seed"), "iterations": train.get("iterations"),
-            "config_id": config_id}
-
-
-def mean_of_results(results: Sequence[dict]) -> dict:
-    """Per-task and mean success rates averaged over ``results`` (several training seeds of one
-    configuration, same tasks and test episodes), shaped as a results dict for :func:`_table`."""
-    tasks = results[0]["per_task"]
-    per_task = {t: {"success_rate": float(np.mean([r["per_task"][t]["success_rate"] for r in results]))} for t in tasks}
-    mean = float(np.mean([r["aggregated"]["mean_success_rate"] for r in results]))
-    return {**results[0], "per_task": per_task, "aggregated": {"mean_success_rate": mean}}
-
-
-def paper_table(results: Sequence[dict], paper: bool = False) -> str:
-    """One Table 1 of several ``results.json`` (same tasks), rows in the paper's order: Image-BC (CNN),
-    Image-BC (ViT), C2F-ARM-BC, PerAct w/o Lang, PerAct; each named by its method. Several training
-    seeds of one configuration (``run.config_id``) get a row a seed and one for their mean; several
-    configurations of one method are told apart by their steps (or config id). ``paper`` adds the
-    paper's 10-demo row and PerAct's distance to it (to the last PerAct configuration's seed mean; the
-    last row's when there is no PerAct)."""
-    from peract_model.methods import PAPER_ORDER, method_title
-
-    def run(r):
-        return r.get("run") or {}
-
-    def rank(r):
-        m = r.get("method", "peract")
-        order = PAPER_ORDER.index(m) if m in PAPER_ORDER else len(PAPER_ORDER)
-        return (order, not r["config"].get("no_language", False), run(r).get("iterations") or 0,
-                str(run(r).get("config_id")), str(run(r).get("seed")))
-
-    groups: dict[tuple, list[dict]] = {}
-    for r in sorted(results, key=rank):
-        groups.setdefault(rank(r)[:4], []).append(r)
-    configs_of: dict[tuple, list[tuple]] = {}
-    for key in groups:
-        configs_of.setdefault(key[:2], []).append(key)
-    named, peract = [], None
-    for key, group in groups.items():
-        title = method_title(group[0].get("method", "peract"), not key[1])
-        siblings = configs_of[key[:2]]
-        if len(siblings) > 1:
-            steps = {k[2] for k in siblings}
-            title += f", {key[2]} steps" if len(steps) == len(siblings) else f", config {key[3]}"
-        if len(group) > 1:
-            named += [(f"{title}, seed {run(r).get('seed')}", r) for r in group]
-            named.append((f"{title}, mean of {len(group)} seeds", mean_of_results(group)))
-        else:
-            named.append((title, group[0]))
-        if group[0].get("method", "peract") == "peract" and key[1]:
-            peract = len(named) - 1
-    return _table(named, distance_of=(peract if peract is not None else len(named) - 1) if paper else None)
+    ckpt_root = run / "checkpoints"
+    if not ckpt_root.is_dir():
+        raise ArtifactError(f"no run at {run}: expected {ckpt_root}; train first or fix --run")
+    steps = sorted(p for p in ckpt_root.glob("step-*") if (p / "checkpoint.json").is_file())
+    if not steps:
+        raise ArtifactError(f"{ckpt_root} holds no complete checkpoint; train first")
+    for ckpt in steps:
+        verify_checkpoint(ckpt)
+    return steps
 
 
 def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: str | os.PathLike, *,
                         progress: bool = True, name: str | None = None, recording: Recording | None = None,
-                        pool: SpawnPool | None = None, overwrite: bool = False) -> dict:
+                        executor: Executor | None = None, overwrite: bool = False) -> dict:
     """Evaluate one checkpoint (usually RUN/best) and write results.json + results.md into ``out``
     (its paths relative to ``out``; its row named ``name``, by default the method's:
     :func:`peract_model.methods.method_title`); an ``out`` that already holds results is refused
     unless ``overwrite``. ``recording``: also log every step (see :func:`evaluate_checkpoint`).
     ``out`` is checked (a folder, not overlapping the checkpoint, writable) before any episode runs."""
-    from peract_data.storage import check_writable
-    from peract_model.checkpoint import resolve_checkpoint
-    from peract_model.methods import method_title
+    from peract_model.checkpoint import resolve_checkpoint  # noqa: PLC0415 - imports torch
+    from peract_model.methods import method_title  # noqa: PLC0415 - imports torch
 
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -655,16 +458,13 @@ def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: 
         raise ArtifactError(f"{out} already holds results.json; pass --overwrite to replace it or choose another --out")
     check_no_overlap(out, {"checkpoint": resolve_checkpoint(checkpoint)})
     check_writable(out)
-    res = relative_paths(evaluate_checkpoint(checkpoint, config, progress=progress, recording=recording, pool=pool),
-                         out)
+    res = relative_paths(evaluate_checkpoint(checkpoint, config, progress=progress, recording=recording,
+                                             executor=executor), out)
     name = name or method_title(res.get("method", "peract"), config.no_language)
     try:
         make_dirs(out, for_out=out)
         write_json_atomic(out / "results.json", res)
-        tmp = out / ".results.md.tmp"
-        tmp.write_text(f"# {config.split} success (%), {config.episodes} episodes per task, step {res['step']}\n\n"
-                       + results_table(res, name) + "\nPer variation (success %, episodes):\n\n" + variation_table(res))
-        os.replace(tmp, out / "results.md")
+        write_atomic(out / "results.md", results_markdown(res, name))
     except OSError as e:
         raise write_error(e, out) from None
     return res
@@ -681,5 +481,4 @@ def run_dir_of(checkpoint: str | os.PathLike) -> Path:
 
 
 __all__ = ["EvalConfig", "EpisodeResult", "load_policy", "run_episode", "Recording", "EpisodeRecorder",
-           "evaluate_checkpoint", "validate_run", "evaluate_test_split", "results_table", "variation_table",
-           "paper_table", "summarize", "PAPER_10_DEMOS", "validation_figure"]
+           "evaluate_checkpoint", "validate_run", "evaluate_test_split", "summarize"]

@@ -18,9 +18,10 @@ How a run works
 * An interrupted run leaves ``<out>.partial`` (and never ``<out>``). Rerunning the same command
   with ``resume=True`` keeps the finished episodes and gives the same data as an uninterrupted
   run; a different configuration (content id) is refused.
-* ``backend="ray"``: the pending jobs are split by episode index into ``workers`` shards, each
-  recorded by one Ray task (``peract_data.ray_backend``) that streams its episodes back; this
-  process stores them as above, so the artifact and its content id equal a local run's.
+* The pending jobs run on the ``backend``'s executor (``peract_data.parallel``): local worker
+  processes store their episodes themselves; with ``ray`` the ``workers`` Ray tasks stream their
+  episodes back and this process stores them as above, so the artifact and its content id equal a
+  local run's.
 """
 from __future__ import annotations
 
@@ -29,24 +30,20 @@ import json
 import os
 import re
 import shutil
-import sys
 from collections import Counter
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from peract_data.demo_store import DEMOS_KIND, SCHEMA_VERSION, ZARR_NAME, DemoReader, DemoWriter, demos_summary
 from peract_data.demos import CAMERA_NAMES, EpisodeRecord
-from peract_data.errors import ArtifactError, DemoFailure
-from peract_data.parallel import imap_spawn
-from peract_data.ray_backend import BACKENDS, check_backend
+from peract_data.errors import ArtifactError, DemoFailure, option_int
+from peract_data.parallel import BACKENDS, Executor, open_executor
 from peract_data.seeds import VARIATION_MODES, balanced_variation, check_split, episode_seed, last_seed
-from peract_data.storage import (
-    NON_IDENTITY_FIELDS, check_no_overlap, check_output, code_version, commit_folder, content_id, identity_of,
-    lock_holder, locked_folder, make_dirs, make_manifest, read_manifest, remove_stale_siblings, verify_store,
-    write_error, write_json_atomic, write_manifest,
-)
-from peract_data.errors import option_int
+from peract_data.storage import NON_IDENTITY_FIELDS, atomic_artifact, check_no_overlap, check_output, code_version
+from peract_data.storage import commit_folder, content_id, identity_of, lock_holder, locked_folder, make_dirs
+from peract_data.storage import make_manifest, read_manifest, remove_stale_siblings, verify_store, write_error
+from peract_data.storage import write_json_atomic, write_manifest
 
 __all__ = [
     "GenerateConfig", "generate_demos", "merge_demos", "available_tasks", "tasks_from_spec", "parse_shard",
@@ -93,9 +90,8 @@ class GenerateConfig:
     task_module: tuple[str, ...] = ()
     """Your own task files (my_tasks.py) or module names, comma-separated: their Task subclasses join the task registry (docs/tasks.md, "Write your own task"). Files are recorded by absolute path."""
     backend: str = "local"
-    """``local`` (worker processes on this machine) or ``ray``: ``workers`` Ray tasks, task k recording
-    the episode indices ``index % workers == k``, on the cluster RAY_ADDRESS names. Does not change
-    the data (same content id)."""
+    """``local`` (worker processes on this machine) or ``ray``: ``workers`` Ray tasks on the cluster
+    RAY_ADDRESS names. Does not change the data (same content id)."""
 
     def validated(self, tasks_available: Sequence[str] | None = None) -> "GenerateConfig":
         """A normalised copy; raises ArtifactError (one line, naming the fix) for bad values."""
@@ -287,9 +283,18 @@ def _episode_path(episodes_dir: Path, task: str, index: int) -> Path:
     return episodes_dir / task / f"{index:06d}.zarr"
 
 
-def _record_episode(job: dict, recorder: Recorder | None = None) -> dict:
-    """Try seeds for one (task, index) until a demo succeeds; store it; return its stats."""
-    return _store_episode(job, *_attempt_episode(job, recorder))
+class _EpisodeRecorder:
+    """The job function of a generation map: ``job -> (episode, stats)``, with ``recorder`` in this
+    process; a worker process gets it by name (``job["recorder"]``), as the recorder is pickled by name."""
+
+    def __init__(self, recorder: Recorder | None):
+        self.recorder = recorder
+
+    def __call__(self, job: dict) -> tuple[EpisodeRecord, dict]:
+        return _attempt_episode(job, self.recorder)
+
+    def __getstate__(self) -> dict:
+        return {"recorder": None}
 
 
 def _attempt_episode(job: dict, recorder: Recorder | None = None) -> tuple[EpisodeRecord, dict]:
@@ -332,8 +337,10 @@ def _attempt_episode(job: dict, recorder: Recorder | None = None) -> tuple[Episo
                         f"fix the task or raise --max-attempts")
 
 
-def _store_episode(job: dict, ep: EpisodeRecord, stats: dict) -> dict:
-    """Write one recorded episode as ``episodes/<task>/<index>.zarr`` (the rename marks it done)."""
+def _store_episode(job: dict, recorded: tuple[EpisodeRecord, dict]) -> dict:
+    """Write one recorded episode as ``episodes/<task>/<index>.zarr`` (the rename marks it done);
+    return its stats."""
+    ep, stats = recorded
     task, index = job["task"], job["index"]
     final = _episode_path(Path(job["episodes_dir"]), task, index)
     final.parent.mkdir(parents=True, exist_ok=True)
@@ -349,19 +356,6 @@ def _store_episode(job: dict, ep: EpisodeRecord, stats: dict) -> dict:
             raise
         shutil.rmtree(tmp, ignore_errors=True)  # another process finished the same job first
     return stats
-
-
-def _ray_record_shard(jobs: list[dict]) -> Iterator[dict]:
-    """One Ray task (``--backend ray``): record a shard's episodes and hand each back to the
-    driver, which stores it (the nodes need no shared filesystem)."""
-    recorder = _load_recorder(jobs[0]["recorder"]) if jobs else None
-    for job in jobs:
-        ep, stats = _attempt_episode(job, recorder)
-        yield {"task": job["task"], "index": job["index"], "episode": ep, "stats": stats}
-
-
-def _worker_main(job: dict) -> dict:
-    return _record_episode(job)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -389,6 +383,21 @@ def _resolved(config: GenerateConfig, recorder_ref: str) -> tuple[dict, dict]:
     return resolved, identity_of(resolved)
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """What a run records and how it is identified, once its configuration is valid."""
+
+    config: GenerateConfig
+    recorder: Recorder
+    recorder_ref: str
+    counts: dict[str, int]
+    """Variations per task with balanced variations, else empty."""
+    resolved: dict
+    identity: dict
+    version: str
+    content_id: str
+
+
 def generate_demos(config: GenerateConfig, out: str | os.PathLike, *, overwrite: bool = False,
                    resume: bool = False, recorder: Recorder | str | None = None,
                    progress: bool = True) -> dict:
@@ -409,27 +418,22 @@ def generate_demos(config: GenerateConfig, out: str | os.PathLike, *, overwrite:
     config = config.validated(available_tasks(rec))
     # refuses a recorder without variation counts before anything is written
     counts = variation_counts(rec, config.tasks) if config.variations == "balanced" else {}
-    check_backend(config.backend)
-    if config.workers > 1 or config.backend == "ray":
+    executor = open_executor(config.backend, config.workers)
+    if not executor.runs_in_this_process(len(config.jobs())):
         _check_importable(rec, recorder_ref)
     resolved, identity = _resolved(config, recorder_ref)
     version = code_version()
-    cid = content_id(identity, version, {})
-    args = (config, rec, recorder_ref, counts, resolved, identity, version, cid, out)
-    if config.backend == "ray":  # reach the cluster before anything is written
-        from peract_data.ray_backend import ray_session
-
-        with ray_session():
-            return _generate(*args, overwrite=overwrite, resume=resume, progress=progress)
-    return _generate(*args, overwrite=overwrite, resume=resume, progress=progress)
+    plan = _Plan(config, rec, recorder_ref, counts, resolved, identity, version, content_id(identity, version, {}))
+    with executor:  # reaches a Ray cluster before anything is written
+        return _generate(plan, out, executor, overwrite=overwrite, resume=resume, progress=progress)
 
 
-def _generate(config: GenerateConfig, rec: Recorder, recorder_ref: str, counts: dict[str, int], resolved: dict,
-              identity: dict, version: str, cid: str, out: str | os.PathLike, *, overwrite: bool, resume: bool,
+def _generate(plan: _Plan, out: str | os.PathLike, executor: Executor, *, overwrite: bool, resume: bool,
               progress: bool) -> dict:
     """The rest of :func:`generate_demos`, once the configuration is valid."""
     out = Path(os.path.abspath(os.fspath(out)))
     partial = partial_path(out)
+    cid = plan.content_id
     if out.exists() and resume and not overwrite:
         existing = read_manifest(out)
         if existing.get("content_id") == cid:
@@ -438,54 +442,52 @@ def _generate(config: GenerateConfig, rec: Recorder, recorder_ref: str, counts: 
         raise ArtifactError(f"output {out} already exists with different content (content id {existing.get('content_id')} "
                             f"vs {cid}); pass --overwrite to replace it or choose another --out")
     check_output(out, overwrite=overwrite)
-
-    state = {"content_id": cid, "config": resolved, "created_by": f"peract {version}"}
     if partial.exists():
-        prev = _read_partial_state(partial)
-        if prev is None:  # killed before its state file was written: it holds no episodes yet
-            with locked_folder(partial):
-                pass
-            shutil.rmtree(partial)
-        elif resume and prev.get("content_id") != cid and overwrite:
-            with locked_folder(partial):
-                pass
-            shutil.rmtree(partial)
-        elif resume:
-            if prev.get("content_id") != cid:
-                raise ArtifactError(
-                    f"{partial} was started with a different configuration (content id "
-                    f"{prev.get('content_id')} vs {cid}); rerun the original command "
-                    "with --resume, or pass --overwrite to discard it")
-        elif overwrite:
-            with locked_folder(partial):
-                pass
-            shutil.rmtree(partial)
-        else:
-            holder = lock_holder(partial)
-            if holder is not None:  # not interrupted: running
-                raise ArtifactError(f"another peract process (pid {holder}) is writing {partial}; wait for it to "
-                                    "finish or choose another --out")
-            raise ArtifactError(f"an interrupted run left {partial}; pass --resume to continue it or --overwrite to discard it")
+        _settle_partial(partial, cid, resume=resume, overwrite=overwrite)
     make_dirs(partial, for_out=out)
     remove_stale_siblings(out)
     with locked_folder(partial):
         try:
             if not (partial / PARTIAL_STATE).exists():
-                write_json_atomic(partial / PARTIAL_STATE, state)
+                write_json_atomic(partial / PARTIAL_STATE, {"content_id": cid, "config": plan.resolved,
+                                                            "created_by": f"peract {plan.version}"})
             episodes_dir = partial / "episodes"
             episodes_dir.mkdir(exist_ok=True)
             for stale in episodes_dir.glob("*/*.tmp-*"):
                 shutil.rmtree(stale, ignore_errors=True)
-            jobs = config.jobs()
+            jobs = plan.config.jobs()
             pending = [(t, i) for t, i in jobs if not _episode_path(episodes_dir, t, i).exists()]
-            _run_jobs(config, rec, recorder_ref, episodes_dir, pending, counts, total=len(jobs), progress=progress)
-            manifest = _assemble(config, resolved, identity, version, episodes_dir, jobs, partial / "final")
+            _run_jobs(plan, executor, episodes_dir, pending, done=len(jobs) - len(pending), progress=progress)
+            manifest = _assemble(plan, episodes_dir, jobs, partial / "final")
             commit_folder(partial / "final", out, overwrite=overwrite)
         except OSError as e:  # disk full: the finished episodes stay for --resume
             shutil.rmtree(partial / "final", ignore_errors=True)
             raise ArtifactError(f"{write_error(e, out)}, then rerun with --resume (the finished episodes are kept)") from None
     shutil.rmtree(partial, ignore_errors=True)
     return manifest
+
+
+def _settle_partial(partial: Path, cid: str, *, resume: bool, overwrite: bool) -> None:
+    """Keep the ``<out>.partial`` an earlier run left (``resume``, same content id), delete it (it
+    holds nothing yet, or ``overwrite``), or refuse with the option that continues or discards it."""
+    prev = _read_partial_state(partial)
+    if resume and prev is not None and prev.get("content_id") == cid:
+        return
+    if prev is None or overwrite:  # None: killed before its state file was written, it holds no episodes yet
+        with locked_folder(partial):
+            pass
+        shutil.rmtree(partial)
+        return
+    if resume:
+        raise ArtifactError(
+            f"{partial} was started with a different configuration (content id "
+            f"{prev.get('content_id')} vs {cid}); rerun the original command "
+            "with --resume, or pass --overwrite to discard it")
+    holder = lock_holder(partial)
+    if holder is not None:  # not interrupted: running
+        raise ArtifactError(f"another peract process (pid {holder}) is writing {partial}; wait for it to "
+                            "finish or choose another --out")
+    raise ArtifactError(f"an interrupted run left {partial}; pass --resume to continue it or --overwrite to discard it")
 
 
 def _read_partial_state(partial: Path) -> dict | None:
@@ -495,48 +497,38 @@ def _read_partial_state(partial: Path) -> dict | None:
         return None
 
 
-def _run_jobs(config: GenerateConfig, rec: Recorder, recorder_ref: str, episodes_dir: Path,
-              pending: list[tuple[str, int]], counts: dict[str, int], *, total: int, progress: bool) -> None:
-    """Record the pending (task, index) jobs; ``counts`` (variations per task) only with balanced
-    variations, else empty."""
-    from tqdm import tqdm
-
+def _run_jobs(plan: _Plan, executor: Executor, episodes_dir: Path, pending: list[tuple[str, int]], *, done: int,
+              progress: bool) -> None:
+    """Record the pending (task, index) jobs on ``executor``; ``done``: the jobs recorded before."""
+    config, counts = plan.config, plan.counts
     payloads = [{
         "task": t, "index": i, "split": config.split, "seed": config.seed,
         "variation": balanced_variation(counts[t], config.seed, t, i) if counts else None,
         "max_attempts": config.max_attempts_per_episode, "image_size": config.image_size,
-        "cameras": list(CAMERA_NAMES), "recorder": recorder_ref, "episodes_dir": str(episodes_dir),
+        "cameras": list(CAMERA_NAMES), "recorder": plan.recorder_ref, "episodes_dir": str(episodes_dir),
         "task_module": list(config.task_module),
     } for t, i in pending]
-    bar = tqdm(total=total, initial=total - len(pending), desc="generate", unit="episode",
-               disable=not progress, file=sys.stderr, dynamic_ncols=True)
-    try:
-        if config.backend == "ray":
-            from peract_data.ray_backend import imap_shards, ray_session, shard_by_index
-
-            by_job = {(p["task"], p["index"]): p for p in payloads}
-            with ray_session():
-                for item in imap_shards(_ray_record_shard, shard_by_index(payloads, config.workers, "index")):
-                    _store_episode(by_job[(item["task"], item["index"])], item["episode"], item["stats"])
-                    bar.update()
-            return
-        for _ in imap_spawn(_worker_main, payloads, config.workers, ordered=False,
-                            local_fn=lambda p: _record_episode(p, rec)):
-            bar.update()
-    finally:
-        bar.close()
+    for _ in executor.map(_EpisodeRecorder(plan.recorder), payloads, store=_store_episode, ordered=False,
+                          progress="generate" if progress else None, done=done):
+        pass
 
 
-def _copy_episode(writer: DemoWriter, store: Path, episode_index: int) -> dict:
+def _copy_episode(writer: DemoWriter, reader: DemoReader, episode: int, episode_index: int) -> None:
+    """Append episode ``episode`` of ``reader`` to ``writer`` as the task's episode ``episode_index``."""
+    m = reader.episode_meta(episode)
+    writer.begin_episode(task=m["task"], variation=m["variation"], goal=m["goal"], seed=m["seed"],
+                         waypoints=reader.waypoint_array(episode), success=m["success"], episode_index=episode_index)
+    for start in range(0, m["num_frames"], EPISODE_BLOCK):
+        writer.add_frames(reader.episode_frames(episode, start=start, stop=start + EPISODE_BLOCK))
+    writer.end_episode()
+
+
+def _copy_stored_episode(writer: DemoWriter, store: Path, episode_index: int) -> dict:
+    """Append the one episode of a finished ``episodes/<task>/<index>.zarr``; return its stats."""
     r = DemoReader(store, verify=True)
     if r.num_episodes != 1:
         raise ArtifactError(f"{store} holds {r.num_episodes} episodes, expected 1; delete it and rerun with --resume")
-    m = r.episode_meta(0)
-    writer.begin_episode(task=m["task"], variation=m["variation"], goal=m["goal"], seed=m["seed"],
-                         waypoints=r.waypoint_array(0), success=m["success"], episode_index=episode_index)
-    for start in range(0, m["num_frames"], EPISODE_BLOCK):
-        writer.add_frames(r.episode_frames(0, start=start, stop=start + EPISODE_BLOCK))
-    writer.end_episode()
+    _copy_episode(writer, r, 0, episode_index)
     return dict(r.attrs.get("generate", {}))
 
 
@@ -553,33 +545,50 @@ def _task_stats(per_episode: list[dict], tasks: Sequence[str]) -> dict[str, dict
     return out
 
 
-def _assemble(config: GenerateConfig, resolved: dict, identity: dict, version: str, episodes_dir: Path,
-              jobs: list[tuple[str, int]], final: Path) -> dict:
+def _merged_task_stats(manifests: Sequence[Mapping[str, Any]], tasks: Sequence[str]) -> dict[str, dict]:
+    """:func:`_task_stats` of a run from its shards' manifests."""
+    out = {t: {"attempts": 0, "failures": 0, "retries": 0, "failure_reasons": Counter()} for t in tasks}
+    for m in manifests:
+        for t, d in m["summary"]["tasks"].items():
+            for k in ("attempts", "failures", "retries"):
+                out[t][k] += d.get(k, 0)
+            out[t]["failure_reasons"].update(d.get("failure_reasons", {}))
+    for d in out.values():
+        d["failure_reasons"] = dict(sorted(d["failure_reasons"].items()))
+    return out
+
+
+def _assemble(plan: _Plan, episodes_dir: Path, jobs: list[tuple[str, int]], final: Path) -> dict:
+    config = plan.config
     shutil.rmtree(final, ignore_errors=True)
     final.mkdir()
     per_episode = []
     attrs = {"split": config.split, "shard": list(config.shard)}
     with DemoWriter(final / ZARR_NAME, config.image_size, CAMERA_NAMES, tasks=config.tasks, attrs=attrs) as w:
         for t, i in jobs:
-            per_episode.append(_copy_episode(w, _episode_path(episodes_dir, t, i), i))
-    verify_store(final / ZARR_NAME)
-    summary = _summary(DemoReader(final / ZARR_NAME, verify=False), per_episode, config)
-    manifest = make_manifest(DEMOS_KIND, resolved, schema_version=SCHEMA_VERSION, inputs={},
-                             summary=summary, identity=identity, version=version, store=final / ZARR_NAME)
-    write_manifest(final, manifest)
-    return manifest
+            per_episode.append(_copy_stored_episode(w, _episode_path(episodes_dir, t, i), i))
+    return _finish(final, plan.resolved, plan.identity, plan.version, config,
+                   lambda tasks: _task_stats(per_episode, tasks))
 
 
-def _summary(reader: DemoReader, per_episode: list[dict], config: GenerateConfig) -> dict:
+def _finish(folder: Path, resolved: dict, identity: dict, version: str, config: GenerateConfig,
+            stats_of: Callable[[Sequence[str]], dict[str, dict]]) -> dict:
+    """Verify the store written into ``folder``, then write its manifest (the summary with the
+    per-task attempt stats ``stats_of(tasks)``) last; return the manifest."""
+    verify_store(folder / ZARR_NAME)
+    reader = DemoReader(folder / ZARR_NAME, verify=False)
     summary = demos_summary(reader)
-    stats = _task_stats(per_episode, reader.tasks)
+    stats = stats_of(reader.tasks)
     for t, d in summary["tasks"].items():
         d.update(stats[t])
     summary["split"] = config.split
     summary["shard"] = list(config.shard)
     summary["attempts"] = sum(d["attempts"] for d in stats.values())
     summary["failures"] = sum(d["failures"] for d in stats.values())
-    return summary
+    manifest = make_manifest(DEMOS_KIND, resolved, schema_version=SCHEMA_VERSION, inputs={},
+                             summary=summary, identity=identity, version=version, store=folder / ZARR_NAME)
+    write_manifest(folder, manifest)
+    return manifest
 
 
 # ---------------------------------------------------------------------------------------------
@@ -595,10 +604,39 @@ def merge_demos(paths: Sequence[str | os.PathLike], out: str | os.PathLike, *, o
     if not paths:
         raise ArtifactError("merge needs at least one shard artifact")
     manifests = [read_manifest(p, kind=DEMOS_KIND) for p in paths]
-    base = {k: v for k, v in manifests[0]["config"].items() if k not in ("shard",) + NON_IDENTITY_FIELDS}
+    base = _shards_config(paths, manifests)
+    config = GenerateConfig.from_dict({**base, "shard": (0, 1), "workers": manifests[0]["config"].get("workers", 1)})
+    resolved, identity = _resolved(config, base["recorder"])
+    resolved["cameras"] = base.get("cameras", list(CAMERA_NAMES))
+    identity["cameras"] = resolved["cameras"]
+    resolved["merged_from"] = {f"shard_{m['config']['shard'][0]}": m["content_id"] for m in manifests}
+    version = manifests[0]["created_by"].split(" ", 1)[1]
+    where: dict[tuple[str, int], tuple[DemoReader, int]] = {}
+    for r in map(DemoReader, paths):
+        for e in range(r.num_episodes):
+            m = r.episode_meta(e)
+            where[(m["task"], m["episode_index"])] = (r, e)
+    jobs = config.jobs()
+    if set(where) != set(jobs):
+        raise ArtifactError("the shards do not hold exactly the episodes of one run; regenerate the missing shard")
+    check_no_overlap(check_output(out, overwrite=overwrite), {f"shard {p}": p for p in paths})
+    with atomic_artifact(out, overwrite=overwrite) as tmp:
+        attrs = {"split": config.split, "shard": [0, 1]}
+        with DemoWriter(tmp / ZARR_NAME, config.image_size, tuple(resolved["cameras"]), tasks=config.tasks, attrs=attrs) as w:
+            for t, i in tqdm(jobs, desc="merge", disable=not progress):
+                _copy_episode(w, *where[(t, i)], i)
+        return _finish(tmp, resolved, identity, version, config, lambda tasks: _merged_task_stats(manifests, tasks))
+
+
+def _shards_config(paths: Sequence[str | os.PathLike], manifests: list[dict]) -> dict:
+    """The configuration the shard artifacts share (shard and execution fields aside); ArtifactError
+    unless they are all the shards of one run, made by one peract version."""
+    def shared(m: dict) -> dict:
+        return {k: v for k, v in m["config"].items() if k not in ("shard",) + NON_IDENTITY_FIELDS}
+
+    base = shared(manifests[0])
     for p, m in zip(paths, manifests):
-        other = {k: v for k, v in m["config"].items() if k not in ("shard",) + NON_IDENTITY_FIELDS}
-        if other != base:
+        if shared(m) != base:
             raise ArtifactError(f"{p} was generated with a different configuration than {paths[0]}; merge only shards of one run")
         if m["created_by"] != manifests[0]["created_by"]:
             raise ArtifactError(f"{p} was made by {m['created_by']}, {paths[0]} by {manifests[0]['created_by']}; "
@@ -607,67 +645,7 @@ def merge_demos(paths: Sequence[str | os.PathLike], out: str | os.PathLike, *, o
     n = shards[0][1]
     if shards != [(k, n) for k in range(n)]:
         raise ArtifactError(f"shards {['%d/%d' % s for s in shards]} do not cover one run exactly; pass every shard 0/n..{n - 1}/n once")
-    config = GenerateConfig.from_dict({**base, "shard": (0, 1), "workers": manifests[0]["config"].get("workers", 1)})
-    resolved, identity = _resolved(config, base["recorder"])
-    resolved["cameras"] = base.get("cameras", list(CAMERA_NAMES))
-    identity["cameras"] = resolved["cameras"]
-    version = manifests[0]["created_by"].split(" ", 1)[1]
-    readers = [DemoReader(p) for p in paths]
-    where: dict[tuple[str, int], tuple[DemoReader, int]] = {}
-    for r in readers:
-        for e in range(r.num_episodes):
-            m = r.episode_meta(e)
-            where[(m["task"], m["episode_index"])] = (r, e)
-    jobs = config.jobs()
-    if set(where) != set(jobs):
-        raise ArtifactError("the shards do not hold exactly the episodes of one run; regenerate the missing shard")
-    per_task_stats = {t: {"attempts": 0, "failures": 0, "retries": 0, "failure_reasons": Counter()} for t in config.tasks}
-    for m in manifests:
-        for t, d in m["summary"]["tasks"].items():
-            s = per_task_stats[t]
-            for k in ("attempts", "failures", "retries"):
-                s[k] += d.get(k, 0)
-            s["failure_reasons"].update(d.get("failure_reasons", {}))
-    out_path = check_output(out, overwrite=overwrite)
-    check_no_overlap(out_path, {f"shard {p}": p for p in paths})
-    remove_stale_siblings(out_path)
-    tmp = out_path.with_name(f"{out_path.name}.tmp-{os.getpid()}")
-    make_dirs(out_path.parent, for_out=out_path)
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    try:
-        attrs = {"split": config.split, "shard": [0, 1]}
-        with DemoWriter(tmp / ZARR_NAME, config.image_size, tuple(resolved["cameras"]), tasks=config.tasks, attrs=attrs) as w:
-            for t, i in tqdm(jobs, desc="merge", disable=not progress):
-                r, e = where[(t, i)]
-                m = r.episode_meta(e)
-                w.begin_episode(task=t, variation=m["variation"], goal=m["goal"], seed=m["seed"],
-                                waypoints=r.waypoint_array(e), success=m["success"], episode_index=i)
-                for start in range(0, m["num_frames"], EPISODE_BLOCK):
-                    w.add_frames(r.episode_frames(e, start=start, stop=start + EPISODE_BLOCK))
-                w.end_episode()
-        verify_store(tmp / ZARR_NAME)
-        summary = demos_summary(DemoReader(tmp / ZARR_NAME, verify=False))
-        for t, d in summary["tasks"].items():
-            s = per_task_stats[t]
-            d.update({"attempts": s["attempts"], "failures": s["failures"], "retries": s["retries"],
-                      "failure_reasons": dict(sorted(s["failure_reasons"].items()))})
-        summary["split"] = config.split
-        summary["shard"] = [0, 1]
-        summary["attempts"] = sum(d["attempts"] for d in summary["tasks"].values())
-        summary["failures"] = sum(d["failures"] for d in summary["tasks"].values())
-        inputs = {f"shard_{m['config']['shard'][0]}": m["content_id"] for m in manifests}
-        manifest = make_manifest(DEMOS_KIND, {**resolved, "merged_from": inputs}, schema_version=SCHEMA_VERSION,
-                                 inputs={}, summary=summary, identity=identity, version=version,
-                                 store=tmp / ZARR_NAME)
-        write_manifest(tmp, manifest)
-        commit_folder(tmp, out_path, overwrite=overwrite)
-    except BaseException as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if isinstance(e, OSError):
-            raise write_error(e, out_path) from None
-        raise
-    return manifest
+    return base
 
 
 # ---------------------------------------------------------------------------------------------

@@ -23,10 +23,23 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+from typing import Any, Callable
+
 from peract_data.errors import ArtifactError
-from peract_data.storage import (canonical_sha256, check_writable, make_dirs, read_manifest, write_error,
+from peract_data.machine import cpu_kind
+from peract_data.parallel import open_executor
+from peract_data.storage import (canonical_sha256, check_writable, make_dirs, read_manifest, write_atomic, write_error,
                                  write_json_atomic)
+from peract_model.checkpoint import training_settings
+from peract_model.methods import get_method, method_title
+from stages.evaluate import evaluate_test_split, validate_run
+from stages.frames import extract_frames
+from stages.generate import generate_demos
+from stages.keyframe import extract_keyframes
 from stages.recipes import Recipe
+from stages.report import results_table, variation_table
+from stages.train import train
+from stages.voxelize import voxelize_demos
 
 
 def _key(*parts) -> str:
@@ -58,109 +71,116 @@ def run_pipeline(recipe: Recipe, out: str | os.PathLike, *, progress: bool = Tru
 
 
 def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
-    from peract_data.parallel import SpawnPool
-    from stages.evaluate import evaluate_test_split, validate_run
-    from stages.generate import generate_demos
-    from stages.keyframe import extract_keyframes
-    from stages.train import train
-    from peract_model.checkpoint import training_settings
-    from peract_model.methods import get_method
-    from stages.frames import extract_frames
-    from stages.voxelize import voxelize_demos
-
     write_json_atomic(out / "recipe.json", recipe.to_dict())
-    timings: dict[str, float] = {}
-    demos, kf, vox, run = out / "demos_train", out / "keyframes", out / "voxels", out / "run"
-
-    times_file = out / ".done" / "times.json"
-    recorded = json.loads(times_file.read_text()) if times_file.exists() else {}
-
-    def timed(stage, key, fn, marker=None):
-        """Run ``fn`` and add its wall time to what earlier runs of the same stage and inputs spent
-        (recorded under ``marker``, default the stage's name), so the report of a resumed pipeline
-        keeps the time the work took."""
-        marker = marker or stage
-        start = time.perf_counter()
-        fn()
-        before = recorded.get(marker, {})
-        seconds = (before.get("seconds", 0.0) if before.get("key") == key else 0.0) + time.perf_counter() - start
-        recorded[marker] = {"key": key, "seconds": seconds}
-        (out / ".done").mkdir(exist_ok=True)
-        write_json_atomic(times_file, recorded)
-        timings[stage] = round(seconds, 1)
-
-    timed("generate", _key(asdict(recipe.generate)),
-          lambda: generate_demos(recipe.generate, demos, resume=True, progress=progress))
+    stages = _Stages(out)
+    demos, kf = out / "demos_train", out / "keyframes"
+    stages.timed("generate", _key(asdict(recipe.generate)),
+                 lambda: generate_demos(recipe.generate, demos, resume=True, progress=progress))
     demos_id = read_manifest(demos)["content_id"]
 
     kf_config = recipe.keyframe.validated()
     kf_key = _key(asdict(kf_config), demos_id)
-
-    def keyframe():
-        if not _done(out, "keyframe", kf_key):
-            extract_keyframes(demos, kf, kf_config, overwrite=True)
-            _mark(out, "keyframe", kf_key)
-    timed("keyframe", kf_key, keyframe)
+    stages.once("keyframe", kf_key, lambda: extract_keyframes(demos, kf, kf_config, overwrite=True))
 
     train_config = recipe.train.validated()
     if get_method(train_config.method).data_kind == "voxels":
-        data, data_config, make = vox, recipe.voxelize.validated(), voxelize_demos
+        stage, data, data_config, make = "voxelize", out / "voxels", recipe.voxelize.validated(), voxelize_demos
         kw = {"progress": progress}
     else:
-        data, data_config, make, kw = out / "frames", recipe.frames.validated(), extract_frames, {}
-    stage = "voxelize" if make is voxelize_demos else "frames"
+        stage, data, data_config, make, kw = "frames", out / "frames", recipe.frames.validated(), extract_frames, {}
     data_key = _key(asdict(data_config), demos_id, read_manifest(kf)["content_id"])
-
-    def build_data():
-        if not _done(out, stage, data_key):
-            make(demos, kf, data, data_config, overwrite=True, **kw)
-            _mark(out, stage, data_key)
-    timed(stage, data_key, build_data)
+    stages.once(stage, data_key, lambda: make(demos, kf, data, data_config, overwrite=True, **kw))
 
     # the run-specific stages of a baseline keep markers of their own: PerAct's and each baseline's
     # runs in one folder do not invalidate each other
     tag = "" if train_config.method == "peract" else f"-{train_config.method}"
-    if tag:
-        run = out / f"run-{train_config.method}"
+    run = out / ("run" + tag)
     # where it runs and what it logs to do not change what is trained: not part of the key
-    train_key = _key(training_settings(asdict(train_config)),
-                     read_manifest(data)["content_id"])
+    train_key = _key(training_settings(asdict(train_config)), read_manifest(data)["content_id"])
+    stages.timed("train", train_key, lambda: _train_once(stages, run, data, train_config, train_key, tag, progress),
+                 "train" + tag)
+    results = _evaluate(stages, recipe, run, train_key, tag, progress)
+    report = {"timings": stages.timings, "test": results["eval_test"], "test_no_language": results["eval_test_no_language"]}
+    write_report(recipe, report, out / report_name(train_config.method))
+    return report
 
-    def training():
-        if _done(out, "train" + tag, train_key):
-            return
-        resumable = (run / "checkpoints" / "last").exists() and (run / ".pipeline_key").exists() \
-            and (run / ".pipeline_key").read_text() == train_key
-        if not resumable:
-            run.mkdir(parents=True, exist_ok=True)
-            (run / ".pipeline_key").write_text(train_key)
-        train(data, run, train_config, resume=resumable, overwrite=not resumable, progress=progress)
-        _mark(out, "train" + tag, train_key)
-    timed("train", train_key, training, "train" + tag)
 
+class _Stages:
+    """The pipeline's bookkeeping under ``out/.done``: a stage's marker (the content key of what it
+    made) and its wall time, summed over the runs that worked on the same inputs, so the report of a
+    resumed pipeline keeps the time the work took."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.times_file = out / ".done" / "times.json"
+        self.recorded = json.loads(self.times_file.read_text()) if self.times_file.exists() else {}
+        self.timings: dict[str, float] = {}
+
+    def done(self, marker: str, key: str) -> bool:
+        return _done(self.out, marker, key)
+
+    def mark(self, marker: str, key: str) -> None:
+        _mark(self.out, marker, key)
+
+    def timed(self, stage: str, key: str, fn: Callable[[], Any], marker: str | None = None) -> None:
+        """Run ``fn`` and add its wall time to what earlier runs of the same stage and inputs spent
+        (recorded under ``marker``, default the stage's name)."""
+        marker = marker or stage
+        start = time.perf_counter()
+        fn()
+        before = self.recorded.get(marker, {})
+        seconds = (before.get("seconds", 0.0) if before.get("key") == key else 0.0) + time.perf_counter() - start
+        self.recorded[marker] = {"key": key, "seconds": seconds}
+        (self.out / ".done").mkdir(exist_ok=True)
+        write_json_atomic(self.times_file, self.recorded)
+        self.timings[stage] = round(seconds, 1)
+
+    def once(self, stage: str, key: str, fn: Callable[[], Any]) -> None:
+        """:meth:`timed` ``fn`` unless the stage's marker holds ``key``; then mark it."""
+        def run():
+            if not self.done(stage, key):
+                fn()
+                self.mark(stage, key)
+        self.timed(stage, key, run)
+
+
+def _train_once(stages: _Stages, run: Path, data: Path, train_config, train_key: str, tag: str, progress: bool) -> None:
+    """Train into ``run`` unless done for ``train_key``; resume a run of the same key mid-way."""
+    if stages.done("train" + tag, train_key):
+        return
+    resumable = (run / "checkpoints" / "last").exists() and (run / ".pipeline_key").exists() \
+        and (run / ".pipeline_key").read_text() == train_key
+    if not resumable:
+        run.mkdir(parents=True, exist_ok=True)
+        (run / ".pipeline_key").write_text(train_key)
+    train(data, run, train_config, resume=resumable, overwrite=not resumable, progress=progress)
+    stages.mark("train" + tag, train_key)
+
+
+def _evaluate(stages: _Stages, recipe: Recipe, run: Path, train_key: str, tag: str, progress: bool) -> dict:
+    """Validation of every checkpoint, then the test of the best with and without language: the
+    test results by stage name."""
     results = {}
     evaluation = recipe.eval
-    # One set of evaluation workers for validation and both test runs: each worker imports torch
-    # once instead of once per checkpoint and per test run.
-    with SpawnPool(evaluation.workers) as pool:
+    # One executor for validation and both test runs: each worker imports torch once instead of
+    # once per checkpoint and per test run.
+    with open_executor(evaluation.backend, evaluation.workers) as executor:
         val = dataclasses.replace(evaluation, split="val", episodes=recipe.val_episodes)
-        timed("eval_val", _key(val.identity(), train_key), lambda: validate_run(run, val, progress=progress, pool=pool),
-              "eval_val" + tag)
+        stages.timed("eval_val", _key(val.identity(), train_key),
+                     lambda: validate_run(run, val, progress=progress, executor=executor), "eval_val" + tag)
         for stage, no_lang in (("eval_test", False), ("eval_test_no_language", True)):
             config = dataclasses.replace(evaluation, split="test", episodes=recipe.test_episodes, no_language=no_lang)
             folder = run / "eval" / ("test-nolang" if no_lang else "test")
-            best = os.path.realpath(run / "best")
-            key = _key(config.identity(), best, train_key)
+            key = _key(config.identity(), os.path.realpath(run / "best"), train_key)
 
-            def test(config=config, folder=folder, key=key, stage=stage, no_lang=no_lang):
-                if not _done(out, stage + tag, key):
-                    evaluate_test_split(run / "best", config, folder, progress=progress, pool=pool, overwrite=True)
-                    _mark(out, stage + tag, key)
+            def test(config=config, folder=folder, key=key, stage=stage):
+                if not stages.done(stage + tag, key):
+                    evaluate_test_split(run / "best", config, folder, progress=progress, executor=executor,
+                                        overwrite=True)
+                    stages.mark(stage + tag, key)
                 results[stage] = json.loads((folder / "results.json").read_text())
-            timed(stage, key, test, stage + tag)
-    report = {"timings": timings, "test": results["eval_test"], "test_no_language": results["eval_test_no_language"]}
-    write_report(recipe, report, out / report_name(train_config.method))
-    return report
+            stages.timed(stage, key, test, stage + tag)
+    return results
 
 
 def report_name(method: str = "peract") -> str:
@@ -172,10 +192,6 @@ def report_name(method: str = "peract") -> str:
 def report_text(recipe: Recipe, report: dict) -> str:
     """Table 1's layout (tasks as columns, mean last) with the ablation and the paper's 10-demo row,
     success per variation, the machine and each stage's time."""
-    from peract_data.machine import cpu_kind
-    from peract_model.methods import method_title
-    from stages.evaluate import results_table, variation_table
-
     test = report["test"]
     method = test.get("method", "peract")
     return (f"# Recipe `{recipe.name}`: test success (%), {recipe.test_episodes} episodes a task, "
@@ -188,6 +204,4 @@ def report_text(recipe: Recipe, report: dict) -> str:
 
 
 def write_report(recipe: Recipe, report: dict, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(report_text(recipe, report))
-    os.replace(tmp, path)
+    write_atomic(path, report_text(recipe, report))

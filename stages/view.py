@@ -48,20 +48,23 @@ commanded positions so far), ``.../q/rotation/x|y|z``, ``.../q/gripper``, ``.../
 ``.../events`` (``TextLog``: the action; a motion error at its step; success / failure at the last
 step). Static: ``.../world``, ``.../world/scene_bounds``, ``.../goal`` (goal, seed, variation, outcome).
 
-The ``.rrd`` is written to a temporary sibling and renamed when complete; nothing is written when an
-input is wrong. An existing file is refused unless ``overwrite``.
+The ``.rrd`` is written through ``peract_data.storage.atomic_file`` (a temporary sibling, renamed
+when complete); nothing is written when an input is wrong. An existing file is refused unless ``overwrite``.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import secrets
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
 from peract_data.demo_store import DemoReader
 from peract_data.errors import ArtifactError
+from peract_data.storage import atomic_file, check_no_overlap
 
 RERUN_PIN = "rerun-sdk==0.41.*"
 
@@ -128,8 +131,6 @@ def default_rrd_path(demos: str | os.PathLike, reader: DemoReader, episode: int)
 def _check_rrd_out(save: str | os.PathLike, overwrite: bool, inputs: dict | None = None) -> Path:
     """The .rrd path, checked before any work: a file name, not inside an input artifact
     (``inputs``: {what: path}), in a folder that exists and can be written."""
-    from peract_data.storage import check_no_overlap  # noqa: PLC0415
-
     out = Path(save)
     if out.suffix != ".rrd":
         raise ArtifactError(f"{out}: the recording file must end in .rrd")
@@ -186,9 +187,8 @@ def _record(viz, log, out: Path | None, spawn: bool, connect: str | None) -> dic
     """Run ``log(rec)`` on a new recording sent to the sinks; the .rrd is written to a temporary
     sibling and renamed onto ``out`` only when complete. Rerun errors (an unreachable viewer, a
     viewer that cannot start) become one-line ArtifactErrors; nothing is left behind on failure."""
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}") if out is not None else None
-    rec = viz.new_recording("peract")
-    try:
+    with atomic_file(out) if out is not None else contextlib.nullcontext() as tmp:
+        rec = viz.new_recording("peract")
         try:
             viz.attach_sinks(rec, save=tmp, spawn=spawn, connect=connect)
             summary = log(rec)
@@ -200,14 +200,8 @@ def _record(viz, log, out: Path | None, spawn: bool, connect: str | None) -> dic
             where = f"the Rerun viewer at {viz.grpc_url(connect)}" if connect else "the spawned Rerun viewer"
             raise ArtifactError(f"could not send the recording to {where} ({msg}); "
                                 "start a viewer (`rerun`) first, or drop --spawn/--connect to write an .rrd file") from None
-        rec.disconnect()  # closes the file sink (writes the footer)
-        if out is not None:
-            os.replace(tmp, out)
-    except BaseException:
-        rec.disconnect()
-        if tmp is not None and tmp.exists():
-            tmp.unlink()
-        raise
+        finally:
+            rec.disconnect()  # closes the file sink (writes the footer)
     summary.update(save=str(out) if out is not None else None,
                    bytes=out.stat().st_size if out is not None else None, spawn=spawn, connect=connect)
     return summary
@@ -628,7 +622,7 @@ class EvalRecording:
         self.name = name
         self.viz = _require_rerun()
         self.rec = None
-        self.tmp = None
+        self._file = None
         self.eval_step = 0
         self.episodes = 0
 
@@ -641,34 +635,28 @@ class EvalRecording:
         return {"path": str(self.out), "bytes": self.bytes, "episodes": self.episodes, "steps": self.eval_step}
 
     def __enter__(self) -> "EvalRecording":
-        viz = self.viz
-        self.tmp = self.out.with_name(f".{self.out.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
-        self.rec = viz.new_recording("peract")
-        try:
-            viz.attach_sinks(self.rec, save=self.tmp)
-        except (RuntimeError, OSError) as e:
-            self._discard()
-            raise ArtifactError(f"could not write the recording {self.out} ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
-        self.rec.send_recording_name(self.name)
-        return self
-
-    def _discard(self) -> None:
-        self.rec.disconnect()
-        if self.tmp is not None and self.tmp.exists():
-            self.tmp.unlink()
+        self._file = self._writing()
+        return self._file.__enter__()
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        if exc_type is not None:
-            self._discard()
-            return False
-        try:
-            self.rec.flush()
-            self.rec.disconnect()  # closes the file sink (writes the footer)
-            os.replace(self.tmp, self.out)
-        except BaseException:
-            self._discard()
-            raise
-        return False
+        return self._file.__exit__(exc_type, exc, tb)
+
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator["EvalRecording"]:
+        """The recording's file sink for the ``with`` block: ``out`` replaced when it succeeds."""
+        with atomic_file(self.out) as tmp:
+            self.rec = self.viz.new_recording("peract")
+            try:
+                try:
+                    self.viz.attach_sinks(self.rec, save=tmp)
+                except (RuntimeError, OSError) as e:
+                    raise ArtifactError(f"could not write the recording {self.out} "
+                                        f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+                self.rec.send_recording_name(self.name)
+                yield self
+                self.rec.flush()
+            finally:
+                self.rec.disconnect()  # closes the file sink (writes the footer)
 
     @property
     def bytes(self) -> int | None:

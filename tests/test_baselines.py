@@ -12,7 +12,8 @@ from safetensors.torch import load_file
 from peract_cli.main import cli
 from peract_data.errors import ArtifactError
 from peract_model.policy import PerActPolicy
-from stages.evaluate import EvalConfig, evaluate_checkpoint, evaluate_test_split, paper_table
+from stages.evaluate import EvalConfig, evaluate_checkpoint, evaluate_test_split
+from stages.report import paper_table
 from stages.frames import FramesConfig, extract_frames
 from stages.train import TrainConfig, read_metrics, train
 

@@ -10,8 +10,8 @@ from click.testing import CliRunner
 from peract_cli.main import cli
 from peract_data.errors import ArtifactError
 from peract_data.parallel import SpawnPool
-from stages.evaluate import (EvalConfig, episode_seeds, evaluate_test_split, load_policy, run_episode,
-                             validate_run, variation_table)
+from stages.evaluate import EvalConfig, episode_seeds, evaluate_test_split, load_policy, run_episode, validate_run
+from stages.report import variation_table
 from stages.train import TrainConfig, train
 from stages.voxelize import VoxelizeConfig, voxelize_demos
 
@@ -104,7 +104,7 @@ def test_validate_marks_best_and_skips_done_checkpoints(run):
 
 
 def test_a_runs_identity_leaves_out_its_seed_and_where_it_ran():
-    from stages.evaluate import run_identity
+    from stages.report import run_identity
     from stages.train import TrainConfig
 
     base = asdict(TrainConfig())
@@ -169,10 +169,10 @@ def test_workers_get_the_goal_features_and_give_the_same_episodes(run):
     assert timeless(one["per_episode"]) == timeless(two["per_episode"]) and len(two["per_episode"]) == 2
     with SpawnPool(2) as pool:                              # kept across calls, as the pipeline does
         no_lang = evaluate_checkpoint(ckpt, EvalConfig(split="val", episodes=2, episode_length=2, workers=2,
-                                                       no_language=True), progress=False, pool=pool)
+                                                       no_language=True), progress=False, executor=pool)
         processes = pool._pool
         pooled = evaluate_checkpoint(ckpt, EvalConfig(split="val", episodes=2, episode_length=2, workers=2),
-                                     progress=False, pool=pool)
+                                     progress=False, executor=pool)
         assert pool._pool is processes
     assert timeless(pooled["per_episode"]) == timeless(one["per_episode"])  # the worker's no-language policy was replaced
     assert no_lang["config"]["no_language"] and not pooled["config"]["no_language"]
@@ -277,7 +277,7 @@ def evaluate_checkpoint_on(run, device):
 def test_validation_figure_has_a_curve_per_task(run):
     import matplotlib.pyplot as plt
 
-    from stages.evaluate import validation_figure
+    from stages.report import validation_figure
 
     fig = validation_figure({"step-0000002": 50.0, "step-0000004": 25.0},
                             {"step-0000002": {"open_drawer": 100.0, TASK: 0.0},

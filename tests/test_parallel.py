@@ -36,3 +36,18 @@ def test_spawn_pool_is_terminated_when_a_job_fails():
         with SpawnPool(2) as pool:
             list(imap_spawn(worker_pid, [1, "fail", 3], 2, pool=pool))
     assert pool._pool is None
+
+
+def with_store_pid(job, result):
+    return (*result, os.getpid())
+
+
+def test_spawn_pool_map_stores_in_the_worker_and_runs_one_job_here():
+    with SpawnPool(2) as pool:
+        out = list(pool.map(worker_pid, list(range(4)), store=with_store_pid))
+        assert [job for job, _, _ in out] == list(range(4))                       # job order
+        assert all(pid == store_pid != os.getpid() for _, pid, store_pid in out)  # stored where it ran
+        unordered = list(pool.map(worker_pid, list(range(4)), ordered=False))
+        assert sorted(job for job, _ in unordered) == list(range(4))
+        assert pool.runs_in_this_process(1) and not pool.runs_in_this_process(2)
+        assert list(pool.map(worker_pid, [7], store=with_store_pid)) == [(7, os.getpid(), os.getpid())]

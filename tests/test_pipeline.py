@@ -78,9 +78,14 @@ def test_stage_options_are_generated_from_the_config_fields():
     assert r.exit_code != 0 and r.output.strip().splitlines()[-1].startswith("Error: --shard 'x/y' is invalid")
 
 
+SHARED = {"report"}
+"""Modules under stages/ that are no stage: stages may import them, and they import no stage."""
+
+
 def test_no_stage_imports_another():
     """Stages share library code, never each other; the pipeline and the recipes compose them."""
-    stages = {p.stem for p in STAGES.glob("*.py")} - {"__init__"}
+    assert SHARED <= {p.stem for p in STAGES.glob("*.py")}
+    stages = {p.stem for p in STAGES.glob("*.py")} - {"__init__"} - SHARED
     for path in STAGES.glob("*.py"):
         if path.stem in ("pipeline", "__init__"):
             continue

@@ -14,8 +14,8 @@ from peract_data.demo_store import ZARR_NAME, DemoReader, DemoWriter, frame_spec
 from peract_data.demos import CAMERA_NAMES, FRAME_ARRAYS, Waypoint
 from peract_data.errors import ArtifactError
 from peract_data.storage import (
-    MANIFEST_NAME, atomic_artifact, canonical_json, content_id, make_manifest, open_group, read_manifest,
-    verify_store, write_manifest,
+    MANIFEST_NAME, atomic_artifact, atomic_file, canonical_json, content_id, make_manifest, open_group,
+    read_manifest, verify_store, write_atomic, write_json_atomic, write_manifest,
 )
 
 SIZE = 16
@@ -115,6 +115,26 @@ def test_atomic_artifact_commits_only_when_complete(tmp_path):
         with atomic_artifact(tmp_path / "out3") as tmp:
             (tmp / "x").write_text("x")
     assert not (tmp_path / "out3").exists()
+
+
+def test_atomic_file_replaces_only_when_the_block_succeeds(tmp_path):
+    path = tmp_path / "plot.png"
+    path.write_bytes(b"old")
+    with pytest.raises(RuntimeError):
+        with atomic_file(path) as tmp:
+            assert tmp.parent == tmp_path and tmp.suffix == ".png" and tmp.name.startswith(f".plot.png.tmp-{os.getpid()}-")
+            tmp.write_bytes(b"half")
+            raise RuntimeError("the writer failed")
+    assert path.read_bytes() == b"old" and sorted(p.name for p in tmp_path.iterdir()) == ["plot.png"]
+    with atomic_file(path) as a, atomic_file(path) as b:
+        assert a != b                                # two writers of one file never share a temporary
+        a.write_bytes(b"new")
+        b.write_bytes(b"other")                      # replaced first (inner block), then a's
+    assert path.read_bytes() == b"new" and sorted(p.name for p in tmp_path.iterdir()) == ["plot.png"]
+    write_atomic(tmp_path / "results.md", "# täble\n")
+    assert (tmp_path / "results.md").read_text(encoding="utf-8") == "# täble\n"
+    write_json_atomic(tmp_path / "r.json", {"b": 1, "a": [1.5]})
+    assert (tmp_path / "r.json").read_text() == json.dumps({"a": [1.5], "b": 1}, indent=2) + "\n"
 
 
 def test_atomic_artifact_refuses_and_overwrites_at_the_end(tmp_path):

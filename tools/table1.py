@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 
 from peract_model.checkpoint import read_checkpoint_meta
-from stages.evaluate import paper_table, run_identity
+from stages.report import paper_table, run_identity
 
 
 def find_test_results(paths: list[str]) -> list[dict]:

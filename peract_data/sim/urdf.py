@@ -11,6 +11,8 @@ import re
 import tempfile
 from dataclasses import dataclass, field
 
+from peract_data.storage import write_atomic
+
 
 @dataclass
 class Box:
@@ -127,10 +129,7 @@ def write_asset_text(name: str, text: str, suffix: str, directory: str | None = 
     os.makedirs(directory, exist_ok=True)
     path = os.path.join(directory, f"{name}-{digest}.{suffix}")
     if not os.path.exists(path):
-        tmp = f"{path}.{os.getpid()}.tmp"
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
+        write_atomic(path, text)
     return path
 
 
