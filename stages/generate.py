@@ -284,8 +284,9 @@ def _episode_path(episodes_dir: Path, task: str, index: int) -> Path:
 
 
 class _EpisodeRecorder:
-    """The job function of a generation map: ``job -> (episode, stats)``, with ``recorder`` in this
-    process; a worker process gets it by name (``job["recorder"]``), as the recorder is pickled by name."""
+    """The job function of a generation map: ``job -> (episode, stats)``. In this process it calls
+    ``recorder`` (which may be any callable); pickled for a worker it leaves the recorder behind, and
+    the worker imports it by name (``job["recorder"]``, checked by :func:`_check_importable`)."""
 
     def __init__(self, recorder: Recorder | None):
         self.recorder = recorder
