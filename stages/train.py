@@ -40,8 +40,8 @@ from peract_data.augmentation import AugmentConfig
 from peract_data.dataset import TaskUniformSampler, check_contract
 from peract_data.actions import check_rotation_convention
 from peract_data.errors import ArtifactError, option_int
-from peract_data.storage import (check_no_overlap, check_writable, locked_folder, make_dirs, read_manifest,
-                                 remove_stale, write_error)
+from peract_data.storage import (atomic_file, check_no_overlap, check_writable, locked_folder, make_dirs,
+                                 read_manifest, remove_stale, write_atomic, write_error)
 from peract_model.checkpoint import (RUN_CONFIG, load_optimizer_state, load_state, read_checkpoint_meta,
                                      resolve_checkpoint, save_checkpoint, step_of, training_settings, upgrade_meta)
 from peract_model.device import bf16_native, check_device, resolve_device
@@ -328,9 +328,7 @@ def _truncate_metrics(path: Path, step: int) -> None:
                 keep.append(line if line.endswith("\n") else line + "\n")
         except ValueError:  # a row cut short by the kill
             continue
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text("".join(keep))
-    os.replace(tmp, path)
+    write_atomic(path, "".join(keep))
 
 
 def _train(method, shards_path, shards, contract: dict, model_cfg, overrides, run: Path, config: TrainConfig,
@@ -355,7 +353,7 @@ def _train(method, shards_path, shards, contract: dict, model_cfg, overrides, ru
                  "run_id": start.run_id, "data_lineage": start.lineage}
     log = _RunLog(run, config, method.name, start.step, summary_writer, mode.progress) if rank == 0 else None
     if rank == 0:
-        (run / RUN_CONFIG).write_text(json.dumps(meta_base, indent=2, sort_keys=True))
+        write_atomic(run / RUN_CONFIG, json.dumps(meta_base, indent=2, sort_keys=True))
 
     def autocast():
         return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bool(config.bf16))
@@ -584,10 +582,11 @@ def plot_loss_curve(metrics_path: Path, png: Path) -> None:
     if not rows:
         return
     fig = loss_figure(rows, title=Path(metrics_path).resolve().parent.name)
-    tmp = png.with_name(f".{png.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    os.replace(tmp, png)
+    try:
+        with atomic_file(png) as tmp:
+            fig.savefig(tmp, dpi=100)
+    finally:
+        plt.close(fig)
 
 
 __all__ = ["TrainConfig", "train", "with_method_overrides", "LOGGERS", "read_metrics", "run_train_config", "run_shards",
