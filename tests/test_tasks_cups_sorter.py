@@ -4,7 +4,6 @@ rejecting wrong outcomes, and one oracle demo per task whose keyframes are its w
 from __future__ import annotations
 
 import numpy as np
-import pybullet as p
 import pytest
 
 from peract_data.geometry import quat_from_axis_angle, quat_to_matrix
@@ -19,26 +18,13 @@ from peract_data.tasks.place_cups import HANG_AT, PlaceCups
 from peract_data.tasks.place_shape_in_shape_sorter import PlaceShapeInShapeSorter
 from peract_data.tasks.stack_cups import StackCups
 
-
-def _scene(task_cls, variation: int, seed: int):
-    task = task_cls()
-    world = World()
-    task.reset(world, variation, np.random.default_rng(seed))
-    world.step(task.settle_steps)
-    return task, world
-
-
-def _place(world: World, name: str, pos, quat=(0, 0, 0, 1), settle: int = 0) -> None:
-    body = world.bodies[name].body_id
-    p.resetBasePositionAndOrientation(body, list(pos), list(quat), physicsClientId=world.client)
-    p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=world.client)
-    world.step(settle)
+from task_helpers import task_scene, teleport
 
 
 def _place_cup(world: World, name: str, base, yaw: float, com, settle: int = 0) -> None:
     """Put a cup's underside centre at ``base`` with yaw ``yaw`` (upright)."""
     quat = quat_from_axis_angle([0, 0, 1], yaw)
-    _place(world, name, np.asarray(base) + quat_to_matrix(quat) @ com, quat, settle)
+    teleport(world, name, np.asarray(base) + quat_to_matrix(quat) @ com, quat, settle)
 
 
 def test_registered_and_goals():
@@ -62,19 +48,15 @@ def test_registered_and_goals():
 # ---- stack_cups ---------------------------------------------------------------------------------------
 def test_stack_cups_variation_names_the_base_cup():
     for v in (0, 13, 19):
-        task, world = _scene(StackCups, v, seed=v)
-        try:
+        with task_scene(StackCups, v, seed=v) as (task, world):
             assert task.base == f"{COLOR_NAMES[v]}_cup"
             assert len(set(task.colors)) == 3 and task.colors[0] == COLOR_NAMES[v]
             assert set(task.others) == {f"{c}_cup" for c in task.colors[1:]}
             assert not task.success(world)
-        finally:
-            world.close()
 
 
 def test_stack_cups_nest_and_success_rejects_wrong_stacks():
-    task, world = _scene(StackCups, COLOR_NAMES.index("teal"), seed=4)
-    try:
+    with task_scene(StackCups, COLOR_NAMES.index("teal"), seed=4) as (task, world):
         a, b = task.others
         base_xy = task._frame(world, task.base)[0][:2]
         spot = base_xy + np.array([0.0, 0.2 if base_xy[1] < 0 else -0.2])
@@ -95,14 +77,11 @@ def test_stack_cups_nest_and_success_rejects_wrong_stacks():
         # The named cup set into another cup (the wrong base).
         stack([a, task.base, b], base_xy)
         assert not task.success(world)
-    finally:
-        world.close()
 
 
 # ---- place_cups -----------------------------------------------------------------------------------
 def test_place_cups_a_mug_hangs_by_its_handle():
-    task, world = _scene(PlaceCups, 1, seed=2)  # place 2 cups
-    try:
+    with task_scene(PlaceCups, 1, seed=2) as (task, world):  # place 2 cups
         assert task.count == 2 and not task.success(world)
         spokes = task._spokes(world)
         first, second, third = task.mugs
@@ -124,8 +103,6 @@ def test_place_cups_a_mug_hangs_by_its_handle():
         base, yaw = task._goal_pose(spokes[2], -1, HANG_AT)
         _place_cup(world, third, base, yaw, task.com, settle=480)
         assert task._spoke_of(world, third) == 2 and task.success(world)
-    finally:
-        world.close()
 
 
 # ---- place_shape_in_shape_sorter ------------------------------------------------------------------
@@ -137,44 +114,35 @@ def _over_hole(task, world, hole_shape: str, extra_yaw: float = 0.0, height: flo
 
 
 def test_sorter_holes_take_their_shape_only_aligned():
-    task, world = _scene(PlaceShapeInShapeSorter, 0, seed=1)  # the cube
-    try:
+    with task_scene(PlaceShapeInShapeSorter, 0, seed=1) as (task, world):  # the cube
         assert not task.success(world)
         # Turned 45 degrees, the cube (3.1 cm half-diagonal) does not go through its 2.6 cm hole.
-        _place(world, "cube", *_over_hole(task, world, "cube", np.pi / 4), settle=240)
+        teleport(world, "cube", *_over_hole(task, world, "cube", np.pi / 4), settle=240)
         assert world.body_pose("cube")[0][2] > ss.HEIGHT and not task.success(world)
         # Aligned (up to its symmetry), it drops in.
-        _place(world, "cube", *_over_hole(task, world, "cube", np.pi / 2), settle=240)
+        teleport(world, "cube", *_over_hole(task, world, "cube", np.pi / 2), settle=240)
         assert task.success(world)
-    finally:
-        world.close()
     for v, shape in ((3, "star"), (4, "moon")):
-        task, world = _scene(PlaceShapeInShapeSorter, v, seed=v)
-        try:
+        with task_scene(PlaceShapeInShapeSorter, v, seed=v) as (task, world):
             # The star is wider than the triangle's hole; the moon fits its own hole.
             other = "triangle" if shape == "star" else None
             if other:
-                _place(world, shape, *_over_hole(task, world, other), settle=240)
+                teleport(world, shape, *_over_hole(task, world, other), settle=240)
                 assert not task.success(world)
-            _place(world, shape, *_over_hole(task, world, shape), settle=240)
+            teleport(world, shape, *_over_hole(task, world, shape), settle=240)
             assert task.success(world)
-        finally:
-            world.close()
 
 
 def test_sorter_distractor_inside_does_not_count():
-    task, world = _scene(PlaceShapeInShapeSorter, 2, seed=6)  # the triangle
-    try:
+    with task_scene(PlaceShapeInShapeSorter, 2, seed=6) as (task, world):  # the triangle
         pos, rot = task._sorter(world)
         inside = pos + rot @ np.array([0.0, 0.0, ss.FLOOR + ss.SHAPE_HEIGHT / 2 + 0.002])
-        _place(world, "cylinder", inside, settle=60)
+        teleport(world, "cylinder", inside, settle=60)
         assert task._in_sorter(world, "cylinder") and not task.success(world)
         # The triangle lying on the top plate (between holes) is not inside either.
         on_plate = pos + rot @ np.array([0.0, ss.HALF_Y - 0.012, ss.HEIGHT + ss.SHAPE_HEIGHT / 2 + 0.002])
-        _place(world, "triangle", on_plate, settle=60)
+        teleport(world, "triangle", on_plate, settle=60)
         assert not task.success(world)
-    finally:
-        world.close()
 
 
 def test_sorter_outlines():

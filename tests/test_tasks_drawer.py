@@ -18,15 +18,9 @@ from peract_data.tasks.assets import drawer as D
 from peract_data.tasks.open_drawer import PRE_GRASP, OpenDrawer
 from peract_data.tasks.put_item_in_drawer import BLOCK_HALF, PutItemInDrawer
 
+from task_helpers import make_scene, task_scene
+
 TASK_NAMES = ("open_drawer", "put_item_in_drawer")
-
-
-def _reset(task_cls, variation: int, seed: int):
-    task = task_cls()
-    world = World()
-    task.reset(world, variation, np.random.default_rng(seed))
-    world.step(task.settle_steps)
-    return task, world
 
 
 def test_registered_and_goals():
@@ -53,8 +47,7 @@ def test_every_variation_builds_in_bounds(name):
     cls = TASKS[name]
     lo, hi = np.array(SCENE_BOUNDS[:3]), np.array(SCENE_BOUNDS[3:])
     for v in range(cls.num_variations):
-        task, world = _reset(cls, v, seed=10 + v)
-        try:
+        with task_scene(cls, v, seed=10 + v) as (task, world):
             assert not task.success(world)
             cab = task.cabinet
             assert all(abs(cab.opening(d)) < 1e-3 for d in D.DRAWERS), "drawers start closed and stay put"
@@ -67,8 +60,6 @@ def test_every_variation_builds_in_bounds(name):
                 a, b = p.getAABB(world.bodies["block"].body_id, -1, physicsClientId=world.client)
                 assert np.all(np.array(a)[:2] >= lo[:2]) and np.all(np.array(b) <= hi)
                 assert world.body_pose("block")[0][2] < 0.03, "the block rests on the table"
-        finally:
-            world.close()
 
 
 def test_handles_reachable_over_the_placement_range():
@@ -107,7 +98,7 @@ def test_oracle_waypoints(name):
 
 def test_open_drawer_rejects_wrong_outcomes():
     for v, name in enumerate(D.DRAWERS):
-        task, world = _reset(OpenDrawer, v, seed=3)
+        task, world = make_scene(OpenDrawer, v, seed=3)
         cab = task.cabinet
         try:
             for other in D.DRAWERS:
@@ -126,17 +117,14 @@ def test_open_drawer_rejects_wrong_outcomes():
 
 
 def test_drawer_stays_where_it_is_left():
-    task, world = _reset(OpenDrawer, 0, seed=4)
-    try:
+    with task_scene(OpenDrawer, 0, seed=4) as (task, world):
         task.cabinet.set_opening("top", 0.1)
         world.step(240)
         assert abs(task.cabinet.opening("top") - 0.1) < 2e-3
-    finally:
-        world.close()
 
 
 def test_put_item_rejects_wrong_outcomes():
-    task, world = _reset(PutItemInDrawer, 1, seed=5)  # the middle drawer
+    task, world = make_scene(PutItemInDrawer, 1, seed=5)  # the middle drawer
     cab = task.cabinet
     block = world.bodies["block"].body_id
     quat = world.body_pose("block")[1]

@@ -15,21 +15,11 @@ from peract_data.tasks.base import COLOR_NAMES
 from peract_data.tasks.meat_off_grill import CHICKEN_RADIUS, MEATS, STEAK_HALF, MeatOffGrill
 from peract_data.tasks.stack_blocks import BLOCK_HALF, PLATFORM_TOP, StackBlocks, variation_params
 
-
-def _scene(task_cls, variation: int, seed: int):
-    task = task_cls()
-    world = World()
-    task.reset(world, variation, np.random.default_rng(seed))
-    world.step(task.settle_steps)
-    return task, world
+from task_helpers import make_scene, task_scene, teleport
 
 
 def _move(world: World, name: str, xyz, euler=(0.0, 0.0, 0.0), settle: int = 60) -> None:
-    body = world.bodies[name].body_id
-    p.resetBasePositionAndOrientation(body, list(xyz), p.getQuaternionFromEuler(list(euler)),
-                                      physicsClientId=world.client)
-    p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=world.client)
-    world.step(settle)
+    teleport(world, name, xyz, p.getQuaternionFromEuler(list(euler)), settle)
 
 
 def test_registered():
@@ -54,28 +44,22 @@ def test_goals():
 @pytest.mark.parametrize("task_cls", [MeatOffGrill, StackBlocks])
 def test_every_variation_builds_unsolved(task_cls):
     for v in range(task_cls.num_variations):
-        task, world = _scene(task_cls, v, seed=v)
-        try:
+        with task_scene(task_cls, v, seed=v) as (task, world):
             assert not task.success(world), f"variation {v} solved right after reset"
             if task_cls is StackBlocks:
                 color, _ = variation_params(v)
                 assert task.color == color and task.distractor != color
                 assert len(task.target_blocks) == 4 and len(task.distractor_blocks) == 4
-        finally:
-            world.close()
 
 
 def test_stack_layout_spacing():
     for seed in range(20):
-        task, world = _scene(StackBlocks, 2, seed)
-        try:
+        with task_scene(StackBlocks, 2, seed) as (task, world):
             xy = np.array([world.body_pose(n)[0][:2] for n in task.target_blocks + task.distractor_blocks])
             d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy))
             assert d.min() >= 0.105
             plat = world.body_pose("platform")[0][:2]
             assert np.linalg.norm(xy - plat, axis=1).min() >= 0.155
-        finally:
-            world.close()
 
 
 def test_meat_oracle_takes_either_meat():
@@ -107,8 +91,7 @@ def _put_meat(world: World, meat: str, distance: float, z: float | None = None, 
 def test_meat_success_rejects_wrong_outcomes():
     for variation, meat in enumerate(MEATS):
         other = MEATS[1 - variation]
-        task, world = _scene(MeatOffGrill, variation, seed=3)
-        try:
+        with task_scene(MeatOffGrill, variation, seed=3) as (task, world):
             # The other meat off the grill, the named one still on it.
             _put_meat(world, other, grill.HALF_Y + 0.12)
             assert not task.success(world)
@@ -129,8 +112,6 @@ def test_meat_success_rejects_wrong_outcomes():
             # On the table, clear of the grill: success.
             _put_meat(world, meat, -(grill.HALF_Y + 0.12))
             assert task.success(world)
-        finally:
-            world.close()
 
 
 def _park(world: World, names: list[str]) -> None:
@@ -148,7 +129,7 @@ def _tower(world: World, names: list[str], xy) -> None:
 
 def test_stack_success_rejects_wrong_outcomes():
     variation = 3 * COLOR_NAMES.index("blue") + 1  # stack 3 blue blocks
-    task, world = _scene(StackBlocks, variation, seed=5)
+    task, world = make_scene(StackBlocks, variation, seed=5)
     blocks = task.target_blocks + task.distractor_blocks
     try:
         plat = world.body_pose("platform")[0][:2]

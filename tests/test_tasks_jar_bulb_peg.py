@@ -18,15 +18,9 @@ from peract_data.tasks.close_jar import CloseJar
 from peract_data.tasks.insert_onto_square_peg import InsertOntoSquarePeg
 from peract_data.tasks.light_bulb_in import LightBulbIn
 
+from task_helpers import task_scene, teleport
+
 NAMES = ("close_jar", "light_bulb_in", "insert_onto_square_peg")
-
-
-def _scene(task_cls, variation: int, seed: int):
-    task = task_cls()
-    world = World()
-    task.reset(world, variation, np.random.default_rng(seed))
-    world.step(task.settle_steps)
-    return task, world
 
 
 def _rgba(world: World, name: str) -> tuple:
@@ -34,11 +28,7 @@ def _rgba(world: World, name: str) -> tuple:
 
 
 def _place(world: World, name: str, xyz, yaw: float = 0.0, settle: int = 30) -> None:
-    body = world.bodies[name].body_id
-    p.resetBasePositionAndOrientation(body, list(xyz), quat_from_axis_angle([0, 0, 1], yaw).tolist(),
-                                      physicsClientId=world.client)
-    p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=world.client)
-    world.step(settle)
+    teleport(world, name, xyz, quat_from_axis_angle([0, 0, 1], yaw).tolist(), settle)
 
 
 def _turn(world: World, name: str, angle: float, steps: int = 60) -> None:
@@ -71,16 +61,12 @@ def test_registered_with_paper_names_variations_and_templates():
 @pytest.mark.parametrize("variation,seed", [(0, 3), (11, 4)])
 def test_variation_colours_the_named_object_and_distractors_differ(variation, seed):
     color = COLOR_NAMES[variation]
-    t, w = _scene(CloseJar, variation, seed)
-    try:
+    with task_scene(CloseJar, variation, seed) as (t, w):
         assert t.color == color and t.distractor != color
         assert _rgba(w, t.target_jar) == COLORS[color]
         assert _rgba(w, t.distractor_jar) == COLORS[t.distractor]
         assert not t.success(w)
-    finally:
-        w.close()
-    t, w = _scene(LightBulbIn, variation, seed)
-    try:
+    with task_scene(LightBulbIn, variation, seed) as (t, w):
         assert t.distractor != color
         assert _rgba(w, f"{color}_holder") == COLORS[color]
         assert _rgba(w, f"{t.distractor}_holder") == COLORS[t.distractor]
@@ -89,22 +75,16 @@ def test_variation_colours_the_named_object_and_distractors_differ(variation, se
             assert np.linalg.norm(w.body_pose(bulb)[0][:2] - w.body_pose(f"{c}_holder")[0][:2]) < 0.004
             assert abs(w.body_pose(bulb)[0][2] - lamp.BULB_IN_HOLDER_Z) < 0.004
         assert not t.success(w)
-    finally:
-        w.close()
-    t, w = _scene(InsertOntoSquarePeg, variation, seed)
-    try:
+    with task_scene(InsertOntoSquarePeg, variation, seed) as (t, w):
         assert sorted(t.spoke_colors) == sorted({color, *t.distractors}) and len(set(t.spoke_colors)) == 3
         for c in t.spoke_colors:
             assert _rgba(w, f"{c}_spoke") == COLORS[c]
         assert t.target_spoke == f"{color}_spoke"
         assert not t.success(w)
-    finally:
-        w.close()
 
 
 def test_close_jar_needs_the_lid_screwed_on_the_named_jar():
-    t, w = _scene(CloseJar, 5, seed=1)
-    try:
+    with task_scene(CloseJar, 5, seed=1) as (t, w):
         target = w.body_pose(t.target_jar)[0]
         start = w.body_pose("lid")[0]
         _place(w, "lid", [target[0], target[1], jar.LID_SEATED_Z + 0.0005])
@@ -130,13 +110,10 @@ def test_close_jar_needs_the_lid_screwed_on_the_named_jar():
         _place(w, "lid", [start[0], start[1], jar.LID_ON_TABLE_Z + 0.0005])
         _turn(w, "lid", -np.deg2rad(120.0))
         assert t.screwed(t.target_jar) == 0.0 and not t.success(w)
-    finally:
-        w.close()
 
 
 def test_light_bulb_needs_the_named_bulb_screwed_into_the_dock():
-    t, w = _scene(LightBulbIn, 8, seed=2)
-    try:
+    with task_scene(LightBulbIn, 8, seed=2) as (t, w):
         dock = w.body_pose("lamp_stand")[0]
         seat = [dock[0], dock[1], lamp.BULB_SEATED_Z + 0.0005]
         _place(w, t.distractor_bulb, seat)
@@ -150,13 +127,10 @@ def test_light_bulb_needs_the_named_bulb_screwed_into_the_dock():
         # Lifted out of the dock: no longer in, and the turn is forgotten.
         _place(w, t.target_bulb, [dock[0], dock[1], lamp.DOCK_RIM + lamp.CAP_BELOW_ORIGIN + 0.01], settle=1)
         assert t.screwed(t.target_bulb) == 0.0 and not t.success(w)
-    finally:
-        w.close()
 
 
 def test_square_ring_counts_only_around_the_named_spoke():
-    t, w = _scene(InsertOntoSquarePeg, 2, seed=5)
-    try:
+    with task_scene(InsertOntoSquarePeg, 2, seed=5) as (t, w):
         low = spokes.BASE_TOP + spokes.RING_HEIGHT / 2 + 0.001
         for c in t.spoke_colors:
             xy = w.body_pose(f"{c}_spoke")[0]
@@ -170,8 +144,6 @@ def test_square_ring_counts_only_around_the_named_spoke():
         assert not t.success(w)
         _place(w, "square_ring", [0.35, 0.3, spokes.RING_HEIGHT / 2 + 0.001])
         assert not t.success(w)
-    finally:
-        w.close()
 
 
 def _run_oracle(name: str, seed: int, hold_at_end: bool = False):

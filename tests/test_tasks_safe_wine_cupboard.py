@@ -4,7 +4,6 @@ each, and the oracles' motion prediction."""
 from __future__ import annotations
 
 import numpy as np
-import pybullet as p
 import pytest
 
 from peract_data.geometry import quat_from_axis_angle, quat_multiply
@@ -18,22 +17,13 @@ from peract_data.tasks.place_wine_at_rack_location import PlaceWineAtRackLocatio
 from peract_data.tasks.put_groceries_in_cupboard import PutGroceriesInCupboard
 from peract_data.tasks.put_money_in_safe import MONEY_HALF, PutMoneyInSafe
 
+from task_helpers import task_scene, teleport
+
 TASK_CLASSES = (PutMoneyInSafe, PlaceWineAtRackLocation, PutGroceriesInCupboard)
 
 
-def _scene(task_cls, variation: int, seed: int):
-    task = task_cls()
-    world = World()
-    task.reset(world, variation, np.random.default_rng(seed))
-    world.step(task.settle_steps)
-    return task, world
-
-
 def _move(world: World, name: str, xyz, quat=(0.0, 0.0, 0.0, 1.0), settle: int = 60) -> None:
-    body = world.bodies[name].body_id
-    p.resetBasePositionAndOrientation(body, list(xyz), list(quat), physicsClientId=world.client)
-    p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=world.client)
-    world.step(settle)
+    teleport(world, name, xyz, quat, settle)
 
 
 def test_registered_names_variations_templates():
@@ -61,11 +51,8 @@ def test_goals():
 @pytest.mark.parametrize("task_cls", TASK_CLASSES)
 def test_every_variation_builds_unsolved(task_cls):
     for v in range(task_cls.num_variations):
-        task, world = _scene(task_cls, v, seed=10 + v)
-        try:
+        with task_scene(task_cls, v, seed=10 + v) as (task, world):
             assert not task.success(world), f"variation {v} solved right after reset"
-        finally:
-            world.close()
 
 
 # ---- put_money_in_safe ---------------------------------------------------------------------
@@ -78,8 +65,7 @@ def _money_on_shelf(task: PutMoneyInSafe, world: World, shelf: str, depth: float
 
 
 def test_money_success_needs_the_named_shelf():
-    task, world = _scene(PutMoneyInSafe, 1, seed=3)  # middle shelf
-    try:
+    with task_scene(PutMoneyInSafe, 1, seed=3) as (task, world):  # middle shelf
         assert task.shelf == "middle"
         _money_on_shelf(task, world, "middle")
         assert task.success(world)
@@ -94,21 +80,16 @@ def test_money_success_needs_the_named_shelf():
         _move(world, "money", task.safe.to_world([safe_asset.FRONT_X + 0.1, 0.0, z]),
               quat_from_axis_angle([1, 0, 0], np.pi / 2))
         assert not task.success(world)
-    finally:
-        world.close()
 
 
 def test_safe_compartments_are_disjoint():
-    task, world = _scene(PutMoneyInSafe, 0, seed=5)
-    try:
+    with task_scene(PutMoneyInSafe, 0, seed=5) as (task, world):
         s = task.safe
         for shelf in safe_asset.SHELVES:
             centre = s.to_world([0.0, 0.0, safe_asset.floor_z(shelf) + safe_asset.COMPARTMENT_HEIGHT / 2])
             assert [s.compartment_contains(o, centre) for o in safe_asset.SHELVES] == \
                 [o == shelf for o in safe_asset.SHELVES]
         assert not s.compartment_contains("bottom", s.to_world([safe_asset.FRONT_X - 0.05, 0.0, 0.1]))
-    finally:
-        world.close()
 
 
 # ---- place_wine_at_rack_location -------------------------------------------------------------
@@ -126,8 +107,7 @@ def _bottle_in_slot(task: PlaceWineAtRackLocation, world: World, slot: str, stan
 
 
 def test_wine_success_needs_the_named_slot_and_a_lying_bottle():
-    task, world = _scene(PlaceWineAtRackLocation, 2, seed=4)  # right
-    try:
+    with task_scene(PlaceWineAtRackLocation, 2, seed=4) as (task, world):  # right
         assert task.slot == "right"
         _bottle_in_slot(task, world, "right")
         assert task.success(world)
@@ -136,21 +116,16 @@ def test_wine_success_needs_the_named_slot_and_a_lying_bottle():
             assert not task.success(world), other
         _bottle_in_slot(task, world, "right", standing=True)
         assert not task.success(world)
-    finally:
-        world.close()
 
 
 def test_wine_left_is_the_racks_left_seen_from_its_front():
     # The rack faces the robot (+x away from it, within 23 degrees), so its left saddle is on the
     # robot's left (+y) and its right saddle on the robot's right.
     for seed in range(5):
-        task, world = _scene(PlaceWineAtRackLocation, 0, seed=seed)
-        try:
+        with task_scene(PlaceWineAtRackLocation, 0, seed=seed) as (task, world):
             assert float(np.dot(task.rack_x[:2], task.rack_pos[:2])) > 0.9 * np.linalg.norm(task.rack_pos[:2])
             y = {s: task.to_world([0.0, rack.SLOT_Y[s], 0.0])[1] for s in rack.SLOTS}
             assert y["left"] > y["middle"] > y["right"]
-        finally:
-            world.close()
 
 
 # ---- put_groceries_in_cupboard ---------------------------------------------------------------
@@ -162,8 +137,7 @@ def _into_cupboard(task: PutGroceriesInCupboard, world: World, item) -> None:
 
 
 def test_groceries_only_the_named_item_counts():
-    task, world = _scene(PutGroceriesInCupboard, 6, seed=2)  # coffee
-    try:
+    with task_scene(PutGroceriesInCupboard, 6, seed=2) as (task, world):  # coffee
         assert task.item.name == "coffee"
         others = [g for g in cb.GROCERIES if g.name != "coffee"]
         for other in others[:3]:
@@ -171,14 +145,11 @@ def test_groceries_only_the_named_item_counts():
         assert not task.success(world)  # three distractors inside, not the coffee
         _into_cupboard(task, world, task.item)
         assert task.success(world)
-    finally:
-        world.close()
 
 
 def test_groceries_layout():
     for seed in range(3):
-        task, world = _scene(PutGroceriesInCupboard, seed, seed=seed)
-        try:
+        with task_scene(PutGroceriesInCupboard, seed, seed=seed) as (task, world):
             names = [task.body_name(g) for g in cb.GROCERIES]
             assert all(n in world.bodies for n in names)
             xy = np.array([world.body_pose(n)[0][:2] for n in names])
@@ -190,8 +161,6 @@ def test_groceries_layout():
                 assert abs(pos[2] - g.size[2]) < 0.005 and not task.cupboard.contains(pos)
             # The cupboard hangs above the tallest item.
             assert cb.FLOOR_Z > max(g.height for g in cb.GROCERIES)
-        finally:
-            world.close()
 
 
 # ---- the oracles -------------------------------------------------------------------------------
@@ -208,8 +177,7 @@ def test_oracle_succeeds(task, seed, variation):
 def test_prediction_matches_the_executor_and_leaves_the_scene_alone():
     from peract_data.sim.executor import MotionExecutor
 
-    task, world = _scene(PlaceWineAtRackLocation, 1, seed=1)
-    try:
+    with task_scene(PlaceWineAtRackLocation, 1, seed=1) as (task, world):
         poses = {n: tuple(np.concatenate(world.body_pose(n))) for n in world.bodies if n not in ("table", "robot")}
         q_now, _ = world.arm_state()
         waypoints = [next(iter(task.oracle(world)))]  # the planned pre-grasp
@@ -218,5 +186,3 @@ def test_prediction_matches_the_executor_and_leaves_the_scene_alone():
         assert np.allclose(world.arm_state()[0], q_now)
         MotionExecutor(world).execute(waypoints[0])
         assert np.max(np.abs(world.arm_state()[0] - q_pred)) < 0.02
-    finally:
-        world.close()

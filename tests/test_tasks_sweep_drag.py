@@ -15,20 +15,7 @@ from peract_data.tasks.base import COLOR_NAMES
 from peract_data.tasks.reach_and_drag import CUBE_HALF, ReachAndDrag
 from peract_data.tasks.sweep_to_dustpan_of_size import DIRT_HALF, SweepToDustpanOfSize
 
-
-def _scene(task_cls, variation: int, seed: int):
-    task = task_cls()
-    world = World()
-    task.reset(world, variation, np.random.default_rng(seed))
-    world.step(task.settle_steps)
-    return task, world
-
-
-def _put(world: World, name: str, xyz, settle: int = 0) -> None:
-    body = world.bodies[name].body_id
-    p.resetBasePositionAndOrientation(body, list(xyz), [0, 0, 0, 1], physicsClientId=world.client)
-    p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=world.client)
-    world.step(settle)
+from task_helpers import task_scene, teleport
 
 
 def _run_oracle(task, world, executor) -> None:
@@ -45,7 +32,7 @@ def _in_dustpan(task: SweepToDustpanOfSize, size: str, x: float, y: float) -> np
 def _fill(task: SweepToDustpanOfSize, world: World, size: str) -> None:
     """Put the 5 particles in a row across the middle of dustpan ``size`` and let them settle."""
     for k, name in enumerate(task.dirt):
-        _put(world, name, _in_dustpan(task, size, 0.07, (k - 2) * 0.025))
+        teleport(world, name, _in_dustpan(task, size, 0.07, (k - 2) * 0.025))
     world.step(120)
 
 
@@ -60,8 +47,7 @@ def test_sweep_registered_and_goals():
 
 
 def test_sweep_scene_two_sizes_and_dirt_outside():
-    task, world = _scene(SweepToDustpanOfSize, 0, seed=3)
-    try:
+    with task_scene(SweepToDustpanOfSize, 0, seed=3) as (task, world):
         tops = {s: p.getAABB(world.bodies[task.dustpans[s]].body_id, physicsClientId=world.client)[1][2]
                 for s in dp.SIZES}
         assert tops["tall"] > tops["short"] + 0.1
@@ -72,40 +58,32 @@ def test_sweep_scene_two_sizes_and_dirt_outside():
         broom, _ = world.body_pose("broom")
         assert abs(broom[2] - dp.HEAD_HALF_HEIGHT) < 0.003
         assert all(task._footprint_distance(s, broom) >= 0.08 for s in dp.SIZES)
-    finally:
-        world.close()
 
 
 def test_sweep_success_names_one_dustpan():
     # Same seed, both variations: the same scene, but the success metric names another dustpan.
     for variation, size in enumerate(dp.SIZES):
         other = dp.SIZES[1 - variation]
-        task, world = _scene(SweepToDustpanOfSize, variation, seed=5)
-        try:
+        with task_scene(SweepToDustpanOfSize, variation, seed=5) as (task, world):
             _fill(task, world, other)
             assert all(task.inside(world, other, n) for n in task.dirt)
             assert not task.success(world), "particles in the distractor dustpan must not count"
             _fill(task, world, size)
             assert task.success(world)
             # Four of five is not enough.
-            _put(world, task.dirt[0], [0.3, 0.0, DIRT_HALF + 0.001], settle=30)
+            teleport(world, task.dirt[0], [0.3, 0.0, DIRT_HALF + 0.001], settle=30)
             assert not task.success(world)
-        finally:
-            world.close()
 
 
 def test_sweep_robot_touch_fails():
-    task, world = _scene(SweepToDustpanOfSize, 1, seed=5)
-    try:
+    with task_scene(SweepToDustpanOfSize, 1, seed=5) as (task, world):
         # A particle pressed against a fingertip counts as moved by the robot, wherever it ends.
         tip = np.asarray(p.getLinkState(world.robot, 9, physicsClientId=world.client)[0])
-        _put(world, task.dirt[2], tip, settle=2)
+        teleport(world, task.dirt[2], tip, settle=2)
         assert task.touched == {task.dirt[2]}
         _fill(task, world, "tall")
         assert all(task.inside(world, "tall", n) for n in task.dirt)
         assert not task.success(world)
-    finally:
-        world.close()
 
 
 def test_sweep_oracle_moves_dirt_with_the_broom_only():
@@ -135,8 +113,7 @@ def test_drag_registered_and_goals():
 
 @pytest.mark.parametrize("variation", [0, 19])
 def test_drag_scene_targets(variation):
-    task, world = _scene(ReachAndDrag, variation, seed=11)
-    try:
+    with task_scene(ReachAndDrag, variation, seed=11) as (task, world):
         colors = list(task.targets)
         assert len(colors) == 4 == len(set(colors))
         assert task.color == COLOR_NAMES[variation] and task.color in colors
@@ -147,30 +124,25 @@ def test_drag_scene_targets(variation):
         assert all(cube[0] > xy[0] for xy, _ in task.targets.values())
         stick, _ = world.body_pose("stick")
         assert stick[2] < 0.02  # lying on the table
-    finally:
-        world.close()
 
 
 def test_drag_success_only_on_named_target_and_untouched():
-    task, world = _scene(ReachAndDrag, 4, seed=2)
-    try:
+    with task_scene(ReachAndDrag, 4, seed=2) as (task, world):
         for color, (xy, _) in task.targets.items():
-            _put(world, "cube", [*xy, CUBE_HALF + 0.001], settle=30)
+            teleport(world, "cube", [*xy, CUBE_HALF + 0.001], settle=30)
             assert task.success(world) == (color == task.color), color
         # Partly inside (centre 5 cm off, the footprint still overlapping) still counts.
         xy, yaw = task.targets[task.color]
-        _put(world, "cube", [xy[0] + 0.05 * np.cos(yaw), xy[1] + 0.05 * np.sin(yaw), CUBE_HALF + 0.001], settle=30)
+        teleport(world, "cube", [xy[0] + 0.05 * np.cos(yaw), xy[1] + 0.05 * np.sin(yaw), CUBE_HALF + 0.001], settle=30)
         assert task.success(world)
-        _put(world, "cube", [xy[0] + 0.09 * np.cos(yaw), xy[1] + 0.09 * np.sin(yaw), CUBE_HALF + 0.001], settle=30)
+        teleport(world, "cube", [xy[0] + 0.09 * np.cos(yaw), xy[1] + 0.09 * np.sin(yaw), CUBE_HALF + 0.001], settle=30)
         assert not task.success(world)
         # Touched by the fingers themselves: no longer a drag with the stick.
         tip = np.asarray(p.getLinkState(world.robot, 10, physicsClientId=world.client)[0])
-        _put(world, "cube", tip, settle=2)
+        teleport(world, "cube", tip, settle=2)
         assert task.cube_touched
-        _put(world, "cube", [*xy, CUBE_HALF + 0.001], settle=30)
+        teleport(world, "cube", [*xy, CUBE_HALF + 0.001], settle=30)
         assert not task.success(world)
-    finally:
-        world.close()
 
 
 def test_drag_oracle_uses_the_stick():

@@ -8,21 +8,15 @@ import pybullet as p
 import pytest
 
 from peract_data.sim.recorder import record_demo, variation_for_seed
-from peract_data.sim.world import SCENE_BOUNDS, World
+from peract_data.sim.world import SCENE_BOUNDS
 from peract_data.tasks import TASKS
 from peract_data.tasks.assets import buttons, tap
 from peract_data.tasks.push_buttons import PushButtons, sequence
 from peract_data.tasks.turn_tap import TurnTap
 
+from task_helpers import make_scene, task_scene
+
 TASK_NAMES = ("turn_tap", "push_buttons")
-
-
-def _reset(task_cls, variation: int, seed: int):
-    task = task_cls()
-    world = World()
-    task.reset(world, variation, np.random.default_rng(seed))
-    world.step(task.settle_steps)
-    return task, world
 
 
 def _seed_for_variation(task_cls, variation: int) -> int:
@@ -56,8 +50,7 @@ def test_every_variation_builds_in_bounds(name):
     cls = TASKS[name]
     lo, hi = np.array(SCENE_BOUNDS[:3]), np.array(SCENE_BOUNDS[3:])
     for v in range(cls.num_variations):
-        task, world = _reset(cls, v, seed=v)
-        try:
+        with task_scene(cls, v, seed=v) as (task, world):
             assert not task.success(world)
             for n, info in world.bodies.items():
                 if n in ("table", "robot"):
@@ -68,8 +61,6 @@ def test_every_variation_builds_in_bounds(name):
                 colors = list(task.button_names)
                 assert len(colors) == 3 and len(set(colors)) == 3
                 assert set(sequence(v)) <= set(colors)
-        finally:
-            world.close()
 
 
 # Seed 0 of each is test_task_protocol.py's oracle demo (success, waypoints in the workspace,
@@ -83,7 +74,7 @@ def test_oracle_waypoints(name):
 
 def test_turn_tap_rejects_the_wrong_handle():
     for v, side in enumerate(("left", "right")):
-        task, world = _reset(TurnTap, v, seed=3)
+        task, world = make_scene(TurnTap, v, seed=3)
         body = world.bodies["faucet"].body_id
         other = "right" if side == "left" else "left"
         p.resetJointState(body, tap.JOINT_INDEX[other], np.deg2rad(120), physicsClientId=world.client)
@@ -100,7 +91,7 @@ def test_turn_tap_rejects_the_wrong_handle():
 
 def test_left_is_the_faucets_left():
     # At any faucet yaw the left handle lies on the faucet's +y side (its left seen from the front).
-    task, world = _reset(TurnTap, 0, seed=5)
+    task, world = make_scene(TurnTap, 0, seed=5)
     pos, quat = world.body_pose("faucet")
     rot = np.array(p.getMatrixFromQuaternion(quat)).reshape(3, 3)
     faucet_y = rot[:, 1]
@@ -120,7 +111,7 @@ def _press_by_hand(task, world, color):
 def test_push_buttons_order_and_distractors():
     v = 2  # three buttons: lime, silver, violet
     target = sequence(v)
-    task, world = _reset(PushButtons, v, seed=4)
+    task, world = make_scene(PushButtons, v, seed=4)
     assert task.presses == []
     for c in (target[1], target[0], target[2]):
         _press_by_hand(task, world, c)
@@ -128,14 +119,14 @@ def test_push_buttons_order_and_distractors():
     world.close()
 
     v = 0  # one button (red) and two distractors
-    task, world = _reset(PushButtons, v, seed=4)
+    task, world = make_scene(PushButtons, v, seed=4)
     distractor = next(c for c in task.button_names if c not in sequence(v))
     _press_by_hand(task, world, distractor)
     _press_by_hand(task, world, "red")
     assert not task.success(world), "a distractor pressed first"
     world.close()
 
-    task, world = _reset(PushButtons, 1, seed=4)
+    task, world = make_scene(PushButtons, 1, seed=4)
     for c in sequence(1):
         _press_by_hand(task, world, c)
     _press_by_hand(task, world, sequence(1)[0])  # pressing again later is harmless
@@ -144,7 +135,7 @@ def test_push_buttons_order_and_distractors():
 
 
 def test_push_buttons_partial_sequence_fails():
-    task, world = _reset(PushButtons, 5, seed=9)  # three buttons
+    task, world = make_scene(PushButtons, 5, seed=9)  # three buttons
     for c in sequence(5)[:2]:
         _press_by_hand(task, world, c)
     assert not task.success(world)

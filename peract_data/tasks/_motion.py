@@ -1,8 +1,10 @@
-"""Predicting how the executor will carry out a list of waypoints, for oracles that choose among
-candidate waypoints (shared by put_money_in_safe, place_wine_at_rack_location and
-put_groceries_in_cupboard; not a task module: the leading underscore keeps it out of discovery).
+"""What the task oracles share (not a task module: the leading underscore keeps it out of
+discovery): one kinematics model per process, the gripper's half-turn symmetry, the least joint
+motion that makes a keyframe, the retreat after a release, rejection-sampled layouts, and the
+prediction of how the executor will carry out a list of waypoints, for oracles that choose among
+candidate waypoints (put_money_in_safe, place_wine_at_rack_location, put_groceries_in_cupboard).
 
-Why: which IK branch the arm ends up on depends on where it comes from, and from some branches a
+Why predict: which IK branch the arm ends up on depends on where it comes from, and from some branches a
 later straight line crosses a singularity, runs into a joint limit, or swings a link into the
 scenery. An oracle that predicts the executor can pick, among equivalent choices (a higher lift,
 a longer pre-grasp), one after which every motion of the demo works.
@@ -17,6 +19,9 @@ carried object's pose) change during the checks, inside save/restore, so the sce
 exactly as it was.
 """
 from __future__ import annotations
+
+import itertools
+from typing import Callable, Sequence, TypeVar
 
 import numpy as np
 import pybullet as p
@@ -39,15 +44,116 @@ CARRY_MARGIN = 0.005
 MIN_FREE_MOTION = 0.5
 """rad: the least largest-joint motion of a move that must give its own keyframe (1 rad/s joint
 speed: 0.5 s, more than the heuristic's 4-frame refractory window)."""
+RETREAT_RISES = (0.10, 0.15, 0.20, 0.25)
+"""m: how far the hand may rise straight up after a release, tried in turn (``retreat_height``)."""
 
 _KIN: PandaKinematics | None = None
+T = TypeVar("T")
 
 
 def kinematics() -> PandaKinematics:
+    """The arm's kinematics, shared by every oracle of the process."""
     global _KIN
     if _KIN is None:  # built once per process (parses the URDF)
         _KIN = PandaKinematics()
     return _KIN
+
+
+# ---- orientation -------------------------------------------------------------------------------
+def half_turn_yaw(yaw: float) -> float:
+    """``yaw`` modulo a half turn, in [-pi/2, pi/2): the parallel-jaw gripper is the same under a
+    half turn about its axis, and the yaw nearest 0 spares the wrist."""
+    return float((yaw + np.pi / 2) % np.pi - np.pi / 2)
+
+
+def quat_yaw(quat) -> float:
+    """The yaw (about world z) of the x axis of orientation ``quat``."""
+    m = quat_to_matrix(quat)
+    return float(np.arctan2(m[1, 0], m[0, 0]))
+
+
+def wrist_estimate(yaw: float, xy) -> float:
+    """Joint 7 of a top-down tool pose at ``yaw`` over ``xy`` (measured: 0.79 - yaw + the azimuth)."""
+    return 0.79 - yaw + float(np.arctan2(xy[1], xy[0]))
+
+
+# ---- keyframe-length moves -------------------------------------------------------------------
+def ik_chain(q_seed: np.ndarray, *poses) -> list[np.ndarray] | None:
+    """The executor's IK (first attempt, no restarts) of each (position, quaternion) of ``poses``
+    in turn, each seeded at the one before (the first at ``q_seed``); None where one has none."""
+    q, out = q_seed, []
+    for position, quat in poses:
+        try:
+            q = kinematics().ik(position, quat, q, restarts=0)
+        except IKError:
+            return None
+        out.append(q)
+    return out
+
+
+def retreat_height(world: World, place: np.ndarray, quat: np.ndarray, next_pose,
+                   rises: Sequence[float] = RETREAT_RISES) -> float:
+    """How far to rise straight up from ``place`` after a release: the first of ``rises`` after
+    which the free move to ``next_pose`` (position, quaternion; None at the end of the demo) is
+    long enough for a keyframe of its own (``MIN_FREE_MOTION``, estimated by IK from where the
+    arm is), the last when none is."""
+    if next_pose is None:
+        return rises[0]
+    q_now, _ = world.arm_state()
+    for rise in rises:
+        qs = ik_chain(q_now, (place + [0, 0, rise], quat), next_pose)
+        if qs is not None and joint_motion(qs[1], qs[0]) >= MIN_FREE_MOTION:
+            return rise
+    return rises[-1]
+
+
+# ---- layouts ---------------------------------------------------------------------------------
+def uniform_xy(rng: np.random.Generator, region) -> Callable[[], np.ndarray]:
+    """A draw of a point uniformly in ``region`` ((x0, x1), (y0, y1)), x drawn first."""
+    (x0, x1), (y0, y1) = region
+    return lambda: np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+
+
+def sample_points(count: int, draw: Callable[[], np.ndarray], accept, tries: int | None = None
+                  ) -> list[np.ndarray] | None:
+    """``count`` points placed one by one, each ``draw()`` again until ``accept(xy, placed)``
+    holds (at most ``tries`` times; no limit when None); None when one cannot be placed."""
+    placed: list[np.ndarray] = []
+    for _ in range(count):
+        for _ in (itertools.count() if tries is None else range(tries)):
+            xy = draw()
+            if accept(xy, placed):
+                placed.append(xy)
+                break
+        else:
+            return None
+    return placed
+
+
+def first_accepted(draw: Callable[[], T], accept: Callable[[T], bool], tries: int = 100) -> T:
+    """The first of up to ``tries`` draws that ``accept`` holds for; the last draw when none does."""
+    for _ in range(tries):
+        value = draw()
+        if accept(value):
+            break
+    return value
+
+
+def sample_layout(task: str, attempt: Callable[[], T | None], attempts: int) -> T:
+    """The first layout that ``attempt()`` draws (None: rejected, draw again), at most ``attempts``
+    times: rejection sampling, deterministic given the rng that ``attempt`` draws from."""
+    for _ in range(attempts):
+        layout = attempt()
+        if layout is not None:
+            return layout
+    raise RuntimeError(f"{task}: no layout found in {attempts} attempts")
+
+
+def segment_distance(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance from ``point`` to the segment from ``a`` to ``b``."""
+    ab = b - a
+    t = float(np.clip(np.dot(point - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(point - (a + t * ab)))
 
 
 class Unworkable(RuntimeError):
@@ -59,6 +165,13 @@ def _pose_matrix(pos, quat) -> np.ndarray:
     m[:3, :3] = quat_to_matrix(quat)
     m[:3, 3] = pos
     return m
+
+
+def origin_in_tool_frame(world: World, name: str) -> np.ndarray:
+    """Where body ``name``'s origin is in the tool frame now: where it hangs in the hand."""
+    tool_p, tool_q = world.tool_pose()
+    held, _ = world.body_pose(name)
+    return quat_to_matrix(tool_q).T @ (held - tool_p)
 
 
 def in_tool_frame(world: World, name: str, tool_pos=None, tool_quat=None) -> np.ndarray:

@@ -4,10 +4,14 @@ A task builds its scene on a fresh ``World`` (``reset``), yields the oracle's wa
 time (``oracle``; a generator so that later waypoints can look at where objects really ended up),
 and judges success with the paper's metric (``success``). All randomness comes from the
 ``numpy.random.Generator`` passed to ``reset``: the same (variation, seed) rebuilds the same scene.
+
+The base class does what every task repeats: ``reset`` checks the variation, stores it in
+``self.variation`` and calls ``build_scene``; ``goal`` fills the template's blanks from
+``variation_words``. A task overrides ``goal`` or ``reset`` only where that is not all it needs.
 """
 from __future__ import annotations
 
-from typing import ClassVar, Iterator
+from typing import ClassVar, Iterator, Sequence
 
 import numpy as np
 
@@ -27,26 +31,58 @@ COLORS: dict[str, tuple[float, float, float, float]] = {
 COLOR_NAMES: tuple[str, ...] = tuple(COLORS)
 
 
+BLANK = "___"
+"""What marks a blank in a template."""
+
+
+def fill_template(template: str, words: str | Sequence[str]) -> str:
+    """``template`` with its blanks filled by ``words`` in order (one word: a string)."""
+    words = (words,) if isinstance(words, str) else tuple(words)
+    parts = template.split(BLANK)
+    if len(words) != len(parts) - 1:
+        raise ValueError(f"template {template!r} has {len(parts) - 1} blanks, got {len(words)} words {words}")
+    return "".join(part + word for part, word in zip(parts, words + ("",)))
+
+
 class Task:
-    """Base class of every task. Subclasses set the class attributes and implement the methods."""
+    """Base class of every task. Subclasses set the class attributes, build their scene
+    (``build_scene``, or all of ``reset``) and implement ``oracle`` and ``success``."""
 
     name: ClassVar[str]
     """The paper's (RLBench's) task name, e.g. ``open_drawer``."""
     num_variations: ClassVar[int]
     template: ClassVar[str]
     """The language template from the paper's Table 1 (``___`` marks the blanks)."""
+    variation_words: ClassVar[Sequence[str | tuple[str, ...]] | None] = None
+    """What fills the template's blanks for each variation (``variation_words[v]``: a word, or a
+    tuple of words for a template with several blanks); set, it gives ``goal``."""
     settle_steps: ClassVar[int] = 60
     """Physics steps after ``reset`` so that objects come to rest before the first frame."""
+    paper_success_10_demos: ClassVar[float | None] = None
+    """PerAct's success (%) on this task in the paper's Table 1 (multi-task, 10 demos a task, 25
+    test episodes); None for a task the paper does not report."""
+    paper_keyframes: ClassVar[float | None] = None
+    """The average keyframes of the paper's demos of this task (its task table), for comparison."""
 
     def __init__(self) -> None:
         self.variation = 0
 
     def goal(self, variation: int) -> str:
         """The instruction for ``variation``, the paper's template filled in."""
-        raise NotImplementedError
+        self.check_variation(variation)
+        if self.variation_words is None:
+            raise NotImplementedError(f"{self.name}: set variation_words or override goal()")
+        return fill_template(self.template, self.variation_words[variation])
 
     def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        """Build the scene for ``variation`` on a fresh world with poses drawn from ``rng``."""
+        """Build the scene for ``variation`` on a fresh world with poses drawn from ``rng``: check
+        the variation, keep it in ``self.variation`` and call ``build_scene``."""
+        self.check_variation(variation)
+        self.variation = variation
+        self.build_scene(world, rng)
+
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
+        """Build the scene for ``self.variation`` on a fresh world with poses drawn from ``rng``."""
         raise NotImplementedError
 
     def oracle(self, world: World) -> Iterator[Waypoint]:

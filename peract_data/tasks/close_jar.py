@@ -30,11 +30,10 @@ import numpy as np
 import pybullet as p
 
 from peract_data.demos import Waypoint
-from peract_data.geometry import quat_to_matrix, top_down_quat
-from peract_data.sim.kinematics import PandaKinematics
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 from peract_data.tasks.assets import jar
-from peract_data.tasks.assets.screw import TwistToSeat, wrist_at_yaw_zero, yaw_and_tilt
+from peract_data.tasks.assets.screw import TwistToSeat, screw_in_waypoints, yaw_and_tilt
 from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
 
 REGION = ((0.36, 0.64), (-0.26, 0.26))
@@ -72,46 +71,35 @@ SEATED_MAX_TILT = 0.15
 """rad: seated lids are upright (one leaning on the neck's edge is not on)."""
 
 
-def _dist_to_segment(pt: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    ab = b - a
-    t = float(np.clip(np.dot(pt - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
-    return float(np.linalg.norm(pt - (a + t * ab)))
-
-
 class CloseJar(Task):
     name = "close_jar"
     num_variations = len(COLOR_NAMES)
     template = "close the ___ jar"
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._kin: PandaKinematics | None = None
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"close the {COLOR_NAMES[variation]} jar"
+    variation_words = COLOR_NAMES
+    paper_success_10_demos = 32
+    paper_keyframes = 6.0
 
     # ---- scene ----------------------------------------------------------------------------------
-    @staticmethod
-    def _layout(rng: np.random.Generator) -> list[np.ndarray]:
-        (x0, x1), (y0, y1) = REGION
-        for _ in range(MAX_TRIES):
-            pts = [np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)]) for _ in range(3)]
+    def _layout(self, rng: np.random.Generator) -> list[np.ndarray]:
+        """(lid, jar, jar) positions."""
+        draw = _motion.uniform_xy(rng, REGION)
+
+        def attempt() -> list[np.ndarray] | None:
+            pts = [draw() for _ in range(3)]
             lid, a, b = pts
             if not all(REACH[0] <= np.linalg.norm(q) <= REACH[1] for q in pts):
-                continue
+                return None
             if np.linalg.norm(a - b) < MIN_JAR_SPACING or min(np.linalg.norm(lid - a), np.linalg.norm(lid - b)) \
                     < MIN_LID_SPACING:
-                continue
-            if min(_dist_to_segment(b, lid, a), _dist_to_segment(a, lid, b)) < TRANSFER_CLEARANCE:
-                continue
+                return None
+            if min(_motion.segment_distance(b, lid, a), _motion.segment_distance(a, lid, b)) < TRANSFER_CLEARANCE:
+                return None
             return pts
-        raise RuntimeError(f"close_jar: no layout found in {MAX_TRIES} attempts")
 
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
-        self.color = COLOR_NAMES[variation]
+        return _motion.sample_layout(self.name, attempt, MAX_TRIES)
+
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
+        self.color = COLOR_NAMES[self.variation]
         others = [c for c in COLOR_NAMES if c != self.color]
         self.distractor = others[int(rng.integers(len(others)))]
         lid_xy, a_xy, b_xy = self._layout(rng)
@@ -154,42 +142,12 @@ class CloseJar(Task):
         return self.closed(world, self.target_jar) and not world.grasped_bodies()
 
     # ---- oracle ---------------------------------------------------------------------------------
-    def _wrist_zero(self, world: World, position: np.ndarray) -> float:
-        if self._kin is None:
-            self._kin = PandaKinematics()
-        return wrist_at_yaw_zero(self._kin, world.arm_state()[0], position)
-
     def oracle(self, world: World) -> Iterator[Waypoint]:
         lid_pos, _ = world.body_pose("lid")
         axis = world.body_pose(self.target_jar)[0]
         above_jar = np.array([axis[0], axis[1], jar.NECK_TOP + SCREW_START_GAP + jar.SKIRT_HEIGHT
                               + jar.DISC_HEIGHT / 2])
-        # The lid is round: any yaw grips it. Grasp with the wrist (joint 7) at 0 and screw from
-        # SCREW_TURN / 2 anticlockwise of that to as far clockwise, centred on the grasp's turn
-        # (see SCREW_TURN); the wrist's turn on the move above the jar also makes that move long
-        # enough for the keyframe heuristic (a stop within 4 frames of the previous keyframe is
-        # not one).
-        grasp_yaw = self._wrist_zero(world, lid_pos)
-        screw_yaw = self._wrist_zero(world, above_jar) + SCREW_TURN / 2
-        q_grasp = top_down_quat(grasp_yaw)
-        grasp = lid_pos - np.array([0.0, 0.0, GRASP_BELOW_ORIGIN])
-        yield Waypoint(grasp + [0, 0, PRE_GRASP_ABOVE], q_grasp, gripper_open=True, ignore_collisions=False)
-        yield Waypoint(grasp, q_grasp, gripper_open=False, ignore_collisions=True)
-        yield Waypoint(np.array([grasp[0], grasp[1], LIFT_Z - GRASP_BELOW_ORIGIN]), q_grasp, gripper_open=False,
-                       ignore_collisions=True)
-        # Where the lid really hangs in the hand now: its origin in the tool frame; place the tool
-        # so that the lid's origin lands on the jar's axis.
-        tool_p, tool_q = world.tool_pose()
-        held, _ = world.body_pose("lid")
-        offset = quat_to_matrix(tool_q).T @ (held - tool_p)
-
-        def tool_for(lid_target: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
-            q = top_down_quat(yaw)
-            return lid_target - quat_to_matrix(q) @ offset, q
-
-        pos, q = tool_for(above_jar, screw_yaw)
-        yield Waypoint(pos, q, gripper_open=False, ignore_collisions=True)
         seat = np.array([axis[0], axis[1], jar.LID_SEATED_Z + RELEASE_ABOVE_SEAT])
-        pos, q = tool_for(seat, screw_yaw - SCREW_TURN)
-        yield Waypoint(pos, q, gripper_open=True, ignore_collisions=True)
-        yield Waypoint(pos + [0, 0, RETREAT], q, gripper_open=True, ignore_collisions=True)
+        grasp = lid_pos - np.array([0.0, 0.0, GRASP_BELOW_ORIGIN])
+        yield from screw_in_waypoints(world, "lid", grasp, lid_pos, LIFT_Z - GRASP_BELOW_ORIGIN, above_jar, seat,
+                                      SCREW_TURN, PRE_GRASP_ABOVE, RETREAT)

@@ -29,8 +29,9 @@ import pybullet as p
 
 from peract_data.demos import Waypoint
 from peract_data.geometry import quat_from_axis_angle, quat_to_matrix, top_down_quat, wrap_angle
-from peract_data.sim.kinematics import IKError, PandaKinematics
+from peract_data.sim.kinematics import IKError
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 from peract_data.tasks.assets import spokes
 from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
 
@@ -66,14 +67,9 @@ class InsertOntoSquarePeg(Task):
     name = "insert_onto_square_peg"
     num_variations = len(COLOR_NAMES)
     template = "put the ring on the ___ spoke"
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._kin: PandaKinematics | None = None
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"put the ring on the {COLOR_NAMES[variation]} spoke"
+    variation_words = COLOR_NAMES
+    paper_success_10_demos = 4
+    paper_keyframes = 5.0
 
     # ---- scene ----------------------------------------------------------------------------------
     @staticmethod
@@ -88,28 +84,28 @@ class InsertOntoSquarePeg(Task):
         return float(np.linalg.norm(d))
 
     def _layout(self, rng: np.random.Generator) -> tuple[np.ndarray, float, np.ndarray]:
-        (px0, px1), (py0, py1) = PLATFORM_REGION
-        (rx0, rx1), (ry0, ry1) = RING_REGION
-        for _ in range(MAX_TRIES):
-            center = np.array([rng.uniform(px0, px1), rng.uniform(py0, py1)])
+        """(platform centre, platform yaw, ring position)."""
+        platform_draw, ring_draw = _motion.uniform_xy(rng, PLATFORM_REGION), _motion.uniform_xy(rng, RING_REGION)
+
+        def attempt() -> tuple[np.ndarray, float, np.ndarray] | None:
+            center = platform_draw()
             yaw = float(rng.uniform(-np.pi, np.pi))
             spoke_xy = self.spoke_positions(center, yaw)
             if not all(REACH[0] <= np.linalg.norm(s) <= REACH[1] for s in spoke_xy):
-                continue
-            ring = np.array([rng.uniform(rx0, rx1), rng.uniform(ry0, ry1)])
+                return None
+            ring = ring_draw()
             if not REACH[0] <= np.linalg.norm(ring) <= REACH[1]:
-                continue
+                return None
             if min(np.linalg.norm(ring - s) for s in spoke_xy) < RING_SPOKE_SPACING:
-                continue
+                return None
             if self._outside_base(ring, center, yaw) < RING_BASE_SPACING:
-                continue
+                return None
             return center, yaw, ring
-        raise RuntimeError(f"insert_onto_square_peg: no layout found in {MAX_TRIES} attempts")
 
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
-        self.color = COLOR_NAMES[variation]
+        return _motion.sample_layout(self.name, attempt, MAX_TRIES)
+
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
+        self.color = COLOR_NAMES[self.variation]
         others = [c for c in COLOR_NAMES if c != self.color]
         picks = rng.choice(len(others), size=NUM_SPOKES - 1, replace=False)
         self.distractors = [others[int(i)] for i in picks]
@@ -150,7 +146,7 @@ class InsertOntoSquarePeg(Task):
     # ---- oracle ---------------------------------------------------------------------------------
     def _ik(self, position, yaw: float, seed) -> np.ndarray | None:
         try:
-            return self._kin.ik(np.asarray(position), top_down_quat(yaw), seed, restarts=5)
+            return _motion.kinematics().ik(np.asarray(position), top_down_quat(yaw), seed, restarts=5)
         except IKError:
             return None
 
@@ -162,8 +158,6 @@ class InsertOntoSquarePeg(Task):
         ``close_jar.SCREW_TURN``: the grasp's older contact points keep their normals while hand
         and ring turn, and turned much further they drag the ring along with a finger when the
         gripper opens), take one whose transfer move is long enough with the least turn."""
-        if self._kin is None:
-            self._kin = PandaKinematics()
         q_now, _ = world.arm_state()
         q_lift = self._ik(lift, 0.0, q_now)
         q_above = self._ik(above, 0.0, q_lift if q_lift is not None else q_now)
@@ -192,8 +186,7 @@ class InsertOntoSquarePeg(Task):
 
     def oracle(self, world: World) -> Iterator[Waypoint]:
         ring_pos, ring_quat = world.body_pose("square_ring")
-        ring_rot = quat_to_matrix(ring_quat)
-        ring_yaw = float(np.arctan2(ring_rot[1, 0], ring_rot[0, 0]))
+        ring_yaw = _motion.quat_yaw(ring_quat)
         spoke_pos, _ = world.body_pose(self.target_spoke)
         grasp = ring_pos + np.array([0.0, 0.0, GRASP_ABOVE_ORIGIN])
         carry_z = spokes.SPOKE_TOP + CARRY_CLEARANCE + spokes.RING_HEIGHT / 2 + GRASP_ABOVE_ORIGIN
@@ -206,9 +199,7 @@ class InsertOntoSquarePeg(Task):
         yield Waypoint(lift, qg, gripper_open=False, ignore_collisions=True)
         # Where the ring really hangs in the hand now (its centre in the tool frame): put the tool
         # where that centre lands on the spoke's axis.
-        tool_p, tool_q = world.tool_pose()
-        held, _ = world.body_pose("square_ring")
-        offset = quat_to_matrix(tool_q).T @ (held - tool_p)
+        offset = _motion.origin_in_tool_frame(world, "square_ring")
         qp = top_down_quat(place_yaw)
         rot_p = quat_to_matrix(qp)
         ring_above = np.array([spoke_pos[0], spoke_pos[1], spokes.SPOKE_TOP + CARRY_CLEARANCE

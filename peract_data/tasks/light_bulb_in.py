@@ -32,11 +32,10 @@ import numpy as np
 import pybullet as p
 
 from peract_data.demos import Waypoint
-from peract_data.geometry import quat_to_matrix, top_down_quat
-from peract_data.sim.kinematics import PandaKinematics
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 from peract_data.tasks.assets import lamp
-from peract_data.tasks.assets.screw import TwistToSeat, wrist_at_yaw_zero, yaw_and_tilt
+from peract_data.tasks.assets.screw import TwistToSeat, screw_in_waypoints, yaw_and_tilt
 from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
 
 LAMP_REGION = ((0.45, 0.60), (-0.18, 0.18))
@@ -73,37 +72,29 @@ class LightBulbIn(Task):
     name = "light_bulb_in"
     num_variations = len(COLOR_NAMES)
     template = "screw in the ___ light bulb"
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._kin: PandaKinematics | None = None
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"screw in the {COLOR_NAMES[variation]} light bulb"
+    variation_words = COLOR_NAMES
+    paper_success_10_demos = 28
+    paper_keyframes = 7.0
 
     # ---- scene ----------------------------------------------------------------------------------
-    @staticmethod
-    def _layout(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        (lx0, lx1), (ly0, ly1) = LAMP_REGION
-        (hx0, hx1), (hy0, hy1) = HOLDER_REGION
-        for _ in range(MAX_TRIES):
-            lamp_xy = np.array([rng.uniform(lx0, lx1), rng.uniform(ly0, ly1)])
-            a = np.array([rng.uniform(hx0, hx1), rng.uniform(hy0, hy1)])
-            b = np.array([rng.uniform(hx0, hx1), rng.uniform(hy0, hy1)])
-            if not all(REACH[0] <= np.linalg.norm(q) <= REACH[1] for q in (lamp_xy, a, b)):
-                continue
-            if np.linalg.norm(a - b) < HOLDER_SPACING:
-                continue
-            if min(np.linalg.norm(a - lamp_xy), np.linalg.norm(b - lamp_xy)) < LAMP_SPACING:
-                continue
-            return lamp_xy, a, b
-        raise RuntimeError(f"light_bulb_in: no layout found in {MAX_TRIES} attempts")
+    def _layout(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(lamp, holder, holder) positions."""
+        lamp_draw, holder_draw = _motion.uniform_xy(rng, LAMP_REGION), _motion.uniform_xy(rng, HOLDER_REGION)
 
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
-        self.color = COLOR_NAMES[variation]
+        def attempt() -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+            lamp_xy, a, b = lamp_draw(), holder_draw(), holder_draw()
+            if not all(REACH[0] <= np.linalg.norm(q) <= REACH[1] for q in (lamp_xy, a, b)):
+                return None
+            if np.linalg.norm(a - b) < HOLDER_SPACING:
+                return None
+            if min(np.linalg.norm(a - lamp_xy), np.linalg.norm(b - lamp_xy)) < LAMP_SPACING:
+                return None
+            return lamp_xy, a, b
+
+        return _motion.sample_layout(self.name, attempt, MAX_TRIES)
+
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
+        self.color = COLOR_NAMES[self.variation]
         others = [c for c in COLOR_NAMES if c != self.color]
         self.distractor = others[int(rng.integers(len(others)))]
         lamp_xy, a_xy, b_xy = self._layout(rng)
@@ -147,39 +138,10 @@ class LightBulbIn(Task):
         return self.screwed_in(world, self.target_bulb) and not world.is_grasping(self.target_bulb)
 
     # ---- oracle ---------------------------------------------------------------------------------
-    def _wrist_zero(self, world: World, position: np.ndarray) -> float:
-        if self._kin is None:
-            self._kin = PandaKinematics()
-        return wrist_at_yaw_zero(self._kin, world.arm_state()[0], position)
-
     def oracle(self, world: World) -> Iterator[Waypoint]:
-        bulb = self.target_bulb
-        bulb_pos, _ = world.body_pose(bulb)
+        bulb_pos, _ = world.body_pose(self.target_bulb)
         axis = world.body_pose("lamp_stand")[0]
         above_dock = np.array([axis[0], axis[1], lamp.DOCK_RIM + SCREW_START_GAP + lamp.CAP_BELOW_ORIGIN])
-        # The glass is round: any yaw grips it. Grasp with the wrist (joint 7) at 0 and screw from
-        # SCREW_TURN / 2 anticlockwise of that to as far clockwise (see SCREW_TURN); the wrist's
-        # turn on the move above the dock also makes that move long enough for the keyframe
-        # heuristic.
-        grasp_yaw = self._wrist_zero(world, bulb_pos)
-        screw_yaw = self._wrist_zero(world, above_dock) + SCREW_TURN / 2
-        q_grasp = top_down_quat(grasp_yaw)
-        yield Waypoint(bulb_pos + [0, 0, PRE_GRASP_ABOVE], q_grasp, gripper_open=True, ignore_collisions=False)
-        yield Waypoint(bulb_pos, q_grasp, gripper_open=False, ignore_collisions=True)
-        yield Waypoint(np.array([bulb_pos[0], bulb_pos[1], LIFT_Z]), q_grasp, gripper_open=False,
-                       ignore_collisions=True)
-        # Where the bulb really hangs in the hand now: its origin in the tool frame.
-        tool_p, tool_q = world.tool_pose()
-        held, _ = world.body_pose(bulb)
-        offset = quat_to_matrix(tool_q).T @ (held - tool_p)
-
-        def tool_for(bulb_target: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
-            q = top_down_quat(yaw)
-            return bulb_target - quat_to_matrix(q) @ offset, q
-
-        pos, q = tool_for(above_dock, screw_yaw)
-        yield Waypoint(pos, q, gripper_open=False, ignore_collisions=True)
         seat = np.array([axis[0], axis[1], lamp.BULB_SEATED_Z + RELEASE_ABOVE_SEAT])
-        pos, q = tool_for(seat, screw_yaw - SCREW_TURN)
-        yield Waypoint(pos, q, gripper_open=True, ignore_collisions=True)
-        yield Waypoint(pos + [0, 0, RETREAT], q, gripper_open=True, ignore_collisions=True)
+        yield from screw_in_waypoints(world, self.target_bulb, bulb_pos, bulb_pos, LIFT_Z, above_dock, seat,
+                                      SCREW_TURN, PRE_GRASP_ABOVE, RETREAT)

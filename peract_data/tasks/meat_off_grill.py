@@ -17,6 +17,7 @@ import pybullet as p
 from peract_data.demos import Waypoint
 from peract_data.geometry import quat_from_axis_angle, quat_multiply, quat_to_matrix, top_down_quat
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 from peract_data.tasks.assets import grill
 from peract_data.tasks.base import Task
 
@@ -42,23 +43,15 @@ reaches it, and the descent to the side then stays well above the rim."""
 DROP_CLEARANCE = 0.01
 
 
-def _half_turn_yaw(yaw: float) -> float:
-    # The gripper is symmetric under a half turn: take the yaw in [-pi/2, pi/2] to spare the wrist.
-    return float((yaw + np.pi / 2) % np.pi - np.pi / 2)
-
-
 class MeatOffGrill(Task):
     name = "meat_off_grill"
     num_variations = 2
     template = "take the ___ off the grill"
+    variation_words = MEATS
+    paper_success_10_demos = 68
+    paper_keyframes = 5.0
 
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"take the {MEATS[variation]} off the grill"
-
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
         grill_xy = np.array([rng.uniform(0.46, 0.54), rng.uniform(-0.06, 0.06)])
         grill_yaw = float(rng.uniform(-0.35, 0.35))
         world.load_urdf("grill", grill.grill_urdf(), [*grill_xy, 0.0], quat_from_axis_angle([0, 0, 1], grill_yaw),
@@ -95,7 +88,7 @@ class MeatOffGrill(Task):
         axes = quat_to_matrix(quat)
         long_axis = axes[:, 2] if meat == "chicken" else axes[:, 0]
         # Fingers close across the meat's long axis (top_down_quat(yaw) closes them across yaw).
-        yaw = _half_turn_yaw(np.arctan2(long_axis[1], long_axis[0]))
+        yaw = _motion.half_turn_yaw(np.arctan2(long_axis[1], long_axis[0]))
         q = top_down_quat(yaw)
         grasp = pos + np.array([0.0, 0.0, STEAK_GRASP_RAISE if meat == "steak" else 0.0])
         gxy, grot = self._grill_frame(world)

@@ -28,14 +28,11 @@ class OpenDrawer(Task):
     name = "open_drawer"
     num_variations = 3
     template = "open the ___ drawer"
+    variation_words = DRAWERS
+    paper_success_10_demos = 68
+    paper_keyframes = 3.0
 
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"open the {DRAWERS[variation]} drawer"
-
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
         self.cabinet = Cabinet(world, CabinetPose.sample(rng))
 
     @property

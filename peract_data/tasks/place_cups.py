@@ -39,10 +39,11 @@ import numpy as np
 import pybullet as p
 
 from peract_data.demos import Waypoint
-from peract_data.geometry import quat_from_axis_angle, quat_to_matrix, top_down_quat
-from peract_data.sim.kinematics import IKError, PandaKinematics, matrix_to_quat
+from peract_data.geometry import quat_from_axis_angle, quat_to_matrix, top_down_quat, wrap_angle
+from peract_data.sim.kinematics import matrix_to_quat
 from peract_data.sim.planning import PlanningError, cartesian_path
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 from peract_data.tasks.assets import cups as c
 from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
 
@@ -74,15 +75,9 @@ TRANSFER_Z = c.POLE_TOP + 0.04
 """Underside of a mug carried over the holder (fallback path)."""
 OVER_EXTRA = (0.0, 0.05, 0.10, 0.15)
 """Heights above TRANSFER_Z to try for the lift and the point over the pre-place pose."""
-RETREAT = (0.10, 0.15, 0.20, 0.25)
-MIN_FREE_MOTION = 0.5
 MUG_FOOTPRINT = 0.034
 """Radius around a mug's axis that its body (and a few mm of margin) covers."""
 PASS_CLEARANCE = 0.015
-
-
-def _wrap(a: float) -> float:
-    return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
 def _yaw(rot: np.ndarray) -> float:
@@ -99,38 +94,22 @@ class PlaceCups(Task):
     name = "place_cups"
     num_variations = 3
     template = "place ___ cups on the cup holder"
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._kin: PandaKinematics | None = None
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"place {variation + 1} cups on the cup holder"
+    variation_words = ("1", "2", "3")
+    paper_success_10_demos = 0
+    paper_keyframes = 11.5
 
     # ---- scene ----------------------------------------------------------------------------------
     def _layout(self, rng: np.random.Generator, holder: np.ndarray) -> list[np.ndarray]:
-        (x0, x1), (y0, y1) = REGION
-        for _ in range(MAX_LAYOUTS):
-            mugs: list[np.ndarray] = []
-            for _ in range(NUM_MUGS):
-                for _ in range(MAX_TRIES):
-                    xy = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
-                    if (MIN_REACH <= np.linalg.norm(xy) <= MAX_REACH
-                            and np.linalg.norm(xy - holder) >= HOLDER_SPACING
-                            and all(np.linalg.norm(xy - m) >= MUG_SPACING for m in mugs)):
-                        mugs.append(xy)
-                        break
-                else:
-                    break
-            if len(mugs) == NUM_MUGS:
-                return mugs
-        raise RuntimeError(f"place_cups: no layout found in {MAX_LAYOUTS} attempts")
+        def free(xy: np.ndarray, mugs: list[np.ndarray]) -> bool:
+            return bool(MIN_REACH <= np.linalg.norm(xy) <= MAX_REACH and np.linalg.norm(xy - holder) >= HOLDER_SPACING
+                        and all(np.linalg.norm(xy - m) >= MUG_SPACING for m in mugs))
 
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
-        self.count = variation + 1
+        draw = _motion.uniform_xy(rng, REGION)
+        return _motion.sample_layout(self.name, lambda: _motion.sample_points(NUM_MUGS, draw, free, MAX_TRIES),
+                                     MAX_LAYOUTS)
+
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
+        self.count = self.variation + 1
         holder = np.array([rng.uniform(*HOLDER_X), rng.uniform(*HOLDER_Y)])
         holder_yaw = float(rng.uniform(-np.pi, np.pi))
         world.load_urdf("cup_holder", c.holder_urdf(), [*holder, 0.0], quat_from_axis_angle([0, 0, 1], holder_yaw),
@@ -202,8 +181,8 @@ class PlaceCups(Task):
             best = None
             for side in (1, -1):
                 _, yaw1 = self._goal_pose(spokes[i], side, HANG_AT)
-                turn = _wrap(yaw1 - yaw0)
-                for g0 in (_wrap(yaw0), _wrap(yaw0 + np.pi)):
+                turn = wrap_angle(yaw1 - yaw0)
+                for g0 in (wrap_angle(yaw0), wrap_angle(yaw0 + np.pi)):
                     cost = max(abs(g0), abs(g0 + turn))
                     if best is None or cost < best[0]:
                         best = (cost, side, g0)
@@ -226,11 +205,9 @@ class PlaceCups(Task):
     def _arm_line_is_free(self, world: World, held: str, end: np.ndarray, quat: np.ndarray) -> bool:
         """Whether the executor's straight line to the tool pose (predicted with the same IK) keeps
         the arm and the hand clear of everything but the held mug."""
-        if self._kin is None:
-            self._kin = PandaKinematics()
         q_now, _ = world.arm_state()
         try:
-            path = cartesian_path(self._kin, q_now, end, quat)
+            path = cartesian_path(_motion.kinematics(), q_now, end, quat)
         except PlanningError:
             return False
         ignore = {world.bodies[held].body_id}
@@ -251,7 +228,7 @@ class PlaceCups(Task):
         base0, rot0 = self._mug(world, held)
         offset = base0 - tool
         yaw0 = _yaw(rot0)
-        turn = _wrap(yaw_end - yaw0)
+        turn = wrap_angle(yaw_end - yaw0)
         spokes = self._spokes(world)
         pole = spokes[0][0][:2]
         others = []
@@ -283,34 +260,12 @@ class PlaceCups(Task):
                         return False
         return self._arm_line_is_free(world, held, end, quat_end)
 
-    def _retreat_height(self, world: World, place: np.ndarray, q: np.ndarray, nxt) -> float:
-        if nxt is None:
-            return RETREAT[0]
-        if self._kin is None:
-            self._kin = PandaKinematics()
-        q_now, _ = world.arm_state()
-        for rise in RETREAT:
-            try:
-                q_up = self._kin.ik(place + [0, 0, rise], q, q_now, restarts=0)
-                q_pre = self._kin.ik(nxt[0], nxt[1], q_up, restarts=0)
-            except IKError:
-                continue
-            if float(np.max(np.abs(q_pre - q_up))) >= MIN_FREE_MOTION:
-                return rise
-        return RETREAT[-1]
-
     def _long_enough(self, q_seed: np.ndarray, a: np.ndarray, qa: np.ndarray, b: np.ndarray, qb: np.ndarray
                      ) -> bool:
         """Whether a straight move from tool pose a to b (IK seeded from ``q_seed``) turns some joint
         by ``MIN_FREE_MOTION``: it then lasts longer than the keyframe heuristic's 4 frames."""
-        if self._kin is None:
-            self._kin = PandaKinematics()
-        try:
-            q_a = self._kin.ik(a, qa, q_seed, restarts=0)
-            q_b = self._kin.ik(b, qb, q_a, restarts=0)
-        except IKError:
-            return False
-        return float(np.max(np.abs(q_b - q_a))) >= MIN_FREE_MOTION
+        qs = _motion.ik_chain(q_seed, (a, qa), (b, qb))
+        return qs is not None and _motion.joint_motion(qs[1], qs[0]) >= _motion.MIN_FREE_MOTION
 
     def _route(self, world: World, name: str, q0: np.ndarray, pre_base: np.ndarray, yaw: float,
                pre_place: np.ndarray, q_pre: np.ndarray) -> list[tuple[str, float]]:
@@ -371,7 +326,7 @@ class PlaceCups(Task):
             hang, q2 = self._tool_for(world, name, hang_base, yaw1)
             yield Waypoint(hang, q2, gripper_open=True, ignore_collisions=True)
             approach = self._pre_grasp(world, plan[k + 1][0], plan[k + 1][3]) if k + 1 < len(plan) else None
-            rise = self._retreat_height(world, hang, q2, approach)
+            rise = _motion.retreat_height(world, hang, q2, None if approach is None else approach[:2])
             yield Waypoint(hang + [0, 0, rise], q2, gripper_open=True, ignore_collisions=True)
 
     def success(self, world: World) -> bool:

@@ -32,8 +32,9 @@ from typing import Iterator
 import numpy as np
 
 from peract_data.demos import Waypoint
-from peract_data.geometry import quat_from_axis_angle, quat_multiply, quat_to_matrix, top_down_quat
+from peract_data.geometry import quat_from_axis_angle, quat_multiply, quat_to_matrix, top_down_quat, wrap_angle
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 from peract_data.tasks.assets import shape_sorter as ss
 from peract_data.tasks.assets.meshes import add_mesh_body, prism
 from peract_data.tasks.base import Task
@@ -68,23 +69,13 @@ FINGER_REACH = 0.052
 fingertips are 1.1 cm below the tool point."""
 
 
-def _wrap(a: float) -> float:
-    return float((a + np.pi) % (2 * np.pi) - np.pi)
-
-
-def _yaw(quat) -> float:
-    rot = quat_to_matrix(quat)
-    return float(np.arctan2(rot[1, 0], rot[0, 0]))
-
-
 class PlaceShapeInShapeSorter(Task):
     name = "place_shape_in_shape_sorter"
     num_variations = len(ss.SHAPES)
     template = "put the ___ in the shape sorter"
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"put the {ss.SHAPES[variation]} in the shape sorter"
+    variation_words = ss.SHAPES
+    paper_success_10_demos = 16
+    paper_keyframes = 5.0
 
     # ---- scene ----------------------------------------------------------------------------------
     def _sorter_distance(self, xy: np.ndarray, centre: np.ndarray, yaw: float) -> float:
@@ -94,27 +85,17 @@ class PlaceShapeInShapeSorter(Task):
         return float(np.linalg.norm(out)) if np.any(out > 0) else -1.0
 
     def _layout(self, rng: np.random.Generator, centre: np.ndarray, yaw: float) -> list[np.ndarray]:
-        (x0, x1), (y0, y1) = REGION
-        for _ in range(MAX_LAYOUTS):
-            shapes: list[np.ndarray] = []
-            for _ in ss.SHAPES:
-                for _ in range(MAX_TRIES):
-                    xy = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
-                    if (MIN_REACH <= np.linalg.norm(xy) <= MAX_REACH
-                            and self._sorter_distance(xy, centre, yaw) >= SORTER_SPACING
-                            and all(np.linalg.norm(xy - o) >= SHAPE_SPACING for o in shapes)):
-                        shapes.append(xy)
-                        break
-                else:
-                    break
-            if len(shapes) == len(ss.SHAPES):
-                return shapes
-        raise RuntimeError(f"{self.name}: no layout found in {MAX_LAYOUTS} attempts")
+        def free(xy: np.ndarray, shapes: list[np.ndarray]) -> bool:
+            return bool(MIN_REACH <= np.linalg.norm(xy) <= MAX_REACH
+                        and self._sorter_distance(xy, centre, yaw) >= SORTER_SPACING
+                        and all(np.linalg.norm(xy - o) >= SHAPE_SPACING for o in shapes))
 
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
-        self.shape = ss.SHAPES[variation]
+        draw = _motion.uniform_xy(rng, REGION)
+        return _motion.sample_layout(self.name, lambda: _motion.sample_points(len(ss.SHAPES), draw, free, MAX_TRIES),
+                                     MAX_LAYOUTS)
+
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
+        self.shape = ss.SHAPES[self.variation]
         centre = np.array([rng.uniform(*SORTER_X), rng.uniform(*SORTER_Y)])
         yaw = float(rng.uniform(-SORTER_YAW, SORTER_YAW))
         world.load_urdf("shape_sorter", ss.sorter_urdf(), [*centre, 0.0], quat_from_axis_angle([0, 0, 1], yaw),
@@ -182,25 +163,25 @@ class PlaceShapeInShapeSorter(Task):
         one that keeps the wrist nearest its middle at the grasp and after turning by ``turn``."""
         angle, _, _ = ss.grasp(shape)
         n = max(ss.SYMMETRY[shape], 1)
-        options = [_wrap(shape_yaw + angle + 2 * np.pi * k / n + h * np.pi) for k in range(n) for h in (0, 1)]
+        options = [wrap_angle(shape_yaw + angle + 2 * np.pi * k / n + h * np.pi) for k in range(n) for h in (0, 1)]
         return min(options, key=lambda g: max(abs(g), abs(g + turn)))
 
     def oracle(self, world: World) -> Iterator[Waypoint]:
         shape = self.shape
         pos, quat = world.body_pose(shape)
-        shape_yaw = _yaw(quat)
+        shape_yaw = _motion.quat_yaw(quat)
         hole, hole_yaw = self._hole(world, shape)
         n = ss.SYMMETRY[shape]
         if n == 0:
             turn = 0.0
         else:
-            turn = min((_wrap(hole_yaw - shape_yaw + 2 * np.pi * k / n) for k in range(n)), key=abs)
+            turn = min((wrap_angle(hole_yaw - shape_yaw + 2 * np.pi * k / n) for k in range(n)), key=abs)
         goal_yaw = shape_yaw + turn
         g0 = self._grasp_yaw(shape, shape_yaw, turn)
         q0 = top_down_quat(g0)
         # The grasp centre, in the shape's frame, along the grasp's own closing axis.
         angle, centre, _ = ss.grasp(shape)
-        rel = _wrap(g0 - shape_yaw - angle)  # 0 or a symmetric/half-turn offset
+        rel = wrap_angle(g0 - shape_yaw - angle)  # 0 or a symmetric/half-turn offset
         c, s = np.cos(shape_yaw + rel), np.sin(shape_yaw + rel)
         grasp_xy = pos[:2] + np.array([[c, -s], [s, c]]) @ centre
         top = pos[2] + ss.SHAPE_HEIGHT / 2
@@ -217,7 +198,7 @@ class PlaceShapeInShapeSorter(Task):
             # shape still lacks of its goal yaw, so that the shape comes over the hole aligned.
             inv_rot = quat_to_matrix(tq).T
             rel_pos = inv_rot @ (spos - tool)
-            spin = quat_from_axis_angle([0, 0, 1], 0.0 if n == 0 else _wrap(goal_yaw - _yaw(squat)))
+            spin = quat_from_axis_angle([0, 0, 1], 0.0 if n == 0 else wrap_angle(goal_yaw - _motion.quat_yaw(squat)))
             goal_quat = quat_multiply(spin, tq)
             goal_shape = hole + [0.0, 0.0, height + ss.SHAPE_HEIGHT / 2]
             goal_tool = goal_shape - quat_to_matrix(goal_quat) @ rel_pos

@@ -65,11 +65,6 @@ SLOT_HALF_GAP = (rack.SLOT_PITCH - rack.PEG_SIZE[1]) / 2
 """Half the free width of a saddle between its pegs."""
 
 
-def _half_turn_yaw(yaw: float) -> float:
-    # The gripper is symmetric under a half turn: a yaw in [-pi/2, pi/2] spares the wrist.
-    return float((yaw + np.pi / 2) % np.pi - np.pi / 2)
-
-
 def _yaw_of(direction) -> float:
     return float(np.arctan2(direction[1], direction[0]))
 
@@ -78,29 +73,28 @@ class PlaceWineAtRackLocation(Task):
     name = "place_wine_at_rack_location"
     num_variations = 3
     template = "stack the wine bottle to the ___ of the rack"
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"stack the wine bottle to the {SLOTS[variation]} of the rack"
+    variation_words = SLOTS
+    paper_success_10_demos = 20
+    paper_keyframes = 5.0
 
     @property
     def slot(self) -> str:
         return SLOTS[self.variation]
 
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
         r = rng.uniform(*RACK_DISTANCE)
         bearing = rng.uniform(-RACK_BEARING, RACK_BEARING)
         self.rack_pos = np.array([r * np.cos(bearing), r * np.sin(bearing), 0.0])
         self.rack_yaw = float(bearing + rng.uniform(-RACK_YAW_NOISE, RACK_YAW_NOISE))
         world.load_urdf("rack", rack.rack_urdf(), self.rack_pos, quat_from_axis_angle([0, 0, 1], self.rack_yaw),
                         fixed=True)
-        for _ in range(100):  # rejection sampling, deterministic given rng
+
+        def draw_centre() -> np.ndarray:
             side = 1.0 if rng.random() < 0.5 else -1.0
-            centre = self.to_world([rng.uniform(*BOTTLE_X), side * rng.uniform(*BOTTLE_SIDE), 0.0])
-            if BOTTLE_REACH[0] <= np.linalg.norm(centre[:2]) <= BOTTLE_REACH[1]:
-                break
+            return self.to_world([rng.uniform(*BOTTLE_X), side * rng.uniform(*BOTTLE_SIDE), 0.0])
+
+        centre = _motion.first_accepted(draw_centre,
+                                        lambda c: BOTTLE_REACH[0] <= np.linalg.norm(c[:2]) <= BOTTLE_REACH[1])
         neck_yaw = self.rack_yaw + np.pi + rng.uniform(-BOTTLE_YAW, BOTTLE_YAW)
         lie = quat_multiply(quat_from_axis_angle([0, 0, 1], neck_yaw), quat_from_axis_angle([0, 1, 0], np.pi / 2))
         world.load_urdf("bottle", rack.bottle_urdf(), [centre[0], centre[1], rack.BOTTLE_RADIUS + 0.001], lie,
@@ -129,7 +123,7 @@ class PlaceWineAtRackLocation(Task):
         pos, quat = world.body_pose("bottle")
         axis = quat_to_matrix(quat)[:, 2]
         # Fingers across the body (top_down_quat(yaw) closes them across yaw).
-        q_grasp = top_down_quat(_half_turn_yaw(_yaw_of(axis)))
+        q_grasp = top_down_quat(_motion.half_turn_yaw(_yaw_of(axis)))
         yield Waypoint(pos + [0, 0, PRE_GRASP], q_grasp, gripper_open=True, ignore_collisions=False)
         yield Waypoint(pos, q_grasp, gripper_open=False, ignore_collisions=True)
         yield Waypoint(np.array([pos[0], pos[1], LIFT_Z]), q_grasp, gripper_open=False, ignore_collisions=True)

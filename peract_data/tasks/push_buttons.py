@@ -27,10 +27,12 @@ import pybullet as p
 from peract_data.demos import Waypoint
 from peract_data.geometry import quat_from_axis_angle, top_down_quat
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 from peract_data.tasks.assets import buttons
 from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
 
 NUM_BUTTONS = 3
+BUTTON_REGION = ((0.36, 0.62), (-0.22, 0.22))
 MIN_SPACING = 0.13             # between button centres: the closed fingers never touch a neighbour
 ABOVE = 0.21                   # tool point above the cap top: see oracle()
 FINGERTIP_BELOW_TOOL = 0.009   # the closed fingertips reach this far below the tool point (measured)
@@ -47,27 +49,25 @@ class PushButtons(Task):
     name = "push_buttons"
     num_variations = 50
     template = "push the ___ button, [then the ___ button]"
+    paper_success_10_demos = 56
+    paper_keyframes = 3.8
 
     def goal(self, variation: int) -> str:
+        # The template's optional part repeats once per further button: more than blanks to fill.
         self.check_variation(variation)
         colors = sequence(variation)
         return "push the " + ", then the ".join(f"{c} button" for c in colors)
 
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
-        self.targets = sequence(variation)
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
+        self.targets = sequence(self.variation)
         spare = [c for c in COLOR_NAMES if c not in self.targets]
         distractors = [spare[i] for i in rng.choice(len(spare), NUM_BUTTONS - len(self.targets), replace=False)]
         colors = [self.targets[i] if i < len(self.targets) else distractors[i - len(self.targets)]
                   for i in range(NUM_BUTTONS)]
         colors = [colors[i] for i in rng.permutation(NUM_BUTTONS)]
         # Rejection sampling of well-separated positions (deterministic: rng only).
-        points: list[np.ndarray] = []
-        while len(points) < NUM_BUTTONS:
-            xy = np.array([rng.uniform(0.36, 0.62), rng.uniform(-0.22, 0.22)])
-            if all(np.linalg.norm(xy - q) >= MIN_SPACING for q in points):
-                points.append(xy)
+        points = _motion.sample_points(NUM_BUTTONS, _motion.uniform_xy(rng, BUTTON_REGION),
+                                       lambda xy, placed: all(np.linalg.norm(xy - q) >= MIN_SPACING for q in placed))
         self.button_names: dict[str, str] = {}
         for color, xy in zip(colors, points):
             name = f"button_{color}"

@@ -70,10 +70,6 @@ SUCCESS_MARGIN = 0.02
 MAX_CARRY_MOTION = 2.0
 
 
-def _half_turn_yaw(yaw: float) -> float:
-    return float((yaw + np.pi / 2) % np.pi - np.pi / 2)
-
-
 def _rect_hits_circle(centre, yaw: float, half: tuple[float, float], point, radius: float) -> bool:
     """Whether a rectangle (``half``: along yaw, across it) overlaps a circle."""
     c, s = np.cos(yaw), np.sin(yaw)
@@ -87,10 +83,9 @@ class PutGroceriesInCupboard(Task):
     name = "put_groceries_in_cupboard"
     num_variations = len(GROCERIES)
     template = "put the ___ in the cupboard"
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"put the {GROCERIES[variation].name} in the cupboard"
+    variation_words = tuple(item.name for item in GROCERIES)
+    paper_success_10_demos = 0
+    paper_keyframes = 5.0
 
     @property
     def item(self) -> Grocery:
@@ -101,9 +96,7 @@ class PutGroceriesInCupboard(Task):
         return item.name.replace(" ", "_")
 
     # ---- scene -------------------------------------------------------------------------------
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
         self.cupboard = Cupboard(world, CupboardPose.sample(rng))
         layout = self._layout(rng)
         for item, (xy, yaw) in zip(GROCERIES, layout):
@@ -116,12 +109,14 @@ class PutGroceriesInCupboard(Task):
                                    mass=item.mass)
 
     def _layout(self, rng: np.random.Generator) -> list[tuple[np.ndarray, float]]:
-        (x0, x1), (y0, y1) = ITEM_REGION
-        for _ in range(MAX_LAYOUTS):
+        """(position, yaw) of each item of ``GROCERIES``, with a grasp for the named one."""
+        draw = _motion.uniform_xy(rng, ITEM_REGION)
+
+        def attempt() -> list[tuple[np.ndarray, float]] | None:
             placed: list[tuple[np.ndarray, float]] = []
             for item in GROCERIES:
                 for _ in range(100):
-                    xy = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+                    xy = draw()
                     if not ITEM_REACH[0] <= np.linalg.norm(xy) <= ITEM_REACH[1]:
                         continue
                     if self._near_cupboard(xy):
@@ -131,10 +126,10 @@ class PutGroceriesInCupboard(Task):
                         placed.append((xy, float(rng.uniform(-np.pi / 2, np.pi / 2))))
                         break
                 else:
-                    break
-            if len(placed) == len(GROCERIES) and self._grasp_yaws(placed):
-                return placed
-        raise RuntimeError("put_groceries_in_cupboard: no layout found")
+                    return None
+            return placed if self._grasp_yaws(placed) else None
+
+        return _motion.sample_layout(self.name, attempt, MAX_LAYOUTS)
 
     def _near_cupboard(self, xy: np.ndarray) -> bool:
         x, y, _ = self.cupboard_local([xy[0], xy[1], 0.0])
@@ -155,10 +150,10 @@ class PutGroceriesInCupboard(Task):
         item = self.item
         xy, yaw = layout[self.variation]
         if item.shape == "box":
-            candidates = [_half_turn_yaw(yaw)]
+            candidates = [_motion.half_turn_yaw(yaw)]
         else:
             bearing = float(np.arctan2(xy[1], xy[0]))
-            candidates = [_half_turn_yaw(bearing + a) for a in CAN_YAWS]
+            candidates = [_motion.half_turn_yaw(bearing + a) for a in CAN_YAWS]
         grasp_z = self._grasp_z(item)
         ok = []
         for g in candidates:
@@ -186,7 +181,7 @@ class PutGroceriesInCupboard(Task):
         layout = []
         for item in GROCERIES:
             pos, quat = world.body_pose(self.body_name(item))
-            layout.append((pos[:2], float(np.arctan2(quat_to_matrix(quat)[1, 0], quat_to_matrix(quat)[0, 0]))))
+            layout.append((pos[:2], _motion.quat_yaw(quat)))
         pos, _ = world.body_pose(name)
         yaws = self._grasp_yaws(layout) or [layout[self.variation][1]]
         grasp_at = np.array([pos[0], pos[1], pos[2] - self.item.size[2] + self._grasp_z(self.item)])

@@ -27,9 +27,10 @@ import numpy as np
 
 from peract_data.demos import Waypoint
 from peract_data.geometry import quat_from_axis_angle, top_down_quat
-from peract_data.sim.kinematics import IKError, PandaKinematics
+from peract_data.sim.kinematics import IKError
 from peract_data.sim.planning import PlanningError, cartesian_path
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 from peract_data.tasks.assets.drawer import DRAWERS, FRONT_TOP, Cabinet, CabinetPose, slot_center_z
 from peract_data.tasks.base import Task
 from peract_data.tasks.open_drawer import handle_pull_waypoints
@@ -61,20 +62,18 @@ class PutItemInDrawer(Task):
     name = "put_item_in_drawer"
     num_variations = 3
     template = "put the item in the ___ drawer"
+    variation_words = DRAWERS
+    paper_success_10_demos = 16
+    paper_keyframes = 12.0
 
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"put the item in the {DRAWERS[variation]} drawer"
-
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
         self.cabinet = Cabinet(world, CabinetPose.sample(rng))
-        for _ in range(100):  # rejection sampling, deterministic given rng
+
+        def draw_block() -> np.ndarray:  # in the cabinet's frame
             side = 1.0 if rng.random() < 0.5 else -1.0
-            local = np.array([rng.uniform(*BLOCK_X), side * rng.uniform(*BLOCK_SIDE), BLOCK_HALF])
-            if np.linalg.norm(self.cabinet.to_world(local)[:2]) >= MIN_REACH:
-                break
+            return np.array([rng.uniform(*BLOCK_X), side * rng.uniform(*BLOCK_SIDE), BLOCK_HALF])
+
+        local = _motion.first_accepted(draw_block, lambda b: np.linalg.norm(self.cabinet.to_world(b)[:2]) >= MIN_REACH)
         self.block_rel_yaw = float(rng.uniform(-BLOCK_YAW, BLOCK_YAW))
         world.add_box("block", [BLOCK_HALF] * 3, self.cabinet.to_world(local),
                       quat_from_axis_angle([0, 0, 1], self.cabinet.pose.yaw + self.block_rel_yaw),
@@ -132,16 +131,6 @@ class PutItemInDrawer(Task):
         return self.cabinet.interior_contains(self.drawer, block) and not world.is_grasping("block")
 
 
-_KIN: PandaKinematics | None = None
-
-
-def _kinematics() -> PandaKinematics:
-    global _KIN
-    if _KIN is None:  # built once per process (parses the URDF)
-        _KIN = PandaKinematics()
-    return _KIN
-
-
 def _choose_approach(world: World, back_offs: list[Waypoint], pre_grasps: list[Waypoint],
                      tail: list[Waypoint]) -> tuple[Waypoint, Waypoint]:
     """The first (back-off, pre-grasp) pair after which every motion of the demo is predicted to
@@ -157,7 +146,7 @@ def _choose_approach(world: World, back_offs: list[Waypoint], pre_grasps: list[W
     must be collision-free; a straight move is ``cartesian_path``. The block is ignored for
     collisions once the fingers are around it. Only joint states are changed for the checks,
     inside save/restore, so the scene is left exactly as it was."""
-    kin = _kinematics()
+    kin = _motion.kinematics()
     q_now, _ = world.arm_state()
     block_id = world.bodies["block"].body_id
     state = world.save_state()

@@ -108,27 +108,28 @@ class PutMoneyInSafe(Task):
     name = "put_money_in_safe"
     num_variations = 3
     template = "put the money away in the safe on the ___ shelf"
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"put the money away in the safe on the {SHELVES[variation]} shelf"
+    variation_words = SHELVES
+    paper_success_10_demos = 16
+    paper_keyframes = 5.0
 
     @property
     def shelf(self) -> str:
         return SHELVES[self.variation]
 
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
         self.safe = Safe(world, SafePose.sample(rng))
-        for _ in range(100):  # rejection sampling, deterministic given rng
+
+        def draw_money() -> tuple[np.ndarray, float]:  # (centre, yaw)
             local = np.array([safe_asset.FRONT_X - rng.uniform(*MONEY_FRONT_GAP),
                               rng.uniform(*MONEY_SIDE), MONEY_HALF[2] + 0.001])
             yaw = self.safe.pose.yaw + rng.uniform(-MONEY_YAW, MONEY_YAW)
-            centre = self.safe.to_world(local)
-            grasp = centre[:2] - GRASP_BACK * np.array([np.cos(yaw), np.sin(yaw)])
-            if np.linalg.norm(grasp) >= MIN_REACH:
-                break
+            return self.safe.to_world(local), yaw
+
+        def reachable(money: tuple[np.ndarray, float]) -> bool:
+            centre, yaw = money
+            return np.linalg.norm(centre[:2] - GRASP_BACK * np.array([np.cos(yaw), np.sin(yaw)])) >= MIN_REACH
+
+        centre, yaw = _motion.first_accepted(draw_money, reachable)
         world.add_box("money", list(MONEY_HALF), centre, quat_from_axis_angle([0, 0, 1], yaw),
                       rgba=MONEY_RGBA, mass=MONEY_MASS)
 

@@ -41,8 +41,8 @@ import pybullet as p
 
 from peract_data.demos import Waypoint
 from peract_data.geometry import quat_from_axis_angle, quat_to_matrix, top_down_quat, wrap_angle
-from peract_data.sim.kinematics import IKError, PandaKinematics
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
 
 NUM_TARGETS = 4
@@ -112,46 +112,17 @@ def _unit(v) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def _wrap_half_turn(a: float) -> float:
-    """``a`` modulo pi, in [-pi/2, pi/2)."""
-    return float((a + np.pi / 2) % np.pi - np.pi / 2)
-
-
-def _yaw(quat) -> float:
-    m = quat_to_matrix(quat)
-    return float(np.arctan2(m[1, 0], m[0, 0]))
-
-
-def _wrist_estimate(yaw: float, xy) -> float:
-    """Joint 7 of a top-down grasp at ``yaw`` over ``xy`` (measured: 0.79 - yaw + the azimuth)."""
-    return 0.79 - yaw + float(np.arctan2(xy[1], xy[0]))
-
-
-def _segment_distance(point, a, b) -> float:
-    ab = b - a
-    t = float(np.clip(np.dot(point - a, ab) / np.dot(ab, ab), 0.0, 1.0))
-    return float(np.linalg.norm(point - (a + t * ab)))
-
-
 class ReachAndDrag(Task):
     name = "reach_and_drag"
     num_variations = len(COLOR_NAMES)
     template = "use the stick to drag the cube onto the ___ target"
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._kin: PandaKinematics | None = None
-        """For the oracle's move-length estimates, loaded on first use."""
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"use the stick to drag the cube onto the {COLOR_NAMES[variation]} target"
+    variation_words = COLOR_NAMES
+    paper_success_10_demos = 36
+    paper_keyframes = 6.0
 
     # ---- scene ----------------------------------------------------------------------------------
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
-        self.color = COLOR_NAMES[variation]
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
+        self.color = COLOR_NAMES[self.variation]
         others = [c for c in COLOR_NAMES if c != self.color]
         colors = [self.color] + [others[i] for i in rng.choice(len(others), NUM_TARGETS - 1, replace=False)]
         colors = [colors[i] for i in rng.permutation(NUM_TARGETS)]
@@ -176,7 +147,7 @@ class ReachAndDrag(Task):
             centre = np.array([rng.uniform(sx0, sx1), side * rng.uniform(sy0, sy1)])
             yaw = rng.uniform(*STICK_YAW)
             axis = np.array([np.cos(yaw), np.sin(yaw)]) * STICK_SIZE[0] / 2
-            if all(_segment_distance(q, centre - axis, centre + axis) >= STICK_CLEARANCE for q in keep_clear):
+            if all(_motion.segment_distance(q, centre - axis, centre + axis) >= STICK_CLEARANCE for q in keep_clear):
                 break
         else:  # pragma: no cover - the regions are laid out so that this does not happen
             raise RuntimeError("reach_and_drag: no place for the stick")
@@ -211,8 +182,8 @@ class ReachAndDrag(Task):
         best, best_key = None, None
         # Both grasp yaws (a half turn apart: the same grasp, another wrist angle), both ends of
         # the stick and both sides of the cube for the hand.
-        for grasp_yaw in (_wrap_half_turn(float(np.arctan2(a[1], a[0]))),
-                          wrap_angle(_wrap_half_turn(float(np.arctan2(a[1], a[0]))) + np.pi)):
+        for grasp_yaw in (_motion.half_turn_yaw(float(np.arctan2(a[1], a[0]))),
+                          wrap_angle(_motion.half_turn_yaw(float(np.arctan2(a[1], a[0]))) + np.pi)):
             h = 1.0 if np.dot([np.cos(grasp_yaw), np.sin(grasp_yaw)], a) > 0 else -1.0
             for sigma in (1.0, -1.0):
                 r = sigma * u
@@ -223,8 +194,8 @@ class ReachAndDrag(Task):
                     f = -eps * h  # the free end lies along f * (hand x) once grasped
                     turn = wrap_angle(float(np.arctan2(f * r[1], f * r[0])) - grasp_yaw)
                     final_yaw = grasp_yaw + turn  # the representative the wrist actually reaches
-                    wrists = [_wrist_estimate(grasp_yaw, grip), _wrist_estimate(final_yaw, hand0),
-                              _wrist_estimate(final_yaw, hand1)]
+                    wrists = [_motion.wrist_estimate(grasp_yaw, grip), _motion.wrist_estimate(final_yaw, hand0),
+                              _motion.wrist_estimate(final_yaw, hand1)]
                     reach = [float(np.linalg.norm(x)) for x in (grip, hand0, hand1)]
                     ok = all(abs(w) <= WRIST_LIMIT for w in wrists) and all(
                         HAND_REACH[0] <= x <= HAND_REACH[1] for x in reach)
@@ -250,17 +221,14 @@ class ReachAndDrag(Task):
         ``low + offset`` moves some joint at least ``min_motion``, and the move from where the arm
         is now to ``low + offset`` at least ``min_approach`` (IK from the arm's configuration now),
         so that each move's end gets a keyframe of its own; the last one if none does."""
-        if self._kin is None:
-            self._kin = PandaKinematics()
         q_now, _ = world.arm_state()
         for offset in offsets:
-            try:
-                q_high = self._kin.ik(low + offset, quat, q_now, restarts=0)
-                q_low = self._kin.ik(low, quat, q_high, restarts=0)
-            except IKError:
+            qs = _motion.ik_chain(q_now, (low + offset, quat), (low, quat))
+            if qs is None:
                 continue
-            if (float(np.max(np.abs(q_low - q_high))) >= min_motion
-                    and float(np.max(np.abs(q_high - q_now))) >= min_approach):
+            q_high, q_low = qs
+            if (_motion.joint_motion(q_low, q_high) >= min_motion
+                    and _motion.joint_motion(q_high, q_now) >= min_approach):
                 return np.asarray(offset, np.float64)
         return np.asarray(offsets[-1], np.float64)
 
@@ -278,8 +246,8 @@ class ReachAndDrag(Task):
         # Turn the stick across the drag direction and carry it over the cube's far side. The
         # turn comes from the stick's real yaw in the hand (it may have slipped a little).
         _, tq = world.tool_pose()
-        turn = wrap_angle(final_yaw - _yaw(tq))
-        q_final = top_down_quat(_yaw(tq) + turn)
+        turn = wrap_angle(final_yaw - _motion.quat_yaw(tq))
+        q_final = top_down_quat(_motion.quat_yaw(tq) + turn)
         stick_centre = behind + r * (STICK_SIZE[0] / 2 - GRIP_FROM_END - REACH)
         place = self._tool_for_stick(world, stick_centre, PLACE_BOTTOM, turn)
         back = -d * ABOVE_BACK

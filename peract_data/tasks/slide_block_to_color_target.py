@@ -29,14 +29,11 @@ class SlideBlockToColorTarget(Task):
     name = "slide_block_to_color_target"
     num_variations = 4
     template = "slide the block to ___ target"
+    variation_words = tuple(TARGET_COLORS)
+    paper_success_10_demos = 32
+    paper_keyframes = 4.7
 
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"slide the block to {list(TARGET_COLORS)[variation]} target"
-
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
         block_xy = np.array([rng.uniform(0.38, 0.52), rng.uniform(-0.12, 0.12)])
         block_yaw = rng.uniform(-0.3, 0.3)
         world.add_box("block", [BLOCK_HALF] * 3, [*block_xy, BLOCK_HALF],

@@ -30,8 +30,8 @@ import pybullet as p
 
 from peract_data.demos import Waypoint
 from peract_data.geometry import quat_from_axis_angle, quat_to_matrix, top_down_quat
-from peract_data.sim.kinematics import IKError, PandaKinematics
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
 
 BLOCK_HALF = 0.025
@@ -60,10 +60,6 @@ PRE_GRASP_ABOVE = 0.10
 """Pre-grasp: the tool point this far above the block's centre, at least..."""
 PRE_GRASP_ABOVE_STACK = 0.07
 """...and this far above the stack's top."""
-RETREAT = (0.10, 0.15, 0.20, 0.25)
-"""After each release, straight up by the first of these that makes the next move long enough."""
-MIN_FREE_MOTION = 0.5
-"""rad: the least largest-joint motion of a free move (1 rad/s joints: 0.5 s, > 4 frames)."""
 PLACE_CLEARANCE = 0.008
 """The held block is released this far above the stack's top."""
 TRANSFER_MIN = 0.14
@@ -75,11 +71,6 @@ REST_TOLERANCE = 0.012
 """Success: how far (m) a block's centre may be from the height of resting on its support."""
 
 
-def _half_turn_yaw(yaw: float) -> float:
-    # The gripper is symmetric under a half turn: a yaw in [-pi/2, pi/2] spares the wrist.
-    return float((yaw + np.pi / 2) % np.pi - np.pi / 2)
-
-
 def variation_params(variation: int) -> tuple[str, int]:
     """(colour name, number of blocks to stack) of a variation."""
     return COLOR_NAMES[variation // 3], 2 + variation % 3
@@ -89,42 +80,29 @@ class StackBlocks(Task):
     name = "stack_blocks"
     num_variations = 3 * len(COLOR_NAMES)
     template = "stack ___ ___ blocks"
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._kin: PandaKinematics | None = None
-        """For the oracle's motion-length estimates, loaded on first use."""
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        color, count = variation_params(variation)
-        return f"stack {count} {color} blocks"
+    variation_words = tuple((str(count), color) for color, count in map(variation_params, range(num_variations)))
+    paper_success_10_demos = 12
+    paper_keyframes = 14.6
 
     # ---- scene ----------------------------------------------------------------------------------
     def _layout(self, rng: np.random.Generator) -> tuple[np.ndarray, list[np.ndarray]]:
-        (px0, px1), (py0, py1) = PLATFORM_REGION
-        (bx0, bx1), (by0, by1) = BLOCK_REGION
-        for _ in range(MAX_LAYOUTS):
-            platform = np.array([rng.uniform(px0, px1), rng.uniform(py0, py1)])
-            blocks: list[np.ndarray] = []
-            for _ in range(2 * NUM_PER_COLOR):
-                for _ in range(MAX_TRIES):
-                    xy = np.array([rng.uniform(bx0, bx1), rng.uniform(by0, by1)])
-                    if (BLOCK_MIN_REACH <= np.linalg.norm(xy) <= BLOCK_REACH
-                            and np.linalg.norm(xy - platform) >= PLATFORM_SPACING
-                            and all(np.linalg.norm(xy - b) >= BLOCK_SPACING for b in blocks)):
-                        blocks.append(xy)
-                        break
-                else:
-                    break  # this layout is jammed: start over
-            if len(blocks) == 2 * NUM_PER_COLOR:
-                return platform, blocks
-        raise RuntimeError(f"stack_blocks: no layout found in {MAX_LAYOUTS} attempts")
+        """(platform position, block positions)."""
+        platform_draw, block_draw = _motion.uniform_xy(rng, PLATFORM_REGION), _motion.uniform_xy(rng, BLOCK_REGION)
 
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
-        color, self.count = variation_params(variation)
+        def attempt() -> tuple[np.ndarray, list[np.ndarray]] | None:
+            platform = platform_draw()
+            blocks = _motion.sample_points(
+                2 * NUM_PER_COLOR, block_draw,
+                lambda xy, placed: bool(BLOCK_MIN_REACH <= np.linalg.norm(xy) <= BLOCK_REACH
+                                        and np.linalg.norm(xy - platform) >= PLATFORM_SPACING
+                                        and all(np.linalg.norm(xy - b) >= BLOCK_SPACING for b in placed)),
+                MAX_TRIES)
+            return None if blocks is None else (platform, blocks)  # None: jammed, start over
+
+        return _motion.sample_layout(self.name, attempt, MAX_LAYOUTS)
+
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
+        color, self.count = variation_params(self.variation)
         others = [c for c in COLOR_NAMES if c != color]
         distractor = others[int(rng.integers(len(others)))]
         platform_xy, block_xy = self._layout(rng)
@@ -188,40 +166,18 @@ class StackBlocks(Task):
         """(pre-grasp position, grasp position, quaternion) for picking block ``name`` now."""
         platform_xy, _ = self._platform(world)
         pos, quat = world.body_pose(name)
-        rot = quat_to_matrix(quat)
-        yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
+        yaw = _motion.quat_yaw(quat)
         # Of the two grasps a cube allows, close the fingers across the direction to the
         # platform: the hand is long along the closing axis and would sweep a tall stack.
         to_stack = platform_xy - pos[:2]
         to_stack /= max(np.linalg.norm(to_stack), 1e-9)
-        candidates = [_half_turn_yaw(yaw), _half_turn_yaw(yaw + np.pi / 2)]
+        candidates = [_motion.half_turn_yaw(yaw), _motion.half_turn_yaw(yaw + np.pi / 2)]
         grasp_yaw = min(candidates, key=lambda a: abs(-np.sin(a) * to_stack[0] + np.cos(a) * to_stack[1]))
         # The free move to the pre-grasp comes from above the stack: keep the fingertips (1 cm
         # below the tool point) above the stack's top all the way.
         top_z, _ = self._stack_top(world, exclude=name)
         pre = pos + [0, 0, max(PRE_GRASP_ABOVE, top_z + PRE_GRASP_ABOVE_STACK - pos[2])]
         return pre, pos.copy(), top_down_quat(grasp_yaw)
-
-    def _retreat_height(self, world: World, place: np.ndarray, q: np.ndarray, nxt) -> float:
-        """How far to rise after a release. The keyframe heuristic ignores a stop within 4 frames
-        (0.4 s) of the previous keyframe, so the free move from the retreat to the next pre-grasp
-        must take longer than that: rise higher until its largest joint motion (estimated by IK
-        from where the arm is) is big enough."""
-        if nxt is None:
-            return RETREAT[0]
-        if self._kin is None:
-            self._kin = PandaKinematics()
-        q_now, _ = world.arm_state()
-        best = RETREAT[-1]
-        for rise in RETREAT:
-            try:
-                q_up = self._kin.ik(place + [0, 0, rise], q, q_now, restarts=0)
-                q_pre = self._kin.ik(nxt[0], nxt[2], q_up, restarts=0)
-            except IKError:
-                continue
-            if float(np.max(np.abs(q_pre - q_up))) >= MIN_FREE_MOTION:
-                return rise
-        return best
 
     def oracle(self, world: World) -> Iterator[Waypoint]:
         platform_xy, _ = self._platform(world)
@@ -252,7 +208,9 @@ class StackBlocks(Task):
             # passes the open fingers within millimetres of the block just set down, and the arm
             # lags the plan enough to knock it off.
             approach = self._approach(world, targets[k + 1]) if k + 1 < len(targets) else None
-            rise = self._retreat_height(world, place, q, approach)
+            # The keyframe heuristic ignores a stop within 4 frames of the previous keyframe: rise
+            # until the free move on to the next pre-grasp is long enough.
+            rise = _motion.retreat_height(world, place, q, None if approach is None else (approach[0], approach[2]))
             yield Waypoint(place + [0, 0, rise], q, gripper_open=True, ignore_collisions=True)
 
     def _stack_top(self, world: World, exclude: str) -> tuple[float, np.ndarray]:

@@ -31,8 +31,8 @@ import pybullet as p
 
 from peract_data.demos import Waypoint
 from peract_data.geometry import quat_from_axis_angle, quat_to_matrix, top_down_quat
-from peract_data.sim.kinematics import IKError, PandaKinematics
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 from peract_data.tasks.assets.cups import NEST_RISE, TALL_HEIGHT, TALL_R_TOP, cup_base, tall_cup_urdf
 from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
 
@@ -57,51 +57,30 @@ OVER_CLEARANCE = (0.02, 0.04, 0.06, 0.09, 0.12, 0.16)
 PASS_CLEARANCE = 0.015
 PASS_DISTANCE = 2 * TALL_R_TOP + 0.012
 """The line may pass the held cup near another cup only this much above the other's rim."""
-RETREAT = (0.10, 0.15, 0.20, 0.25)
-MIN_FREE_MOTION = 0.5
 INSIDE_RADIUS = 0.015
 MAX_TILT = np.radians(20.0)
-
-
-def _half_turn_yaw(yaw: float) -> float:
-    return float((yaw + np.pi / 2) % np.pi - np.pi / 2)
 
 
 class StackCups(Task):
     name = "stack_cups"
     num_variations = len(COLOR_NAMES)
     template = "stack the other cups on top of the ___ cup"
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._kin: PandaKinematics | None = None
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"stack the other cups on top of the {COLOR_NAMES[variation]} cup"
+    variation_words = COLOR_NAMES
+    paper_success_10_demos = 0
+    paper_keyframes = 10.0
 
     # ---- scene ----------------------------------------------------------------------------------
     def _layout(self, rng: np.random.Generator) -> list[np.ndarray]:
-        (x0, x1), (y0, y1) = REGION
-        for _ in range(MAX_LAYOUTS):
-            cups: list[np.ndarray] = []
-            for _ in range(NUM_CUPS):
-                for _ in range(MAX_TRIES):
-                    xy = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
-                    if (MIN_REACH <= np.linalg.norm(xy) <= MAX_REACH
-                            and all(np.linalg.norm(xy - c) >= CUP_SPACING for c in cups)):
-                        cups.append(xy)
-                        break
-                else:
-                    break
-            if len(cups) == NUM_CUPS:
-                return cups
-        raise RuntimeError(f"stack_cups: no layout found in {MAX_LAYOUTS} attempts")
+        def free(xy: np.ndarray, cups: list[np.ndarray]) -> bool:
+            return bool(MIN_REACH <= np.linalg.norm(xy) <= MAX_REACH
+                        and all(np.linalg.norm(xy - c) >= CUP_SPACING for c in cups))
 
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
-        color = COLOR_NAMES[variation]
+        draw = _motion.uniform_xy(rng, REGION)
+        return _motion.sample_layout(self.name, lambda: _motion.sample_points(NUM_CUPS, draw, free, MAX_TRIES),
+                                     MAX_LAYOUTS)
+
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
+        color = COLOR_NAMES[self.variation]
         others = [c for c in COLOR_NAMES if c != color]
         picked = rng.choice(len(others), size=NUM_CUPS - 1, replace=False)
         self.colors = [color] + [others[int(i)] for i in picked]
@@ -140,7 +119,7 @@ class StackCups(Task):
         top = base + [0.0, 0.0, TALL_HEIGHT]
         # The hand is 21 cm long across the fingers: close them across the direction to the stack.
         d = stack_xy - base[:2]
-        q = top_down_quat(_half_turn_yaw(float(np.arctan2(d[1], d[0]))))
+        q = top_down_quat(_motion.half_turn_yaw(float(np.arctan2(d[1], d[0]))))
         grasp = top - [0.0, 0.0, GRIP_DEPTH]
         return grasp + [0.0, 0.0, PRE_GRASP_ABOVE], grasp, q
 
@@ -159,24 +138,6 @@ class StackCups(Task):
                 if np.linalg.norm(bottom[:2] - xy) < PASS_DISTANCE and bottom[2] < rim + PASS_CLEARANCE:
                     return False
         return True
-
-    def _retreat_height(self, world: World, place: np.ndarray, q: np.ndarray, nxt) -> float:
-        """Rise after a release until the free move to the next pre-grasp is long enough for the
-        keyframe heuristic (more than 4 frames after the release)."""
-        if nxt is None:
-            return RETREAT[0]
-        if self._kin is None:
-            self._kin = PandaKinematics()
-        q_now, _ = world.arm_state()
-        for rise in RETREAT:
-            try:
-                q_up = self._kin.ik(place + [0, 0, rise], q, q_now, restarts=0)
-                q_pre = self._kin.ik(nxt[0], nxt[2], q_up, restarts=0)
-            except IKError:
-                continue
-            if float(np.max(np.abs(q_pre - q_up))) >= MIN_FREE_MOTION:
-                return rise
-        return RETREAT[-1]
 
     def oracle(self, world: World) -> Iterator[Waypoint]:
         base_xy = self._frame(world, self.base)[0][:2]
@@ -211,7 +172,7 @@ class StackCups(Task):
             yield Waypoint(place, q, gripper_open=True, ignore_collisions=True)
             top_cup = name
             approach = self._approach(world, order[k + 1], base_xy) if k + 1 < len(order) else None
-            rise = self._retreat_height(world, place, q, approach)
+            rise = _motion.retreat_height(world, place, q, None if approach is None else (approach[0], approach[2]))
             yield Waypoint(place + [0, 0, rise], q, gripper_open=True, ignore_collisions=True)
 
     def success(self, world: World) -> bool:

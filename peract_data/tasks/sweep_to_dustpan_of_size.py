@@ -32,8 +32,8 @@ import pybullet as p
 
 from peract_data.demos import Waypoint
 from peract_data.geometry import quat_from_axis_angle, quat_to_matrix, top_down_quat, wrap_angle
-from peract_data.sim.kinematics import IKError, PandaKinematics
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 from peract_data.tasks.assets import dustpan as dp
 from peract_data.tasks.base import Task
 
@@ -81,39 +81,16 @@ IN_TOLERANCE = 0.003
 against a wall's inner face has its centre DIRT_HALF inside it)."""
 
 
-def _wrap_half_turn(a: float) -> float:
-    """``a`` modulo pi, in [-pi/2, pi/2)."""
-    return float((a + np.pi / 2) % np.pi - np.pi / 2)
-
-
-def _wrist_estimate(yaw: float, xy) -> float:
-    """Joint 7 of a top-down pose at ``yaw`` over ``xy`` (measured: 0.79 - yaw + the azimuth)."""
-    return 0.79 - yaw + float(np.arctan2(xy[1], xy[0]))
-
-
-def _yaw(quat) -> float:
-    m = quat_to_matrix(quat)
-    return float(np.arctan2(m[1, 0], m[0, 0]))
-
-
 class SweepToDustpanOfSize(Task):
     name = "sweep_to_dustpan_of_size"
     num_variations = 2
     template = "sweep dirt to the ___ dustpan"
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._kin: PandaKinematics | None = None
-        """For the oracle's lift-length estimate, loaded on first use."""
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"sweep dirt to the {dp.SIZES[variation]} dustpan"
+    variation_words = dp.SIZES
+    paper_success_10_demos = 72
+    paper_keyframes = 4.6
 
     # ---- scene ----------------------------------------------------------------------------------
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
         (x0, x1), (y0, y1) = DIRT_REGION
         centre = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
         offset = rng.uniform(-DUSTPAN_ANGLE_OFFSET, DUSTPAN_ANGLE_OFFSET)
@@ -130,12 +107,12 @@ class SweepToDustpanOfSize(Task):
             self.dustpans[size] = name
             self.frames[size] = (lip, float(angle))
         # Dirt: rejection sampling in a disc (rng only, so deterministic).
-        points: list[np.ndarray] = []
-        while len(points) < NUM_DIRT:
+        def draw_dirt() -> np.ndarray:
             r, t = DIRT_RADIUS * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi)
-            xy = centre + r * np.array([np.cos(t), np.sin(t)])
-            if all(np.linalg.norm(xy - q) >= DIRT_SPACING for q in points):
-                points.append(xy)
+            return centre + r * np.array([np.cos(t), np.sin(t)])
+
+        points = _motion.sample_points(NUM_DIRT, draw_dirt,
+                                       lambda xy, placed: all(np.linalg.norm(xy - q) >= DIRT_SPACING for q in placed))
         self.dirt = [f"dirt_{i}" for i in range(NUM_DIRT)]
         for name, xy in zip(self.dirt, points):
             world.add_box(name, [DIRT_HALF] * 3, [*xy, DIRT_HALF + 0.0005],
@@ -198,16 +175,11 @@ class SweepToDustpanOfSize(Task):
         """The first of ``rises`` for which the straight lift from the tool's position now moves
         some joint at least ``min_motion`` (so that it gets a keyframe of its own); the last one
         if none does."""
-        if self._kin is None:
-            self._kin = PandaKinematics()
         q_now, _ = world.arm_state()
         tool, _ = world.tool_pose()
         for rise in rises:
-            try:
-                q_high = self._kin.ik(tool + [0, 0, rise], quat, q_now, restarts=0)
-            except IKError:
-                continue
-            if float(np.max(np.abs(q_high - q_now))) >= min_motion:
+            qs = _motion.ik_chain(q_now, (tool + [0, 0, rise], quat))
+            if qs is not None and _motion.joint_motion(qs[0], q_now) >= min_motion:
                 return rise
         return rises[-1]
 
@@ -216,7 +188,7 @@ class SweepToDustpanOfSize(Task):
         lip, angle = self.frames[size]
         d = np.array([np.cos(angle), np.sin(angle)])
         broom, bq = world.body_pose("broom")
-        broom_yaw = _yaw(bq)
+        broom_yaw = _motion.quat_yaw(bq)
         # Fingers close across the head's width: the hand's y along the broom's y, at either of
         # two yaws a half turn apart; the head is symmetric, so it may turn either way round to
         # face along the dustpan's axis. Of the four, the one that keeps the wrist (joint 7) in
@@ -225,12 +197,12 @@ class SweepToDustpanOfSize(Task):
         start_s = min(along) - DIRT_HALF * np.sqrt(2) - dp.HEAD_HALF_DEPTH - START_GAP
         end_s = dp.INNER_DEPTH - END_GAP - dp.HEAD_HALF_DEPTH
         start_xy, end_xy = lip + start_s * d, lip + end_s * d
-        half = _wrap_half_turn(angle - broom_yaw)
+        half = _motion.half_turn_yaw(angle - broom_yaw)
         best_key, grasp_yaw, turn = None, 0.0, 0.0
-        for gy in (_wrap_half_turn(broom_yaw), wrap_angle(_wrap_half_turn(broom_yaw) + np.pi)):
+        for gy in (_motion.half_turn_yaw(broom_yaw), wrap_angle(_motion.half_turn_yaw(broom_yaw) + np.pi)):
             for tn in (half, half - np.pi if half >= 0 else half + np.pi):
-                wrists = [_wrist_estimate(gy, broom), _wrist_estimate(gy + tn, start_xy),
-                          _wrist_estimate(gy + tn, end_xy)]
+                wrists = [_motion.wrist_estimate(gy, broom), _motion.wrist_estimate(gy + tn, start_xy),
+                          _motion.wrist_estimate(gy + tn, end_xy)]
                 key = (max(abs(w) for w in wrists) > WRIST_LIMIT, abs(tn) + 0.25 * max(abs(w) for w in wrists))
                 if best_key is None or key < best_key:
                     best_key, grasp_yaw, turn = key, gy, tn
@@ -248,8 +220,8 @@ class SweepToDustpanOfSize(Task):
         # have slipped a little), the way round that was planned.
         _, bq = world.body_pose("broom")
         _, tq = world.tool_pose()
-        tool_yaw = _yaw(tq)
-        actual = _wrap_half_turn(angle - _yaw(bq))
+        tool_yaw = _motion.quat_yaw(tq)
+        actual = _motion.half_turn_yaw(angle - _motion.quat_yaw(bq))
         planned = wrap_angle(grasp_yaw + turn - tool_yaw)
         turn = min((actual, actual - np.pi, actual + np.pi), key=lambda a: abs(a - planned))
         q_sweep = top_down_quat(tool_yaw + turn)

@@ -32,14 +32,11 @@ class TurnTap(Task):
     name = "turn_tap"
     num_variations = 2
     template = "turn ___ tap"
+    variation_words = SIDES
+    paper_success_10_demos = 72
+    paper_keyframes = 2.0
 
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"turn {SIDES[variation]} tap"
-
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
         xy = np.array([rng.uniform(0.45, 0.58), rng.uniform(-0.12, 0.12)])
         self.yaw = float(rng.uniform(-np.pi / 4, np.pi / 4))
         world.load_urdf("faucet", tap.tap_urdf(), [*xy, 0.0], quat_from_axis_angle([0, 0, 1], self.yaw))

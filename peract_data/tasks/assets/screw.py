@@ -15,13 +15,16 @@ it never moves anything.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Iterator
 
 import numpy as np
 
+from peract_data.demos import Waypoint
 from peract_data.geometry import quat_to_matrix, top_down_quat
 from peract_data.sim.kinematics import IKError, PandaKinematics
 from peract_data.sim.urdf import Box
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 
 
 @dataclass
@@ -121,3 +124,37 @@ def wrist_at_yaw_zero(kin: PandaKinematics, q_seed, position, default: float = 0
     except IKError:
         return default
     return float(q[6])
+
+
+def screw_in_waypoints(world: World, part: str, grasp: np.ndarray, wrist_at: np.ndarray, lift_z: float,
+                       above: np.ndarray, seat: np.ndarray, turn: float, pre_grasp_above: float,
+                       retreat: float) -> Iterator[Waypoint]:
+    """The screwing oracle (6 waypoints): above ``grasp`` (planned), down and close, straight up
+    to ``lift_z``, straight to put the part's origin at ``above`` (turning the wrist to the start
+    of the screw), the screw: a straight line to ``seat`` turning the part ``turn`` clockwise,
+    where the gripper opens; then straight up by ``retreat``.
+
+    The part is round, so any yaw grips it: the grasp has the wrist (joint 7) at 0 over
+    ``wrist_at``, and the screw runs from ``turn / 2`` anticlockwise of the wrist at 0 over
+    ``above`` to as far clockwise (centred on the grasp's turn; see the tasks' ``SCREW_TURN``);
+    the wrist's turn on the move above the socket also makes that move long enough for the
+    keyframe heuristic. The poses of the held part come from where it hangs in the hand after the
+    lift."""
+    kin = _motion.kinematics()
+    grasp_yaw = wrist_at_yaw_zero(kin, world.arm_state()[0], wrist_at)
+    screw_yaw = wrist_at_yaw_zero(kin, world.arm_state()[0], above) + turn / 2
+    q_grasp = top_down_quat(grasp_yaw)
+    yield Waypoint(grasp + [0, 0, pre_grasp_above], q_grasp, gripper_open=True, ignore_collisions=False)
+    yield Waypoint(grasp, q_grasp, gripper_open=False, ignore_collisions=True)
+    yield Waypoint(np.array([grasp[0], grasp[1], lift_z]), q_grasp, gripper_open=False, ignore_collisions=True)
+    offset = _motion.origin_in_tool_frame(world, part)
+
+    def tool_for(target: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+        q = top_down_quat(yaw)
+        return target - quat_to_matrix(q) @ offset, q
+
+    pos, q = tool_for(above, screw_yaw)
+    yield Waypoint(pos, q, gripper_open=False, ignore_collisions=True)
+    pos, q = tool_for(seat, screw_yaw - turn)
+    yield Waypoint(pos, q, gripper_open=True, ignore_collisions=True)
+    yield Waypoint(pos + [0, 0, retreat], q, gripper_open=True, ignore_collisions=True)
