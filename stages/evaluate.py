@@ -35,6 +35,7 @@ from peract_data.errors import ArtifactError, MotionError, option_int
 from peract_data.parallel import SpawnPool, imap_spawn
 from peract_data.ray_backend import check_backend
 from peract_data.seeds import SPLIT_SEED_RANGES, VARIATION_MODES, balanced_variation, check_split
+from peract_data.tasks import paper_success_row
 from peract_data.storage import canonical_json, canonical_sha256, check_no_overlap, make_dirs, write_error, write_json_atomic
 
 
@@ -523,14 +524,9 @@ def plot_validation(scores: dict[str, float], png: Path, *, per_task: dict[str, 
     os.replace(tmp, png)
 
 
-PAPER_10_DEMOS = {
-    "open_drawer": 68, "slide_block_to_color_target": 32, "sweep_to_dustpan_of_size": 72, "meat_off_grill": 68,
-    "turn_tap": 72, "put_item_in_drawer": 16, "close_jar": 32, "reach_and_drag": 36, "stack_blocks": 12,
-    "light_bulb_in": 28, "put_money_in_safe": 16, "place_wine_at_rack_location": 20, "put_groceries_in_cupboard": 0,
-    "place_shape_in_shape_sorter": 16, "push_buttons": 56, "insert_onto_square_peg": 4, "stack_cups": 0,
-    "place_cups": 0,
-}
-"""PerAct's success (%) per task in the paper's Table 1, multi-task, 10 demos a task, 25 test episodes."""
+PAPER_10_DEMOS = paper_success_row()
+"""PerAct's success (%) per task in the paper's Table 1, multi-task, 10 demos a task, 25 test episodes
+(each task's ``paper_success_10_demos``), in the table's column order."""
 
 
 def results_table(results: dict, name: str = "PerAct (peract)", *more: tuple[str, dict], paper: bool = False) -> str:

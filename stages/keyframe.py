@@ -19,6 +19,7 @@ import numpy as np
 from peract_data.demo_store import DemoReader
 from peract_data.errors import ArtifactError
 from peract_data.keyframes import KeyframeConfig, discover_keyframes
+from peract_data.tasks import paper_keyframes_row
 from peract_data.storage import (atomic_artifact, check_no_overlap, create_array, make_manifest, open_group,
                                  read_manifest, write_manifest)
 
@@ -26,13 +27,7 @@ from peract_data.keyframes import KIND, SCHEMA_VERSION, STORE
 KIND_KEYFRAME, KIND_AUGMENTED = 0, 1
 
 # Average keyframes per task in the paper's Table (tables/task_desc.tex), for comparison.
-PAPER_AVG_KEYFRAMES = {
-    "open_drawer": 3.0, "slide_block_to_color_target": 4.7, "sweep_to_dustpan_of_size": 4.6,
-    "meat_off_grill": 5.0, "turn_tap": 2.0, "put_item_in_drawer": 12.0, "close_jar": 6.0,
-    "reach_and_drag": 6.0, "stack_blocks": 14.6, "light_bulb_in": 7.0, "put_money_in_safe": 5.0,
-    "place_wine_at_rack_location": 5.0, "put_groceries_in_cupboard": 5.0, "place_shape_in_shape_sorter": 5.0,
-    "push_buttons": 3.8, "insert_onto_square_peg": 5.0, "stack_cups": 10.0, "place_cups": 11.5,
-}
+PAPER_AVG_KEYFRAMES = paper_keyframes_row()
 
 
 @dataclass(frozen=True)

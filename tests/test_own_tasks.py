@@ -102,3 +102,48 @@ def test_worker_processes_load_the_task_module(my_tasks, tmp_path):
 
     same = generate_demos(dataclasses.replace(cfg, workers=1), tmp_path / "one_worker", progress=False)
     assert one["content_id"] == same["content_id"] and one["summary"]["episodes"] == 2
+
+
+OVERRIDING_TASK = '''
+import numpy as np
+
+from peract_data.demos import Waypoint
+from peract_data.geometry import top_down_quat
+from peract_data.tasks.base import Task
+
+
+class TouchTheBlock(Task):
+    """Written against the protocol alone: goal and reset of its own (no variation_words, no build_scene)."""
+    name = "touch_the_block"
+    num_variations = 2
+    template = "touch the ___ block"
+
+    def goal(self, variation):
+        self.check_variation(variation)
+        return f"touch the {('near', 'far')[variation]} block"
+
+    def reset(self, world, variation, rng):
+        self.check_variation(variation)
+        self.variation = variation
+        world.add_box("block", [0.025] * 3, [0.4 + 0.15 * variation, rng.uniform(-0.1, 0.1), 0.025], mass=0.1)
+
+    def oracle(self, world):
+        block, _ = world.body_pose("block")
+        yield Waypoint(block + [0, 0, 0.15], top_down_quat(0.0), gripper_open=False, ignore_collisions=False)
+        yield Waypoint(block + [0, 0, 0.045], top_down_quat(0.0), gripper_open=False, ignore_collisions=True)
+
+    def success(self, world):
+        block, _ = world.body_pose("block")
+        tool, _ = world.tool_pose()
+        return bool(np.linalg.norm(tool[:2] - block[:2]) < 0.02 and tool[2] - block[2] < 0.06)
+'''
+
+
+def test_a_task_with_its_own_goal_and_reset_records_demos(tmp_path):
+    from peract_data.sim.recorder import record_demo
+    from peract_data.tasks import load_task_module
+
+    (tmp_path / "overriding.py").write_text(OVERRIDING_TASK)
+    assert load_task_module(str(tmp_path / "overriding.py")) == ("touch_the_block",)
+    ep = record_demo("touch_the_block", 0, render=False)  # raises DemoFailure unless success() holds
+    assert ep.success and ep.goal == ("touch the near block", "touch the far block")[ep.variation]

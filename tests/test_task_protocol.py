@@ -26,6 +26,7 @@ from peract_data.keyframes import discover_keyframes
 from peract_data.sim.recorder import FrameRecorder, record_demo, seeded_episode, variation_for_seed
 from peract_data.sim.world import SCENE_BOUNDS, SimConfig, World
 from peract_data.tasks import TASKS
+from peract_data.tasks.base import Task, fill_template
 
 NAMES = sorted(TASKS)
 
@@ -65,6 +66,22 @@ def test_variation_range(name):
             task.reset(_NoWorld(), bad, np.random.default_rng(0))
     # The seed picks the variation of a demo (and of an evaluation episode): always in range.
     assert all(0 <= variation_for_seed(cls, s)[0] < n for s in range(100))
+
+
+def test_variation_words_give_the_goal_and_the_variation_count():
+    class TwoBlanks(Task):
+        name = "two_blanks"
+        template = "put the ___ on the ___"
+        variation_words = (("cup", "plate"), ("fork", "tray"))
+
+    assert TwoBlanks.num_variations == 2 and TwoBlanks().goal(1) == "put the fork on the tray"
+    with pytest.raises(ValueError):
+        TwoBlanks().goal(2)
+    with pytest.raises(TypeError, match="3 variations but 2 variation_words"):
+        type("Miscounted", (Task,), {"name": "miscounted", "template": "a ___", "num_variations": 3,
+                                     "variation_words": ("x", "y")})
+    with pytest.raises(ValueError, match="2 blanks"):
+        fill_template("a ___ and a ___", "x")
 
 
 def _fixed_words(template: str) -> list[str]:

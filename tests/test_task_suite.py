@@ -5,7 +5,7 @@ import pytest
 from click.testing import CliRunner
 
 from peract_cli.main import cli
-from peract_data.tasks import TASKS
+from peract_data.tasks import PAPER_TASK_ORDER, TASKS, paper_keyframes_row, paper_success_row
 
 # The paper's Table (tables/task_desc.tex): variations and template words for the tasks we have.
 PAPER = {
@@ -41,3 +41,11 @@ def test_peract_tasks_lists_every_task():
     assert set(rows) == set(TASKS)
     for name, (variations, _) in PAPER.items():
         assert rows[name]["variations"] == variations
+
+
+def test_the_papers_numbers_are_on_the_tasks():
+    assert len(PAPER_TASK_ORDER) == 18 and set(PAPER_TASK_ORDER) <= set(TASKS)
+    success, keyframes = paper_success_row(), paper_keyframes_row()
+    assert list(success) == list(keyframes) == list(PAPER_TASK_ORDER)  # Table 1's column order
+    assert success["open_drawer"] == TASKS["open_drawer"].paper_success_10_demos == 68
+    assert success["insert_onto_square_peg"] == 4 and keyframes["stack_blocks"] == 14.6

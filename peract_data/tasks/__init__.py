@@ -27,6 +27,13 @@ from peract_data.tasks.base import Task
 
 ENTRY_POINT_GROUP = "peract.tasks"
 TASK_MODULES_ENV = "PERACT_TASK_MODULES"
+PAPER_TASK_ORDER: tuple[str, ...] = (
+    "open_drawer", "slide_block_to_color_target", "sweep_to_dustpan_of_size", "meat_off_grill", "turn_tap",
+    "put_item_in_drawer", "close_jar", "reach_and_drag", "stack_blocks", "light_bulb_in", "put_money_in_safe",
+    "place_wine_at_rack_location", "put_groceries_in_cupboard", "place_shape_in_shape_sorter", "push_buttons",
+    "insert_onto_square_peg", "stack_cups", "place_cups",
+)
+"""The paper's 18 tasks in the column order of its Table 1."""
 
 
 def _tasks_of(module: ModuleType) -> dict[str, type[Task]]:
@@ -59,6 +66,23 @@ def register_tasks(tasks: dict[str, type[Task]], where: str) -> tuple[str, ...]:
                 raise ArtifactError(f"task {name!r} of {where} has no {attr}; see docs/tasks.md, 'Write your own task'")
         TASKS[name] = cls
     return tuple(tasks)
+
+
+def _paper_row(attr: str) -> dict:
+    """``{task: its class's attr}`` of every registered task that has one: Table 1's tasks in its
+    column order, then any other in name order."""
+    names = [n for n in PAPER_TASK_ORDER if n in TASKS] + sorted(n for n in TASKS if n not in PAPER_TASK_ORDER)
+    return {n: getattr(TASKS[n], attr) for n in names if getattr(TASKS[n], attr) is not None}
+
+
+def paper_success_row() -> dict[str, float]:
+    """PerAct's success (%) per task in the paper's Table 1 (10 demos a task), in its column order."""
+    return _paper_row("paper_success_10_demos")
+
+
+def paper_keyframes_row() -> dict[str, float]:
+    """The average keyframes of the paper's demos per task, in Table 1's column order."""
+    return _paper_row("paper_keyframes")
 
 
 def _is_path(ref: str) -> bool:
@@ -137,4 +161,4 @@ _load_entry_points()
 load_task_modules(r for r in os.environ.get(TASK_MODULES_ENV, "").split(os.pathsep) if r)
 
 __all__ = ["TASKS", "Task", "load_task_module", "load_task_modules", "register_tasks", "task_module_ref",
-           "ENTRY_POINT_GROUP", "TASK_MODULES_ENV"]
+           "ENTRY_POINT_GROUP", "TASK_MODULES_ENV", "PAPER_TASK_ORDER", "paper_success_row", "paper_keyframes_row"]

@@ -46,6 +46,12 @@ MIN_FREE_MOTION = 0.5
 speed: 0.5 s, more than the heuristic's 4-frame refractory window)."""
 RETREAT_RISES = (0.10, 0.15, 0.20, 0.25)
 """m: how far the hand may rise straight up after a release, tried in turn (``retreat_height``)."""
+PRE_GRASP_ABOVE = 0.10
+"""m: the tool above a top-down grasp before the straight descent to it."""
+POINT_TRIES = 200
+"""Draws of one object's position before a layout counts as jammed (``sample_points``)."""
+LAYOUT_ATTEMPTS = 50
+"""Layouts drawn before a scene counts as impossible (``sample_layout``)."""
 
 _KIN: PandaKinematics | None = None
 T = TypeVar("T")
@@ -114,7 +120,7 @@ def uniform_xy(rng: np.random.Generator, region) -> Callable[[], np.ndarray]:
     return lambda: np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
 
 
-def sample_points(count: int, draw: Callable[[], np.ndarray], accept, tries: int | None = None
+def sample_points(count: int, draw: Callable[[], np.ndarray], accept, tries: int | None = POINT_TRIES
                   ) -> list[np.ndarray] | None:
     """``count`` points placed one by one, each ``draw()`` again until ``accept(xy, placed)``
     holds (at most ``tries`` times; no limit when None); None when one cannot be placed."""
@@ -139,7 +145,7 @@ def first_accepted(draw: Callable[[], T], accept: Callable[[T], bool], tries: in
     return value
 
 
-def sample_layout(task: str, attempt: Callable[[], T | None], attempts: int) -> T:
+def sample_layout(task: str, attempt: Callable[[], T | None], attempts: int = LAYOUT_ATTEMPTS) -> T:
     """The first layout that ``attempt()`` draws (None: rejected, draw again), at most ``attempts``
     times: rejection sampling, deterministic given the rng that ``attempt`` draws from."""
     for _ in range(attempts):
@@ -147,6 +153,18 @@ def sample_layout(task: str, attempt: Callable[[], T | None], attempts: int) -> 
         if layout is not None:
             return layout
     raise RuntimeError(f"{task}: no layout found in {attempts} attempts")
+
+
+def beside_the_robot(rng: np.random.Generator, distances, bearings, yaw_noise: float
+                     ) -> tuple[float, np.ndarray, float]:
+    """(side, position, yaw) of a body off to the robot's left or right (``side`` +1 or -1, drawn
+    first): a distance in ``distances`` from the base at a bearing in ``bearings`` from straight
+    ahead, turned to that bearing give or take ``yaw_noise``."""
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    r = rng.uniform(*distances)
+    bearing = side * rng.uniform(*bearings)
+    yaw = float(bearing + rng.uniform(-yaw_noise, yaw_noise))
+    return side, np.array([r * np.cos(bearing), r * np.sin(bearing), 0.0]), yaw
 
 
 def segment_distance(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:

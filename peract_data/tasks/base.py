@@ -31,6 +31,18 @@ COLORS: dict[str, tuple[float, float, float, float]] = {
 COLOR_NAMES: tuple[str, ...] = tuple(COLORS)
 
 
+def other_color(color: str, rng: np.random.Generator) -> str:
+    """A distractor colour: one of the other 19, drawn from ``rng``."""
+    others = [c for c in COLOR_NAMES if c != color]
+    return others[int(rng.integers(len(others)))]
+
+
+def other_colors(color: str, rng: np.random.Generator, count: int) -> list[str]:
+    """``count`` distinct distractor colours among the other 19, drawn from ``rng``."""
+    others = [c for c in COLOR_NAMES if c != color]
+    return [others[int(i)] for i in rng.choice(len(others), size=count, replace=False)]
+
+
 BLANK = "___"
 """What marks a blank in a template."""
 
@@ -51,6 +63,7 @@ class Task:
     name: ClassVar[str]
     """The paper's (RLBench's) task name, e.g. ``open_drawer``."""
     num_variations: ClassVar[int]
+    """How many variations the task has (``len(variation_words)`` where those are given)."""
     template: ClassVar[str]
     """The language template from the paper's Table 1 (``___`` marks the blanks)."""
     variation_words: ClassVar[Sequence[str | tuple[str, ...]] | None] = None
@@ -63,6 +76,15 @@ class Task:
     test episodes); None for a task the paper does not report."""
     paper_keyframes: ClassVar[float | None] = None
     """The average keyframes of the paper's demos of this task (its task table), for comparison."""
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        words = cls.__dict__.get("variation_words")
+        if words is not None:
+            if "num_variations" not in cls.__dict__:
+                cls.num_variations = len(words)
+            elif cls.num_variations != len(words):
+                raise TypeError(f"{cls.__name__}: {cls.num_variations} variations but {len(words)} variation_words")
 
     def __init__(self) -> None:
         self.variation = 0

@@ -33,8 +33,9 @@ from peract_data.demos import Waypoint
 from peract_data.sim.world import World
 from peract_data.tasks import _motion
 from peract_data.tasks.assets import jar
-from peract_data.tasks.assets.screw import TwistToSeat, screw_in_waypoints, yaw_and_tilt
-from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
+from peract_data.tasks.assets.screw import (SCREW_THRESHOLD, SEATED_MARGIN, SEATED_MAX_TILT, SEATED_Z_TOL, TwistToSeat,
+                                            screw_in_waypoints, yaw_and_tilt)
+from peract_data.tasks.base import COLOR_NAMES, COLORS, Task, other_color
 
 REGION = ((0.36, 0.64), (-0.26, 0.26))
 REACH = (0.40, 0.68)
@@ -50,30 +51,17 @@ MAX_TRIES = 500
 GRASP_BELOW_ORIGIN = 0.0
 """Tool point below the lid's origin (its disc's centre) at the grasp: the finger pads on the disc,
 the fingertips 14 mm above the table and clear of the (narrower) skirt."""
-PRE_GRASP_ABOVE = 0.10
 LIFT_Z = 0.18
 """Lid origin height after the lift: the skirt 4.5 cm above the jars' tops."""
 SCREW_START_GAP = 0.002
 """Skirt bottom above the neck's top where the screw starts."""
-SCREW_TURN = np.deg2rad(130.0)
-"""Clockwise wrist turn of the screw; the last 18 of its 20 mm of descent overlap the neck. It
-runs from half of it anticlockwise of the grasp's turn to half clockwise: Bullet keeps a grasp's
-older contact points with their normals fixed in the world while hand and lid turn together, and
-points turned by more than ~90 degrees push the lid along with a finger when the gripper opens."""
-RELEASE_ABOVE_SEAT = 0.001
-RETREAT = 0.12
-
-SCREW_THRESHOLD = np.deg2rad(90.0)
-SEATED_RADIAL_TOL = jar.CLEARANCE + 0.002
+# The screw (assets/screw.py, SCREW_TURN): the last 18 of its 20 mm of descent overlap the neck.
+SEATED_RADIAL_TOL = jar.CLEARANCE + SEATED_MARGIN
 """The lid's axis off the jar's, metres: its skirt keeps it within the clearance on the neck."""
-SEATED_Z_TOL = 0.004
-SEATED_MAX_TILT = 0.15
-"""rad: seated lids are upright (one leaning on the neck's edge is not on)."""
 
 
 class CloseJar(Task):
     name = "close_jar"
-    num_variations = len(COLOR_NAMES)
     template = "close the ___ jar"
     variation_words = COLOR_NAMES
     paper_success_10_demos = 32
@@ -100,8 +88,7 @@ class CloseJar(Task):
 
     def build_scene(self, world: World, rng: np.random.Generator) -> None:
         self.color = COLOR_NAMES[self.variation]
-        others = [c for c in COLOR_NAMES if c != self.color]
-        self.distractor = others[int(rng.integers(len(others)))]
+        self.distractor = other_color(self.color, rng)
         lid_xy, a_xy, b_xy = self._layout(rng)
         named_first = bool(rng.random() < 0.5)
         colors = (self.color, self.distractor) if named_first else (self.distractor, self.color)
@@ -147,7 +134,6 @@ class CloseJar(Task):
         axis = world.body_pose(self.target_jar)[0]
         above_jar = np.array([axis[0], axis[1], jar.NECK_TOP + SCREW_START_GAP + jar.SKIRT_HEIGHT
                               + jar.DISC_HEIGHT / 2])
-        seat = np.array([axis[0], axis[1], jar.LID_SEATED_Z + RELEASE_ABOVE_SEAT])
+        seat = np.array([axis[0], axis[1], jar.LID_SEATED_Z])
         grasp = lid_pos - np.array([0.0, 0.0, GRASP_BELOW_ORIGIN])
-        yield from screw_in_waypoints(world, "lid", grasp, lid_pos, LIFT_Z - GRASP_BELOW_ORIGIN, above_jar, seat,
-                                      SCREW_TURN, PRE_GRASP_ABOVE, RETREAT)
+        yield from screw_in_waypoints(world, "lid", grasp, lid_pos, LIFT_Z - GRASP_BELOW_ORIGIN, above_jar, seat)

@@ -33,7 +33,7 @@ from peract_data.sim.kinematics import IKError
 from peract_data.sim.world import World
 from peract_data.tasks import _motion
 from peract_data.tasks.assets import spokes
-from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
+from peract_data.tasks.base import COLOR_NAMES, COLORS, Task, other_colors
 
 NUM_SPOKES = 3
 PLATFORM_REGION = ((0.45, 0.58), (-0.16, 0.16))
@@ -46,7 +46,6 @@ MAX_TRIES = 500
 
 GRASP_ABOVE_ORIGIN = 0.004
 """Tool point above the ring's centre at the grasp: fingertips ~5 mm above the table."""
-PRE_GRASP_ABOVE = 0.10
 CARRY_CLEARANCE = 0.015
 """Ring bottom above the spokes' tops while carried."""
 RELEASE_DEPTH = 0.04
@@ -65,7 +64,6 @@ def _rot2(yaw: float) -> np.ndarray:
 
 class InsertOntoSquarePeg(Task):
     name = "insert_onto_square_peg"
-    num_variations = len(COLOR_NAMES)
     template = "put the ring on the ___ spoke"
     variation_words = COLOR_NAMES
     paper_success_10_demos = 4
@@ -106,9 +104,7 @@ class InsertOntoSquarePeg(Task):
 
     def build_scene(self, world: World, rng: np.random.Generator) -> None:
         self.color = COLOR_NAMES[self.variation]
-        others = [c for c in COLOR_NAMES if c != self.color]
-        picks = rng.choice(len(others), size=NUM_SPOKES - 1, replace=False)
-        self.distractors = [others[int(i)] for i in picks]
+        self.distractors = other_colors(self.color, rng, NUM_SPOKES - 1)
         colors = [self.color] + self.distractors
         order = rng.permutation(NUM_SPOKES)
         self.spoke_colors = [colors[int(i)] for i in order]
@@ -155,7 +151,7 @@ class InsertOntoSquarePeg(Task):
         choices), the placement's closing axis is across the row of spokes (2 choices); the ring
         then sits square to the spokes in every pairing. Of the pairings whose wrist stays inside
         ``WRIST_LIMIT`` and that turn the ring by at most 90 degrees on the way (see
-        ``close_jar.SCREW_TURN``: the grasp's older contact points keep their normals while hand
+        ``assets.screw.SCREW_TURN``: the grasp's older contact points keep their normals while hand
         and ring turn, and turned much further they drag the ring along with a finger when the
         gripper opens), take one whose transfer move is long enough with the least turn."""
         q_now, _ = world.arm_state()
@@ -194,7 +190,7 @@ class InsertOntoSquarePeg(Task):
         above = np.array([spoke_pos[0], spoke_pos[1], carry_z])
         grasp_yaw, place_yaw = self._yaws(world, ring_yaw, lift, above)
         qg = top_down_quat(grasp_yaw)
-        yield Waypoint(grasp + [0, 0, PRE_GRASP_ABOVE], qg, gripper_open=True, ignore_collisions=False)
+        yield Waypoint(grasp + [0, 0, _motion.PRE_GRASP_ABOVE], qg, gripper_open=True, ignore_collisions=False)
         yield Waypoint(grasp, qg, gripper_open=False, ignore_collisions=True)
         yield Waypoint(lift, qg, gripper_open=False, ignore_collisions=True)
         # Where the ring really hangs in the hand now (its centre in the tool frame): put the tool

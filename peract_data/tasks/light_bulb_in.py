@@ -35,8 +35,9 @@ from peract_data.demos import Waypoint
 from peract_data.sim.world import World
 from peract_data.tasks import _motion
 from peract_data.tasks.assets import lamp
-from peract_data.tasks.assets.screw import TwistToSeat, screw_in_waypoints, yaw_and_tilt
-from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
+from peract_data.tasks.assets.screw import (SCREW_THRESHOLD, SEATED_MARGIN, SEATED_MAX_TILT, SEATED_Z_TOL, TwistToSeat,
+                                            screw_in_waypoints, yaw_and_tilt)
+from peract_data.tasks.base import COLOR_NAMES, COLORS, Task, other_color
 
 LAMP_REGION = ((0.45, 0.60), (-0.18, 0.18))
 HOLDER_REGION = ((0.36, 0.64), (-0.28, 0.28))
@@ -47,30 +48,17 @@ HOLDER_SPACING = 0.15
 LAMP_SPACING = 0.18
 MAX_TRIES = 500
 
-PRE_GRASP_ABOVE = 0.10
 LIFT_Z = 0.2
 """Bulb origin height after the lift: the cap's bottom 4.3 cm above the dock's rim."""
 SCREW_START_GAP = 0.003
 """Cap bottom above the dock's rim where the screw starts."""
-SCREW_TURN = np.deg2rad(130.0)
-"""Clockwise wrist turn of the screw, while the cap goes in; the last 24 of its 27 mm of descent
-are in the dock. It runs from half of it anticlockwise of the grasp's turn to half clockwise:
-Bullet keeps a grasp's older contact points with their normals fixed in the world while hand and
-bulb turn together, and points turned by more than ~90 degrees push the bulb along with a finger
-when the gripper opens."""
-RELEASE_ABOVE_SEAT = 0.001
-RETREAT = 0.12
-
-SCREW_THRESHOLD = np.deg2rad(90.0)
-SEATED_RADIAL_TOL = lamp.CLEARANCE + 0.002
+# The screw (assets/screw.py, SCREW_TURN): the last 24 of its 27 mm of descent are in the dock.
+SEATED_RADIAL_TOL = lamp.CLEARANCE + SEATED_MARGIN
 """The cap's bottom off the dock's axis, metres: the dock's wall keeps it within the clearance."""
-SEATED_Z_TOL = 0.004
-SEATED_MAX_TILT = 0.15
 
 
 class LightBulbIn(Task):
     name = "light_bulb_in"
-    num_variations = len(COLOR_NAMES)
     template = "screw in the ___ light bulb"
     variation_words = COLOR_NAMES
     paper_success_10_demos = 28
@@ -95,8 +83,7 @@ class LightBulbIn(Task):
 
     def build_scene(self, world: World, rng: np.random.Generator) -> None:
         self.color = COLOR_NAMES[self.variation]
-        others = [c for c in COLOR_NAMES if c != self.color]
-        self.distractor = others[int(rng.integers(len(others)))]
+        self.distractor = other_color(self.color, rng)
         lamp_xy, a_xy, b_xy = self._layout(rng)
         named_first = bool(rng.random() < 0.5)
         colors = (self.color, self.distractor) if named_first else (self.distractor, self.color)
@@ -142,6 +129,5 @@ class LightBulbIn(Task):
         bulb_pos, _ = world.body_pose(self.target_bulb)
         axis = world.body_pose("lamp_stand")[0]
         above_dock = np.array([axis[0], axis[1], lamp.DOCK_RIM + SCREW_START_GAP + lamp.CAP_BELOW_ORIGIN])
-        seat = np.array([axis[0], axis[1], lamp.BULB_SEATED_Z + RELEASE_ABOVE_SEAT])
-        yield from screw_in_waypoints(world, self.target_bulb, bulb_pos, bulb_pos, LIFT_Z, above_dock, seat,
-                                      SCREW_TURN, PRE_GRASP_ABOVE, RETREAT)
+        seat = np.array([axis[0], axis[1], lamp.BULB_SEATED_Z])
+        yield from screw_in_waypoints(world, self.target_bulb, bulb_pos, bulb_pos, LIFT_Z, above_dock, seat)

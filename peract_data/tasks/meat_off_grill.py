@@ -45,7 +45,6 @@ DROP_CLEARANCE = 0.01
 
 class MeatOffGrill(Task):
     name = "meat_off_grill"
-    num_variations = 2
     template = "take the ___ off the grill"
     variation_words = MEATS
     paper_success_10_demos = 68

@@ -26,7 +26,6 @@ PRE_GRASP = 0.08  # back along the approach axis from the bar
 
 class OpenDrawer(Task):
     name = "open_drawer"
-    num_variations = 3
     template = "open the ___ drawer"
     variation_words = DRAWERS
     paper_success_10_demos = 68

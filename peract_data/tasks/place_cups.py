@@ -57,13 +57,10 @@ MAX_REACH = 0.64
 HOLDER_SPACING = 0.22
 """Minimum distance from a mug's axis to the holder's pole: clear of the hanging mugs."""
 MUG_SPACING = 0.15
-MAX_TRIES = 200
-MAX_LAYOUTS = 50
 GRIP_DEPTH = 0.03
 """The tool point this far below the mug's rim: the pads (to 1.1 cm below it) press on 4 cm of
 the wall, nearer the mug's centre of mass, so that the mug hardly pivots about the fingers while
 the arm accelerates; they stay 2 cm beside the spoke at the hang."""
-PRE_GRASP_ABOVE = 0.10
 PRE_PLACE_AT = c.SPOKE_LENGTH + 0.03
 """Distance from the pole's axis along the spoke of the hole's centre before the slide."""
 HANG_AT = 0.065
@@ -92,7 +89,6 @@ def _segment_distance(pts: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarr
 
 class PlaceCups(Task):
     name = "place_cups"
-    num_variations = 3
     template = "place ___ cups on the cup holder"
     variation_words = ("1", "2", "3")
     paper_success_10_demos = 0
@@ -105,8 +101,7 @@ class PlaceCups(Task):
                         and all(np.linalg.norm(xy - m) >= MUG_SPACING for m in mugs))
 
         draw = _motion.uniform_xy(rng, REGION)
-        return _motion.sample_layout(self.name, lambda: _motion.sample_points(NUM_MUGS, draw, free, MAX_TRIES),
-                                     MAX_LAYOUTS)
+        return _motion.sample_layout(self.name, lambda: _motion.sample_points(NUM_MUGS, draw, free))
 
     def build_scene(self, world: World, rng: np.random.Generator) -> None:
         self.count = self.variation + 1
@@ -299,7 +294,7 @@ class PlaceCups(Task):
         base, _ = self._mug(world, name)
         grasp = base + [0.0, 0.0, c.MUG_HEIGHT - GRIP_DEPTH]
         q = top_down_quat(g0)
-        return grasp + [0.0, 0.0, PRE_GRASP_ABOVE], q, grasp
+        return grasp + [0.0, 0.0, _motion.PRE_GRASP_ABOVE], q, grasp
 
     def oracle(self, world: World) -> Iterator[Waypoint]:
         plan = self._plan(world, self.count)

@@ -50,11 +50,8 @@ SORTER_SPACING = 0.09
 """Minimum distance from a shape's centre to the sorter's footprint: the open fingers (to ~5 cm
 from the tool point along the closing axis) stay clear of its walls."""
 SHAPE_SPACING = 0.11
-MAX_TRIES = 200
-MAX_LAYOUTS = 50
 GRIP_DEPTH = 0.008
 """The tool point this far below the shape's top: the fingertips reach 1.9 cm down its 3.5 cm."""
-PRE_GRASP_ABOVE = 0.10
 OVER_HOLE = (0.03, 0.05, 0.08, 0.11, 0.15, 0.20)
 """Heights of the held shape's underside above the plate to try for the line to the hole."""
 INSERT_DEPTH = 0.008
@@ -71,7 +68,6 @@ fingertips are 1.1 cm below the tool point."""
 
 class PlaceShapeInShapeSorter(Task):
     name = "place_shape_in_shape_sorter"
-    num_variations = len(ss.SHAPES)
     template = "put the ___ in the shape sorter"
     variation_words = ss.SHAPES
     paper_success_10_demos = 16
@@ -91,8 +87,7 @@ class PlaceShapeInShapeSorter(Task):
                         and all(np.linalg.norm(xy - o) >= SHAPE_SPACING for o in shapes))
 
         draw = _motion.uniform_xy(rng, REGION)
-        return _motion.sample_layout(self.name, lambda: _motion.sample_points(len(ss.SHAPES), draw, free, MAX_TRIES),
-                                     MAX_LAYOUTS)
+        return _motion.sample_layout(self.name, lambda: _motion.sample_points(len(ss.SHAPES), draw, free))
 
     def build_scene(self, world: World, rng: np.random.Generator) -> None:
         self.shape = ss.SHAPES[self.variation]
@@ -186,7 +181,7 @@ class PlaceShapeInShapeSorter(Task):
         grasp_xy = pos[:2] + np.array([[c, -s], [s, c]]) @ centre
         top = pos[2] + ss.SHAPE_HEIGHT / 2
         grasp = np.array([*grasp_xy, top - GRIP_DEPTH])
-        yield Waypoint(grasp + [0, 0, PRE_GRASP_ABOVE], q0, gripper_open=True, ignore_collisions=False)
+        yield Waypoint(grasp + [0, 0, _motion.PRE_GRASP_ABOVE], q0, gripper_open=True, ignore_collisions=False)
         yield Waypoint(grasp, q0, gripper_open=False, ignore_collisions=True)
 
         def target(height: float):

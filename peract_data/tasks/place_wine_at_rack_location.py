@@ -48,7 +48,6 @@ BOTTLE_X = (-0.08, 0.04)
 BOTTLE_SIDE = (0.26, 0.32)
 BOTTLE_YAW = np.radians(35.0)
 BOTTLE_REACH = (0.42, 0.70)
-PRE_GRASP = 0.10
 LIFT_Z = 0.15
 """Tool height after the lift: the bottle's underside 12 cm up, 4.5 cm above the pegs."""
 CARRY_HEIGHTS = (0.20, 0.26, 0.32, 0.38)
@@ -71,7 +70,6 @@ def _yaw_of(direction) -> float:
 
 class PlaceWineAtRackLocation(Task):
     name = "place_wine_at_rack_location"
-    num_variations = 3
     template = "stack the wine bottle to the ___ of the rack"
     variation_words = SLOTS
     paper_success_10_demos = 20
@@ -124,7 +122,7 @@ class PlaceWineAtRackLocation(Task):
         axis = quat_to_matrix(quat)[:, 2]
         # Fingers across the body (top_down_quat(yaw) closes them across yaw).
         q_grasp = top_down_quat(_motion.half_turn_yaw(_yaw_of(axis)))
-        yield Waypoint(pos + [0, 0, PRE_GRASP], q_grasp, gripper_open=True, ignore_collisions=False)
+        yield Waypoint(pos + [0, 0, _motion.PRE_GRASP_ABOVE], q_grasp, gripper_open=True, ignore_collisions=False)
         yield Waypoint(pos, q_grasp, gripper_open=False, ignore_collisions=True)
         yield Waypoint(np.array([pos[0], pos[1], LIFT_Z]), q_grasp, gripper_open=False, ignore_collisions=True)
         # Where the bottle really hangs in the hand now: its pose in the tool frame.

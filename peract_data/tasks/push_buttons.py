@@ -67,7 +67,8 @@ class PushButtons(Task):
         colors = [colors[i] for i in rng.permutation(NUM_BUTTONS)]
         # Rejection sampling of well-separated positions (deterministic: rng only).
         points = _motion.sample_points(NUM_BUTTONS, _motion.uniform_xy(rng, BUTTON_REGION),
-                                       lambda xy, placed: all(np.linalg.norm(xy - q) >= MIN_SPACING for q in placed))
+                                       lambda xy, placed: all(np.linalg.norm(xy - q) >= MIN_SPACING for q in placed),
+                                       tries=None)
         self.button_names: dict[str, str] = {}
         for color, xy in zip(colors, points):
             name = f"button_{color}"

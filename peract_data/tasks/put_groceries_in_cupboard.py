@@ -49,7 +49,6 @@ GRASP_BELOW_TOP = 0.025
 """The tool point this far below the item's top (the palm is 3.5 cm above the tool point)."""
 MIN_GRASP_Z = 0.018
 """...but at least this high, so that the fingertips (1 cm below it) clear the table."""
-PRE_GRASP = 0.10
 HAND_HALF = (0.045, 0.115)
 """Half extents of the hand's footprint (across the fingers' closing axis, along it) with 1 cm to
 spare, for the layout's neighbour check; the hand is 3.5 cm and more above the tool point."""
@@ -81,7 +80,6 @@ def _rect_hits_circle(centre, yaw: float, half: tuple[float, float], point, radi
 
 class PutGroceriesInCupboard(Task):
     name = "put_groceries_in_cupboard"
-    num_variations = len(GROCERIES)
     template = "put the ___ in the cupboard"
     variation_words = tuple(item.name for item in GROCERIES)
     paper_success_10_demos = 0
@@ -250,7 +248,8 @@ class PutGroceriesInCupboard(Task):
             turns = (False, True) if abs(d) <= np.pi / 2 else (True, False)
             held = _motion.in_tool_frame(world, name, grasp_at, q_grasp)
             below = grasp_at[2] - (world.body_pose(name)[0][2] - self.item.size[2])
-            pre = Waypoint(grasp_at + [0, 0, PRE_GRASP], q_grasp, gripper_open=True, ignore_collisions=False)
+            pre = Waypoint(grasp_at + [0, 0, _motion.PRE_GRASP_ABOVE], q_grasp, gripper_open=True,
+                           ignore_collisions=False)
             grasp = Waypoint(grasp_at, q_grasp, gripper_open=False, ignore_collisions=True)
             lifts = [Waypoint(np.array([grasp_at[0], grasp_at[1], cb.FLOOR_Z + c + below]), q_grasp,
                               gripper_open=False, ignore_collisions=True) for c in LIFT_CLEARANCE]

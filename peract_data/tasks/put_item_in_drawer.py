@@ -60,7 +60,6 @@ PRE_GRASP_HEIGHTS = (0.10, 0.13)  # tool above the block's centre before the str
 
 class PutItemInDrawer(Task):
     name = "put_item_in_drawer"
-    num_variations = 3
     template = "put the item in the ___ drawer"
     variation_words = DRAWERS
     paper_success_10_demos = 16

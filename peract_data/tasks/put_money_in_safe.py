@@ -106,7 +106,6 @@ def pitched_quat(yaw: float, pitch: float = PITCH, flip: bool = False) -> np.nda
 
 class PutMoneyInSafe(Task):
     name = "put_money_in_safe"
-    num_variations = 3
     template = "put the money away in the safe on the ___ shelf"
     variation_words = SHELVES
     paper_success_10_demos = 16

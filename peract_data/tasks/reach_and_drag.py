@@ -43,7 +43,7 @@ from peract_data.demos import Waypoint
 from peract_data.geometry import quat_from_axis_angle, quat_to_matrix, top_down_quat, wrap_angle
 from peract_data.sim.world import World
 from peract_data.tasks import _motion
-from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
+from peract_data.tasks.base import COLOR_NAMES, COLORS, Task, other_colors
 
 NUM_TARGETS = 4
 CUBE_HALF = 0.02
@@ -74,7 +74,6 @@ GRIP_FROM_END = 0.05
 """The fingers close this far from the grasped end of the stick."""
 GRASP_BELOW_TOP = 0.01
 """Tool point this far below the stick's top: the fingertips stay ~1 cm above the table."""
-PRE_GRASP_ABOVE = 0.10
 LIFT_BOTTOM = (0.08, 0.11, 0.14, 0.18)
 """Heights of the stick's lowest point after the lift, tried in turn until the lift is long enough
 for the keyframe heuristic (MIN_LIFT)."""
@@ -88,10 +87,10 @@ ABOVE_BACK = 0.12
 """The point above the place is also this much further from the target: the stick comes down
 towards the target, which spares the shoulder a fast vertical stop (see the module docstring)."""
 MIN_DESCENT = 0.45
+"""rad: the least largest-joint motion of the descent (at 1 rad/s: > 4 recorded frames)."""
 MIN_CARRY = 0.5
 """rad: the least largest-joint motion of the carry from the lift to above the place (where the
 stick lies near the cube, the carry is short)."""
-"""rad: the least largest-joint motion of the descent (at 1 rad/s: > 4 recorded frames)."""
 PLACE_BOTTOM = 0.008
 """Height of the stick's lowest point while dragging: off the table, low on the cube."""
 REACH = 0.14
@@ -114,7 +113,6 @@ def _unit(v) -> np.ndarray:
 
 class ReachAndDrag(Task):
     name = "reach_and_drag"
-    num_variations = len(COLOR_NAMES)
     template = "use the stick to drag the cube onto the ___ target"
     variation_words = COLOR_NAMES
     paper_success_10_demos = 36
@@ -123,8 +121,7 @@ class ReachAndDrag(Task):
     # ---- scene ----------------------------------------------------------------------------------
     def build_scene(self, world: World, rng: np.random.Generator) -> None:
         self.color = COLOR_NAMES[self.variation]
-        others = [c for c in COLOR_NAMES if c != self.color]
-        colors = [self.color] + [others[i] for i in rng.choice(len(others), NUM_TARGETS - 1, replace=False)]
+        colors = [self.color] + other_colors(self.color, rng, NUM_TARGETS - 1)
         colors = [colors[i] for i in rng.permutation(NUM_TARGETS)]
         (cx0, cx1), (cy0, cy1) = CUBE_REGION
         cube = np.array([rng.uniform(cx0, cx1), rng.uniform(cy0, cy1)])
@@ -237,7 +234,7 @@ class ReachAndDrag(Task):
         q_grasp = top_down_quat(grasp_yaw)
         top = world.body_pose("stick")[0][2] + STICK_SIZE[2] / 2
         grasp = np.array([*grip, top - GRASP_BELOW_TOP])
-        yield Waypoint(grasp + [0, 0, PRE_GRASP_ABOVE], q_grasp, gripper_open=True, ignore_collisions=False)
+        yield Waypoint(grasp + [0, 0, _motion.PRE_GRASP_ABOVE], q_grasp, gripper_open=True, ignore_collisions=False)
         yield Waypoint(grasp, q_grasp, gripper_open=False, ignore_collisions=True)
         tool, _ = world.tool_pose()
         lowest = self._stick_lowest(world)

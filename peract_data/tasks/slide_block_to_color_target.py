@@ -27,7 +27,6 @@ PUSH_HEIGHT = 0.03  # tool point; the fingertips are ~1 cm lower
 
 class SlideBlockToColorTarget(Task):
     name = "slide_block_to_color_target"
-    num_variations = 4
     template = "slide the block to ___ target"
     variation_words = tuple(TARGET_COLORS)
     paper_success_10_demos = 32

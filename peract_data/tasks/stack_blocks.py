@@ -32,7 +32,7 @@ from peract_data.demos import Waypoint
 from peract_data.geometry import quat_from_axis_angle, quat_to_matrix, top_down_quat
 from peract_data.sim.world import World
 from peract_data.tasks import _motion
-from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
+from peract_data.tasks.base import COLOR_NAMES, COLORS, Task, other_color
 
 BLOCK_HALF = 0.025
 BLOCK_MASS = 0.1
@@ -54,12 +54,9 @@ BLOCK_SPACING = 0.11
 PLATFORM_SPACING = 0.16
 """Minimum distance from a block's centre to the platform's: the hand (20 cm across the fingers)
 must not touch a tall stack while it grasps a block next to it."""
-MAX_TRIES = 200
-MAX_LAYOUTS = 50
-PRE_GRASP_ABOVE = 0.10
-"""Pre-grasp: the tool point this far above the block's centre, at least..."""
 PRE_GRASP_ABOVE_STACK = 0.07
-"""...and this far above the stack's top."""
+"""The pre-grasp's tool point is this far above the stack's top, and at least
+``_motion.PRE_GRASP_ABOVE`` above the block's centre."""
 PLACE_CLEARANCE = 0.008
 """The held block is released this far above the stack's top."""
 TRANSFER_MIN = 0.14
@@ -95,16 +92,14 @@ class StackBlocks(Task):
                 2 * NUM_PER_COLOR, block_draw,
                 lambda xy, placed: bool(BLOCK_MIN_REACH <= np.linalg.norm(xy) <= BLOCK_REACH
                                         and np.linalg.norm(xy - platform) >= PLATFORM_SPACING
-                                        and all(np.linalg.norm(xy - b) >= BLOCK_SPACING for b in placed)),
-                MAX_TRIES)
+                                        and all(np.linalg.norm(xy - b) >= BLOCK_SPACING for b in placed)))
             return None if blocks is None else (platform, blocks)  # None: jammed, start over
 
-        return _motion.sample_layout(self.name, attempt, MAX_LAYOUTS)
+        return _motion.sample_layout(self.name, attempt)
 
     def build_scene(self, world: World, rng: np.random.Generator) -> None:
         color, self.count = variation_params(self.variation)
-        others = [c for c in COLOR_NAMES if c != color]
-        distractor = others[int(rng.integers(len(others)))]
+        distractor = other_color(color, rng)
         platform_xy, block_xy = self._layout(rng)
         platform_yaw = float(rng.uniform(-np.pi / 4, np.pi / 4))
         world.add_box("platform", list(PLATFORM_HALF), [*platform_xy, PLATFORM_HALF[2]],
@@ -176,7 +171,7 @@ class StackBlocks(Task):
         # The free move to the pre-grasp comes from above the stack: keep the fingertips (1 cm
         # below the tool point) above the stack's top all the way.
         top_z, _ = self._stack_top(world, exclude=name)
-        pre = pos + [0, 0, max(PRE_GRASP_ABOVE, top_z + PRE_GRASP_ABOVE_STACK - pos[2])]
+        pre = pos + [0, 0, max(_motion.PRE_GRASP_ABOVE, top_z + PRE_GRASP_ABOVE_STACK - pos[2])]
         return pre, pos.copy(), top_down_quat(grasp_yaw)
 
     def oracle(self, world: World) -> Iterator[Waypoint]:

@@ -34,7 +34,7 @@ from peract_data.geometry import quat_from_axis_angle, quat_to_matrix, top_down_
 from peract_data.sim.world import World
 from peract_data.tasks import _motion
 from peract_data.tasks.assets.cups import NEST_RISE, TALL_HEIGHT, TALL_R_TOP, cup_base, tall_cup_urdf
-from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
+from peract_data.tasks.base import COLOR_NAMES, COLORS, Task, other_colors
 
 NUM_CUPS = 3
 CUP_FRICTION = 0.6
@@ -44,12 +44,9 @@ MIN_REACH = 0.42
 MAX_REACH = 0.64
 CUP_SPACING = 0.15
 """Minimum distance between cup axes: room for the open fingers around a cup beside another."""
-MAX_TRIES = 200
-MAX_LAYOUTS = 50
 GRIP_DEPTH = 0.008
 """The tool point this far below the rim: the fingertips (1.1 cm lower) reach 1.9 cm down the
 cup, and the pads press on the rim's outer edge (the widest part of a tapered cup)."""
-PRE_GRASP_ABOVE = 0.10
 DROP = 0.006
 """The held cup is released this far above its nested resting height."""
 OVER_CLEARANCE = (0.02, 0.04, 0.06, 0.09, 0.12, 0.16)
@@ -63,7 +60,6 @@ MAX_TILT = np.radians(20.0)
 
 class StackCups(Task):
     name = "stack_cups"
-    num_variations = len(COLOR_NAMES)
     template = "stack the other cups on top of the ___ cup"
     variation_words = COLOR_NAMES
     paper_success_10_demos = 0
@@ -76,14 +72,11 @@ class StackCups(Task):
                         and all(np.linalg.norm(xy - c) >= CUP_SPACING for c in cups))
 
         draw = _motion.uniform_xy(rng, REGION)
-        return _motion.sample_layout(self.name, lambda: _motion.sample_points(NUM_CUPS, draw, free, MAX_TRIES),
-                                     MAX_LAYOUTS)
+        return _motion.sample_layout(self.name, lambda: _motion.sample_points(NUM_CUPS, draw, free))
 
     def build_scene(self, world: World, rng: np.random.Generator) -> None:
         color = COLOR_NAMES[self.variation]
-        others = [c for c in COLOR_NAMES if c != color]
-        picked = rng.choice(len(others), size=NUM_CUPS - 1, replace=False)
-        self.colors = [color] + [others[int(i)] for i in picked]
+        self.colors = [color] + other_colors(color, rng, NUM_CUPS - 1)
         self.base = f"{color}_cup"
         self.others = [f"{c}_cup" for c in self.colors[1:]]
         positions = self._layout(rng)
@@ -121,7 +114,7 @@ class StackCups(Task):
         d = stack_xy - base[:2]
         q = top_down_quat(_motion.half_turn_yaw(float(np.arctan2(d[1], d[0]))))
         grasp = top - [0.0, 0.0, GRIP_DEPTH]
-        return grasp + [0.0, 0.0, PRE_GRASP_ABOVE], grasp, q
+        return grasp + [0.0, 0.0, _motion.PRE_GRASP_ABOVE], grasp, q
 
     def _line_is_clear(self, world: World, held: str, start: np.ndarray, end: np.ndarray,
                        offset: np.ndarray) -> bool:

@@ -60,7 +60,6 @@ BROOM_FRICTION = 0.6
 
 GRASP_BELOW_TOP = 0.03
 """Tool point this far below the handle's top (the palm stays ~1.5 cm above it)."""
-PRE_GRASP_ABOVE = 0.10
 LIFT_HEAD = (0.10, 0.13, 0.16)
 """Heights of the head's bottom after the lift, tried in turn until the lift is long enough for
 the keyframe heuristic (MIN_LIFT)."""
@@ -83,7 +82,6 @@ against a wall's inner face has its centre DIRT_HALF inside it)."""
 
 class SweepToDustpanOfSize(Task):
     name = "sweep_to_dustpan_of_size"
-    num_variations = 2
     template = "sweep dirt to the ___ dustpan"
     variation_words = dp.SIZES
     paper_success_10_demos = 72
@@ -112,7 +110,8 @@ class SweepToDustpanOfSize(Task):
             return centre + r * np.array([np.cos(t), np.sin(t)])
 
         points = _motion.sample_points(NUM_DIRT, draw_dirt,
-                                       lambda xy, placed: all(np.linalg.norm(xy - q) >= DIRT_SPACING for q in placed))
+                                       lambda xy, placed: all(np.linalg.norm(xy - q) >= DIRT_SPACING for q in placed),
+                                       tries=None)
         self.dirt = [f"dirt_{i}" for i in range(NUM_DIRT)]
         for name, xy in zip(self.dirt, points):
             world.add_box(name, [DIRT_HALF] * 3, [*xy, DIRT_HALF + 0.0005],
@@ -209,7 +208,7 @@ class SweepToDustpanOfSize(Task):
         q_grasp = top_down_quat(grasp_yaw)
         top = broom + quat_to_matrix(bq) @ np.array([0.0, 0.0, dp.STICK_TOP])
         grasp = top - [0.0, 0.0, GRASP_BELOW_TOP]
-        yield Waypoint(grasp + [0, 0, PRE_GRASP_ABOVE], q_grasp, gripper_open=True, ignore_collisions=False)
+        yield Waypoint(grasp + [0, 0, _motion.PRE_GRASP_ABOVE], q_grasp, gripper_open=True, ignore_collisions=False)
         yield Waypoint(grasp, q_grasp, gripper_open=False, ignore_collisions=True)
         lowest = self._broom_lowest(world)
         rise = self._rise(world, q_grasp, [h - lowest for h in LIFT_HEAD], MIN_LIFT)

@@ -30,7 +30,6 @@ GRASP_ABOVE_BAR = 0.004        # tool point above the bar's centre: fingertips ~
 
 class TurnTap(Task):
     name = "turn_tap"
-    num_variations = 2
     template = "turn ___ tap"
     variation_words = SIDES
     paper_success_10_demos = 72

@@ -21,6 +21,7 @@ import numpy as np
 from peract_data.geometry import quat_from_axis_angle, quat_to_matrix
 from peract_data.sim.urdf import Box, Link, write_urdf
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
 
 
 @dataclass(frozen=True)
@@ -98,11 +99,8 @@ class CupboardPose:
 
     @classmethod
     def sample(cls, rng: np.random.Generator) -> "CupboardPose":
-        side = 1.0 if rng.random() < 0.5 else -1.0
-        r = rng.uniform(*DISTANCE)
-        bearing = side * rng.uniform(*BEARING)
-        yaw = float(bearing + rng.uniform(-YAW_NOISE, YAW_NOISE))
-        return cls(np.array([r * np.cos(bearing), r * np.sin(bearing), 0.0]), yaw)
+        _, position, yaw = _motion.beside_the_robot(rng, DISTANCE, BEARING, YAW_NOISE)
+        return cls(position, yaw)
 
 
 class Cupboard:

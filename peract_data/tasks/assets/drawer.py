@@ -29,10 +29,10 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
-from peract_data.geometry import YawFrame, quat_from_axis_angle
 from peract_data.sim.kinematics import matrix_to_quat
 from peract_data.sim.urdf import Box, Joint, Link, write_urdf
 from peract_data.sim.world import World
+from peract_data.tasks.assets import FixedBody
 
 DRAWERS = ("top", "middle", "bottom")
 """Drawer names in variation order (the paper's: top, middle, bottom)."""
@@ -162,15 +162,11 @@ class CabinetPose:
         return cls(np.array([x, y, 0.0]), yaw)
 
 
-class Cabinet(YawFrame):
+class Cabinet(FixedBody):
     """The cabinet loaded into a world, with the geometric queries the oracles and checks need."""
 
     def __init__(self, world: World, pose: CabinetPose, name: str = "cabinet"):
-        self.world = world
-        self.name = name
-        self.pose = pose
-        quat = quat_from_axis_angle([0, 0, 1], pose.yaw)
-        self.body = world.load_urdf(name, cabinet_urdf(), pose.position, quat, fixed=True)
+        super().__init__(world, pose, name, cabinet_urdf())
         c = world.client
         self.joints: dict[str, int] = {}
         for j in range(p.getNumJoints(self.body, physicsClientId=c)):

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 import pybullet as p
-from scipy.spatial import ConvexHull
 
 from peract_data.sim.urdf import write_asset_text
 from peract_data.sim.world import World
@@ -75,6 +74,8 @@ def write_obj(name: str, pieces: list[np.ndarray], directory: str | None = None)
 def centroid(pieces: list[np.ndarray]) -> np.ndarray:
     """Centre of mass of the union of the pieces at uniform density (overlaps counted twice:
     the pieces of these assets overlap by under a millimetre)."""
+    from scipy.spatial import ConvexHull  # lazy: slow to import, and only mesh bodies need it
+
     total, moment = 0.0, np.zeros(3)
     for verts in pieces:
         hull = ConvexHull(verts)

@@ -27,9 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from peract_data.geometry import YawFrame, quat_from_axis_angle, quat_to_matrix
 from peract_data.sim.urdf import Box, Cylinder, Joint, Link, write_urdf
 from peract_data.sim.world import World
+from peract_data.tasks import _motion
+from peract_data.tasks.assets import FixedBody
 
 SHELVES = ("top", "middle", "bottom")
 """Shelf names in variation order (top, middle, bottom, as the drawers'; RLBench's task file
@@ -115,27 +116,16 @@ class SafePose:
 
     @classmethod
     def sample(cls, rng: np.random.Generator) -> "SafePose":
-        side = 1.0 if rng.random() < 0.5 else -1.0
-        r = rng.uniform(*DISTANCE)
-        bearing = side * rng.uniform(*BEARING)
-        yaw = float(bearing + rng.uniform(-YAW_NOISE, YAW_NOISE))
+        side, position, yaw = _motion.beside_the_robot(rng, DISTANCE, BEARING, YAW_NOISE)
         # The door on the outer side, away from the middle of the table.
-        return cls(np.array([r * np.cos(bearing), r * np.sin(bearing), 0.0]), yaw, door_side=side)
+        return cls(position, yaw, door_side=side)
 
 
-class Safe(YawFrame):
+class Safe(FixedBody):
     """The safe loaded into a world, with the geometric queries the oracle and the check need."""
 
     def __init__(self, world: World, pose: SafePose, name: str = "safe"):
-        self.world = world
-        self.name = name
-        self.pose = pose
-        quat = quat_from_axis_angle([0, 0, 1], pose.yaw)
-        self.body = world.load_urdf(name, safe_urdf(pose.door_side), pose.position, quat, fixed=True)
-
-    def to_local(self, point) -> np.ndarray:
-        pos, quat = self.world.body_pose(self.name)
-        return quat_to_matrix(quat).T @ (np.asarray(point, np.float64) - pos)
+        super().__init__(world, pose, name, safe_urdf(pose.door_side))
 
     def compartment_contains(self, shelf: str, point, front_margin: float = 0.0) -> bool:
         """Whether a world point lies inside the shelf's compartment (between the side walls, in

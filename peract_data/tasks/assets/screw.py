@@ -27,6 +27,25 @@ from peract_data.sim.world import World
 from peract_data.tasks import _motion
 
 
+SCREW_TURN = np.deg2rad(130.0)
+"""Clockwise wrist turn of the oracle's screw, while the part goes into its socket. It runs from
+half of it anticlockwise of the grasp's turn to half clockwise: Bullet keeps a grasp's older
+contact points with their normals fixed in the world while hand and part turn together, and
+points turned by more than ~90 degrees push the part along with a finger when the gripper opens."""
+SCREW_THRESHOLD = np.deg2rad(90.0)
+"""Success: the least clockwise turn of the part in its socket (our model of "screw in")."""
+SEATED_MARGIN = 0.002
+"""Success: how far beyond the socket's clearance the part may be off its axis, metres."""
+SEATED_Z_TOL = 0.004
+"""Success: how far the part may be from its seated height, metres."""
+SEATED_MAX_TILT = 0.15
+"""rad: seated parts are upright (one leaning on the socket's edge is not in)."""
+RELEASE_ABOVE_SEAT = 0.001
+"""The oracle opens the gripper with the part this far above its seat."""
+RETREAT = 0.12
+"""The oracle's rise after the release."""
+
+
 @dataclass
 class RotBox(Box):
     """A URDF box with an orientation (``peract_data.sim.urdf.Box`` has none; the URDF writer reads
@@ -127,24 +146,22 @@ def wrist_at_yaw_zero(kin: PandaKinematics, q_seed, position, default: float = 0
 
 
 def screw_in_waypoints(world: World, part: str, grasp: np.ndarray, wrist_at: np.ndarray, lift_z: float,
-                       above: np.ndarray, seat: np.ndarray, turn: float, pre_grasp_above: float,
-                       retreat: float) -> Iterator[Waypoint]:
+                       above: np.ndarray, seat: np.ndarray) -> Iterator[Waypoint]:
     """The screwing oracle (6 waypoints): above ``grasp`` (planned), down and close, straight up
     to ``lift_z``, straight to put the part's origin at ``above`` (turning the wrist to the start
-    of the screw), the screw: a straight line to ``seat`` turning the part ``turn`` clockwise,
-    where the gripper opens; then straight up by ``retreat``.
+    of the screw), the screw: a straight line that puts it ``RELEASE_ABOVE_SEAT`` above ``seat``
+    turning it ``SCREW_TURN`` clockwise, where the gripper opens; then straight up by ``RETREAT``.
 
     The part is round, so any yaw grips it: the grasp has the wrist (joint 7) at 0 over
-    ``wrist_at``, and the screw runs from ``turn / 2`` anticlockwise of the wrist at 0 over
-    ``above`` to as far clockwise (centred on the grasp's turn; see the tasks' ``SCREW_TURN``);
-    the wrist's turn on the move above the socket also makes that move long enough for the
-    keyframe heuristic. The poses of the held part come from where it hangs in the hand after the
-    lift."""
+    ``wrist_at``, and the screw runs from ``SCREW_TURN / 2`` anticlockwise of the wrist at 0 over
+    ``above`` to as far clockwise (centred on the grasp's turn); the wrist's turn on the move
+    above the socket also makes that move long enough for the keyframe heuristic. The poses of the
+    held part come from where it hangs in the hand after the lift."""
     kin = _motion.kinematics()
     grasp_yaw = wrist_at_yaw_zero(kin, world.arm_state()[0], wrist_at)
-    screw_yaw = wrist_at_yaw_zero(kin, world.arm_state()[0], above) + turn / 2
+    screw_yaw = wrist_at_yaw_zero(kin, world.arm_state()[0], above) + SCREW_TURN / 2
     q_grasp = top_down_quat(grasp_yaw)
-    yield Waypoint(grasp + [0, 0, pre_grasp_above], q_grasp, gripper_open=True, ignore_collisions=False)
+    yield Waypoint(grasp + [0, 0, _motion.PRE_GRASP_ABOVE], q_grasp, gripper_open=True, ignore_collisions=False)
     yield Waypoint(grasp, q_grasp, gripper_open=False, ignore_collisions=True)
     yield Waypoint(np.array([grasp[0], grasp[1], lift_z]), q_grasp, gripper_open=False, ignore_collisions=True)
     offset = _motion.origin_in_tool_frame(world, part)
@@ -155,6 +172,6 @@ def screw_in_waypoints(world: World, part: str, grasp: np.ndarray, wrist_at: np.
 
     pos, q = tool_for(above, screw_yaw)
     yield Waypoint(pos, q, gripper_open=False, ignore_collisions=True)
-    pos, q = tool_for(seat, screw_yaw - turn)
+    pos, q = tool_for(seat + [0, 0, RELEASE_ABOVE_SEAT], screw_yaw - SCREW_TURN)
     yield Waypoint(pos, q, gripper_open=True, ignore_collisions=True)
-    yield Waypoint(pos + [0, 0, retreat], q, gripper_open=True, ignore_collisions=True)
+    yield Waypoint(pos + [0, 0, RETREAT], q, gripper_open=True, ignore_collisions=True)
