@@ -35,8 +35,8 @@ from peract_data.errors import ArtifactError, MotionError, option_int
 from peract_data.parallel import SpawnPool, imap_spawn
 from peract_data.ray_backend import check_backend
 from peract_data.seeds import SPLIT_SEED_RANGES, VARIATION_MODES, balanced_variation, check_split
-from peract_data.tasks import paper_success_row
 from peract_data.storage import canonical_json, canonical_sha256, check_no_overlap, make_dirs, write_error, write_json_atomic
+from peract_data.tasks import paper_success_row
 
 
 

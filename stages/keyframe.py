@@ -19,9 +19,9 @@ import numpy as np
 from peract_data.demo_store import DemoReader
 from peract_data.errors import ArtifactError
 from peract_data.keyframes import KeyframeConfig, discover_keyframes
-from peract_data.tasks import paper_keyframes_row
 from peract_data.storage import (atomic_artifact, check_no_overlap, create_array, make_manifest, open_group,
                                  read_manifest, write_manifest)
+from peract_data.tasks import paper_keyframes_row
 
 from peract_data.keyframes import KIND, SCHEMA_VERSION, STORE
 KIND_KEYFRAME, KIND_AUGMENTED = 0, 1

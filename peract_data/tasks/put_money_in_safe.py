@@ -126,7 +126,7 @@ class PutMoneyInSafe(Task):
 
         def reachable(money: tuple[np.ndarray, float]) -> bool:
             centre, yaw = money
-            return np.linalg.norm(centre[:2] - GRASP_BACK * np.array([np.cos(yaw), np.sin(yaw)])) >= MIN_REACH
+            return bool(np.linalg.norm(centre[:2] - GRASP_BACK * np.array([np.cos(yaw), np.sin(yaw)])) >= MIN_REACH)
 
         centre, yaw = _motion.first_accepted(draw_money, reachable)
         world.add_box("money", list(MONEY_HALF), centre, quat_from_axis_angle([0, 0, 1], yaw),
