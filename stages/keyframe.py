@@ -25,15 +25,6 @@ from peract_data.storage import (atomic_artifact, check_no_overlap, create_array
 from peract_data.keyframes import KIND, SCHEMA_VERSION, STORE
 KIND_KEYFRAME, KIND_AUGMENTED = 0, 1
 
-# Average keyframes per task in the paper's Table (tables/task_desc.tex), for comparison.
-PAPER_AVG_KEYFRAMES = {
-    "open_drawer": 3.0, "slide_block_to_color_target": 4.7, "sweep_to_dustpan_of_size": 4.6,
-    "meat_off_grill": 5.0, "turn_tap": 2.0, "put_item_in_drawer": 12.0, "close_jar": 6.0,
-    "reach_and_drag": 6.0, "stack_blocks": 14.6, "light_bulb_in": 7.0, "put_money_in_safe": 5.0,
-    "place_wine_at_rack_location": 5.0, "put_groceries_in_cupboard": 5.0, "place_shape_in_shape_sorter": 5.0,
-    "push_buttons": 3.8, "insert_onto_square_peg": 5.0, "stack_cups": 10.0, "place_cups": 11.5,
-}
-
 
 @dataclass(frozen=True)
 class KeyframeStageConfig:
@@ -121,12 +112,15 @@ def extract_keyframes(demos: str | os.PathLike, out: str | os.PathLike,
         t["keyframes"] += len(kf)
         t["matched"] += int(ok)
     sample_arr = np.asarray(samples, np.int64).reshape(-1, 4)
+    from peract_data.tasks import paper_keyframes_row  # noqa: PLC0415 - the task registry imports the simulator
+
+    paper_keyframes = paper_keyframes_row()      # the paper's average keyframes per task, for comparison
     for task, t in per_task.items():
         idx = [i for i in range(reader.num_episodes) if reader.tasks[int(reader.meta["task_index"][i])] == task]
         t["samples"] = int(np.isin(sample_arr[:, 0], idx).sum())
         t["avg_keyframes"] = round(t["keyframes"] / t["episodes"], 2)
         t["match_rate"] = round(t["matched"] / t["episodes"], 4)
-        t["paper_avg_keyframes"] = PAPER_AVG_KEYFRAMES.get(task)
+        t["paper_avg_keyframes"] = paper_keyframes.get(task)
     summary = {"episodes": reader.num_episodes, "keyframes": len(kf_frames), "samples": len(sample_arr),
                "augmented_samples": int((sample_arr[:, 3] == KIND_AUGMENTED).sum()), "tasks": per_task}
     with atomic_artifact(out, overwrite=overwrite) as tmp:

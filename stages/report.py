@@ -16,18 +16,8 @@ import numpy as np
 
 from peract_data.storage import atomic_file, canonical_sha256
 
-__all__ = ["PAPER_10_DEMOS", "results_table", "variation_table", "results_markdown", "run_identity",
+__all__ = ["results_table", "variation_table", "results_markdown", "run_identity",
            "mean_of_results", "paper_table", "validation_figure", "plot_validation"]
-
-PAPER_10_DEMOS = {
-    "open_drawer": 68, "slide_block_to_color_target": 32, "sweep_to_dustpan_of_size": 72, "meat_off_grill": 68,
-    "turn_tap": 72, "put_item_in_drawer": 16, "close_jar": 32, "reach_and_drag": 36, "stack_blocks": 12,
-    "light_bulb_in": 28, "put_money_in_safe": 16, "place_wine_at_rack_location": 20, "put_groceries_in_cupboard": 0,
-    "place_shape_in_shape_sorter": 16, "push_buttons": 56, "insert_onto_square_peg": 4, "stack_cups": 0,
-    "place_cups": 0,
-}
-"""PerAct's success (%) per task in the paper's Table 1, multi-task, 10 demos a task, 25 test episodes."""
-
 
 def results_table(results: dict, name: str = "PerAct (peract)", *more: tuple[str, dict], paper: bool = False) -> str:
     """Markdown table laid out like the paper's Table 1: tasks as columns in the paper's order, success
@@ -39,20 +29,23 @@ def results_table(results: dict, name: str = "PerAct (peract)", *more: tuple[str
 def _table(rows: Sequence[tuple[str, dict]], distance_of: int | None) -> str:
     """Table 1's layout of ``rows``; ``distance_of``: the row whose distance to the paper's 10-demo row
     is added under that row (a task the paper does not report reads "-" and is left out of the means)."""
-    order = list(PAPER_10_DEMOS)
+    from peract_data.tasks import paper_success_row  # noqa: PLC0415 - the task registry imports the simulator
+
+    paper = paper_success_row()       # PerAct's success (%) per task in Table 1, 10 demos, in its column order
+    order = list(paper)
     tasks = sorted(rows[0][1]["per_task"], key=lambda t: order.index(t) if t in order else len(order))
     lines = ["| Method | " + " | ".join(t.replace("_", " ") for t in tasks) + " | mean |", "|---" * (len(tasks) + 2) + "|"]
     for row_name, row in rows:
         lines.append(f"| {row_name} | " + " | ".join(f"{row['per_task'][t]['success_rate']:.0f}" for t in tasks)
                      + f" | {row['aggregated']['mean_success_rate']:.1f} |")
     if distance_of is not None:
-        known = [t for t in tasks if t in PAPER_10_DEMOS]
+        known = [t for t in tasks if t in paper]
         name, ours = rows[distance_of][0], {t: rows[distance_of][1]["per_task"][t]["success_rate"] for t in known}
-        paper_mean = f"{np.mean([PAPER_10_DEMOS[t] for t in known]):.1f}" if known else "-"
-        gap_mean = f"{np.mean([ours[t] - PAPER_10_DEMOS[t] for t in known]):+.1f}" if known else "-"
-        lines.append("| paper, 10 demos | " + " | ".join(str(PAPER_10_DEMOS.get(t, "-")) for t in tasks)
+        paper_mean = f"{np.mean([paper[t] for t in known]):.1f}" if known else "-"
+        gap_mean = f"{np.mean([ours[t] - paper[t] for t in known]):+.1f}" if known else "-"
+        lines.append("| paper, 10 demos | " + " | ".join(str(paper.get(t, "-")) for t in tasks)
                      + f" | {paper_mean} |")
-        lines.append(f"| {name} − paper | " + " | ".join(f"{ours[t] - PAPER_10_DEMOS[t]:+.0f}" if t in ours else "-"
+        lines.append(f"| {name} − paper | " + " | ".join(f"{ours[t] - paper[t]:+.0f}" if t in ours else "-"
                                                        for t in tasks)
                      + f" | {gap_mean} |")
     return "\n".join(lines) + "\n"

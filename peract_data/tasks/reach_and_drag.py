@@ -41,9 +41,9 @@ import pybullet as p
 
 from peract_data.demos import Waypoint
 from peract_data.geometry import quat_from_axis_angle, quat_to_matrix, top_down_quat, wrap_angle
-from peract_data.sim.kinematics import IKError, PandaKinematics
 from peract_data.sim.world import World
-from peract_data.tasks.base import COLOR_NAMES, COLORS, Task
+from peract_data.tasks import _motion
+from peract_data.tasks.base import COLOR_NAMES, COLORS, Task, other_colors
 
 NUM_TARGETS = 4
 CUBE_HALF = 0.02
@@ -74,7 +74,6 @@ GRIP_FROM_END = 0.05
 """The fingers close this far from the grasped end of the stick."""
 GRASP_BELOW_TOP = 0.01
 """Tool point this far below the stick's top: the fingertips stay ~1 cm above the table."""
-PRE_GRASP_ABOVE = 0.10
 LIFT_BOTTOM = (0.08, 0.11, 0.14, 0.18)
 """Heights of the stick's lowest point after the lift, tried in turn until the lift is long enough
 for the keyframe heuristic (MIN_LIFT)."""
@@ -88,10 +87,10 @@ ABOVE_BACK = 0.12
 """The point above the place is also this much further from the target: the stick comes down
 towards the target, which spares the shoulder a fast vertical stop (see the module docstring)."""
 MIN_DESCENT = 0.45
+"""rad: the least largest-joint motion of the descent (at 1 rad/s: > 4 recorded frames)."""
 MIN_CARRY = 0.5
 """rad: the least largest-joint motion of the carry from the lift to above the place (where the
 stick lies near the cube, the carry is short)."""
-"""rad: the least largest-joint motion of the descent (at 1 rad/s: > 4 recorded frames)."""
 PLACE_BOTTOM = 0.008
 """Height of the stick's lowest point while dragging: off the table, low on the cube."""
 REACH = 0.14
@@ -112,48 +111,17 @@ def _unit(v) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def _wrap_half_turn(a: float) -> float:
-    """``a`` modulo pi, in [-pi/2, pi/2)."""
-    return float((a + np.pi / 2) % np.pi - np.pi / 2)
-
-
-def _yaw(quat) -> float:
-    m = quat_to_matrix(quat)
-    return float(np.arctan2(m[1, 0], m[0, 0]))
-
-
-def _wrist_estimate(yaw: float, xy) -> float:
-    """Joint 7 of a top-down grasp at ``yaw`` over ``xy`` (measured: 0.79 - yaw + the azimuth)."""
-    return 0.79 - yaw + float(np.arctan2(xy[1], xy[0]))
-
-
-def _segment_distance(point, a, b) -> float:
-    ab = b - a
-    t = float(np.clip(np.dot(point - a, ab) / np.dot(ab, ab), 0.0, 1.0))
-    return float(np.linalg.norm(point - (a + t * ab)))
-
-
 class ReachAndDrag(Task):
     name = "reach_and_drag"
-    num_variations = len(COLOR_NAMES)
     template = "use the stick to drag the cube onto the ___ target"
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._kin: PandaKinematics | None = None
-        """For the oracle's move-length estimates, loaded on first use."""
-
-    def goal(self, variation: int) -> str:
-        self.check_variation(variation)
-        return f"use the stick to drag the cube onto the {COLOR_NAMES[variation]} target"
+    variation_words = COLOR_NAMES
+    paper_success_10_demos = 36
+    paper_keyframes = 6.0
 
     # ---- scene ----------------------------------------------------------------------------------
-    def reset(self, world: World, variation: int, rng: np.random.Generator) -> None:
-        self.check_variation(variation)
-        self.variation = variation
-        self.color = COLOR_NAMES[variation]
-        others = [c for c in COLOR_NAMES if c != self.color]
-        colors = [self.color] + [others[i] for i in rng.choice(len(others), NUM_TARGETS - 1, replace=False)]
+    def build_scene(self, world: World, rng: np.random.Generator) -> None:
+        self.color = COLOR_NAMES[self.variation]
+        colors = [self.color] + other_colors(self.color, rng, NUM_TARGETS - 1)
         colors = [colors[i] for i in rng.permutation(NUM_TARGETS)]
         (cx0, cx1), (cy0, cy1) = CUBE_REGION
         cube = np.array([rng.uniform(cx0, cx1), rng.uniform(cy0, cy1)])
@@ -176,7 +144,7 @@ class ReachAndDrag(Task):
             centre = np.array([rng.uniform(sx0, sx1), side * rng.uniform(sy0, sy1)])
             yaw = rng.uniform(*STICK_YAW)
             axis = np.array([np.cos(yaw), np.sin(yaw)]) * STICK_SIZE[0] / 2
-            if all(_segment_distance(q, centre - axis, centre + axis) >= STICK_CLEARANCE for q in keep_clear):
+            if all(_motion.segment_distance(q, centre - axis, centre + axis) >= STICK_CLEARANCE for q in keep_clear):
                 break
         else:  # pragma: no cover - the regions are laid out so that this does not happen
             raise RuntimeError("reach_and_drag: no place for the stick")
@@ -211,8 +179,8 @@ class ReachAndDrag(Task):
         best, best_key = None, None
         # Both grasp yaws (a half turn apart: the same grasp, another wrist angle), both ends of
         # the stick and both sides of the cube for the hand.
-        for grasp_yaw in (_wrap_half_turn(float(np.arctan2(a[1], a[0]))),
-                          wrap_angle(_wrap_half_turn(float(np.arctan2(a[1], a[0]))) + np.pi)):
+        for grasp_yaw in (_motion.half_turn_yaw(float(np.arctan2(a[1], a[0]))),
+                          wrap_angle(_motion.half_turn_yaw(float(np.arctan2(a[1], a[0]))) + np.pi)):
             h = 1.0 if np.dot([np.cos(grasp_yaw), np.sin(grasp_yaw)], a) > 0 else -1.0
             for sigma in (1.0, -1.0):
                 r = sigma * u
@@ -223,8 +191,8 @@ class ReachAndDrag(Task):
                     f = -eps * h  # the free end lies along f * (hand x) once grasped
                     turn = wrap_angle(float(np.arctan2(f * r[1], f * r[0])) - grasp_yaw)
                     final_yaw = grasp_yaw + turn  # the representative the wrist actually reaches
-                    wrists = [_wrist_estimate(grasp_yaw, grip), _wrist_estimate(final_yaw, hand0),
-                              _wrist_estimate(final_yaw, hand1)]
+                    wrists = [_motion.wrist_estimate(grasp_yaw, grip), _motion.wrist_estimate(final_yaw, hand0),
+                              _motion.wrist_estimate(final_yaw, hand1)]
                     reach = [float(np.linalg.norm(x)) for x in (grip, hand0, hand1)]
                     ok = all(abs(w) <= WRIST_LIMIT for w in wrists) and all(
                         HAND_REACH[0] <= x <= HAND_REACH[1] for x in reach)
@@ -250,17 +218,14 @@ class ReachAndDrag(Task):
         ``low + offset`` moves some joint at least ``min_motion``, and the move from where the arm
         is now to ``low + offset`` at least ``min_approach`` (IK from the arm's configuration now),
         so that each move's end gets a keyframe of its own; the last one if none does."""
-        if self._kin is None:
-            self._kin = PandaKinematics()
         q_now, _ = world.arm_state()
         for offset in offsets:
-            try:
-                q_high = self._kin.ik(low + offset, quat, q_now, restarts=0)
-                q_low = self._kin.ik(low, quat, q_high, restarts=0)
-            except IKError:
+            qs = _motion.ik_chain(q_now, (low + offset, quat), (low, quat))
+            if qs is None:
                 continue
-            if (float(np.max(np.abs(q_low - q_high))) >= min_motion
-                    and float(np.max(np.abs(q_high - q_now))) >= min_approach):
+            q_high, q_low = qs
+            if (_motion.joint_motion(q_low, q_high) >= min_motion
+                    and _motion.joint_motion(q_high, q_now) >= min_approach):
                 return np.asarray(offset, np.float64)
         return np.asarray(offsets[-1], np.float64)
 
@@ -269,7 +234,7 @@ class ReachAndDrag(Task):
         q_grasp = top_down_quat(grasp_yaw)
         top = world.body_pose("stick")[0][2] + STICK_SIZE[2] / 2
         grasp = np.array([*grip, top - GRASP_BELOW_TOP])
-        yield Waypoint(grasp + [0, 0, PRE_GRASP_ABOVE], q_grasp, gripper_open=True, ignore_collisions=False)
+        yield Waypoint(grasp + [0, 0, _motion.PRE_GRASP_ABOVE], q_grasp, gripper_open=True, ignore_collisions=False)
         yield Waypoint(grasp, q_grasp, gripper_open=False, ignore_collisions=True)
         tool, _ = world.tool_pose()
         lowest = self._stick_lowest(world)
@@ -278,8 +243,8 @@ class ReachAndDrag(Task):
         # Turn the stick across the drag direction and carry it over the cube's far side. The
         # turn comes from the stick's real yaw in the hand (it may have slipped a little).
         _, tq = world.tool_pose()
-        turn = wrap_angle(final_yaw - _yaw(tq))
-        q_final = top_down_quat(_yaw(tq) + turn)
+        turn = wrap_angle(final_yaw - _motion.quat_yaw(tq))
+        q_final = top_down_quat(_motion.quat_yaw(tq) + turn)
         stick_centre = behind + r * (STICK_SIZE[0] / 2 - GRIP_FROM_END - REACH)
         place = self._tool_for_stick(world, stick_centre, PLACE_BOTTOM, turn)
         back = -d * ABOVE_BACK
