@@ -42,6 +42,7 @@ time".
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -135,18 +136,37 @@ def _time_calls(call, spec: dict, device: str) -> tuple[list[float], list[float]
     return wall, cpu, returned
 
 
+def _time_training(model, loss_fn, spec: dict, device: str):
+    """(wall times, CPU times, losses) of LAMB train steps (lr 5e-4, weight decay 1e-6) on ``loss_fn()``."""
+    from pytorch_optimizer import Lamb
+
+    model.train()
+    opt = Lamb(model.parameters(), lr=5e-4, weight_decay=1e-6)
+
+    def step():
+        loss = loss_fn()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return loss.detach()
+
+    train, train_cpu, losses = _time_calls(step, spec, device)
+    return train, train_cpu, [loss.item() for loss in losses]
+
+
+def _spec_setup(spec: dict):
+    """:func:`_setup` of a worker's spec: (config, model, inputs, targets)."""
+    return _setup(spec["preset"], spec["batch"], spec["threads"], spec["layout"] == "channels_last",
+                  overrides=spec.get("overrides"), device=spec.get("device", "cpu"))
+
+
 def run_worker(spec: dict) -> dict:
     import torch
-    from pytorch_optimizer import Lamb
     from peract_model.losses import peract_loss
     from peract_model.peract.cost import count_parameters
     from peract_model.peract.modeling import PerActPolicy
 
-    bf16 = spec["dtype"] == "bf16"
-    device = spec.get("device", "cpu")
-    cfg, model, inputs, targets = _setup(spec["preset"], spec["batch"], spec["threads"],
-                                         spec["layout"] == "channels_last",
-                                         overrides=spec.get("overrides"), device=device)
+    bf16, device, (cfg, model, inputs, targets) = spec["dtype"] == "bf16", spec.get("device", "cpu"), _spec_setup(spec)
     dev_type = device.split(":")[0]
     autocast = (lambda: torch.autocast(dev_type, dtype=torch.bfloat16)) if bf16 else None
 
@@ -155,23 +175,12 @@ def run_worker(spec: dict) -> dict:
     infer, infer_cpu, _ = _time_calls(lambda: agent.act(*inputs), spec, device)
     rss_infer = _rss_mb()
 
-    model.train()
-    opt = Lamb(model.parameters(), lr=5e-4, weight_decay=1e-6)
-
-    def step():
-        if autocast:
-            with autocast():
-                out = model(*inputs)
-        else:
+    def loss():
+        with autocast() if autocast else contextlib.nullcontext():
             out = model(*inputs)
-        loss = peract_loss(out, targets, with_metrics=False)["loss"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return loss.detach()
+        return peract_loss(out, targets, with_metrics=False)["loss"]
 
-    train, train_cpu, losses = _time_calls(step, spec, device)
-    losses = [loss.item() for loss in losses]
+    train, train_cpu, losses = _time_training(model, loss, spec, device)
     return {**spec, "params": count_parameters(cfg), "train_all": train, "infer_all": infer,
             "train_cpu_all": train_cpu, "infer_cpu_all": infer_cpu,
             "rss_infer_mb": rss_infer, "rss_peak_mb": _rss_mb(),
@@ -214,10 +223,7 @@ def _method_batch(method: str, cfg, batch: int, g) -> dict:
 def run_method_worker(spec: dict) -> dict:
     """A baseline's train step (forward + its loss + backward + LAMB) and inference (eval forward,
     no grad; C2F-ARM's on-the-fly voxelization not included), as :func:`run_worker` for PerAct."""
-    import contextlib
-
     import torch
-    from pytorch_optimizer import Lamb
     from peract_model.registry import count_parameters, get_method
 
     torch.set_num_threads(spec["threads"])
@@ -243,17 +249,8 @@ def run_method_worker(spec: dict) -> dict:
 
     infer, infer_cpu, _ = _time_calls(infer_call, spec, device)
     rss_infer = _rss_mb()
-    model.train()
-    opt = Lamb(model.parameters(), lr=5e-4, weight_decay=1e-6)
-    def step():   # channels_last grids for C2F-ARM, as training
-        loss = method.losses(model, batch, cfg, dev, autocast, True)["loss"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return loss.detach()
-
-    train, train_cpu, losses = _time_calls(step, spec, device)
-    losses = [loss.item() for loss in losses]
+    train, train_cpu, losses = _time_training(   # channels_last grids for C2F-ARM, as training
+        model, lambda: method.losses(model, batch, cfg, dev, autocast, True)["loss"], spec, device)
     return {**spec, "params": count_parameters(model), "train_all": train, "infer_all": infer,
             "train_cpu_all": train_cpu, "infer_cpu_all": infer_cpu, "rss_infer_mb": rss_infer,
             "rss_peak_mb": _rss_mb(), "loss_first": losses[0], "loss_last": losses[-1],
@@ -316,11 +313,7 @@ def run_split(spec: dict) -> dict:
     from peract_model.losses import peract_loss
     from peract_model.peract.cost import estimate_macs
 
-    bf16 = spec["dtype"] == "bf16"
-    device = spec.get("device", "cpu")
-    cfg, model, inputs, targets = _setup(spec["preset"], spec["batch"], spec["threads"],
-                                         spec["layout"] == "channels_last",
-                                         overrides=spec.get("overrides"), device=device)
+    bf16, device, (cfg, model, inputs, targets) = spec["dtype"] == "bf16", spec.get("device", "cpu"), _spec_setup(spec)
     groups = {
         "voxel_encoder": ["voxel_encoder"], "patchify": ["patchify"],
         "perceiver": ["encoder_cross", "layers", "decoder_cross"],
