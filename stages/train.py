@@ -55,7 +55,7 @@ FLOAT_FIELDS = ("augment_translation", "augment_yaw_degrees")
 @dataclass(frozen=True)
 class TrainConfig:
     """The training loop's settings; the method's own (network, targets, optimiser) come with its model
-    preset. The defaults are the paper's protocol where it has one."""
+    preset. Augmentation defaults to the paper's; the model, steps and batch to a 2-core CPU's."""
 
     method: str = "peract"
     """The agent (``peract_model.registry``): peract (on voxels) or a baseline, image_bc_cnn, image_bc_vit or c2farm_bc (on frames)."""
