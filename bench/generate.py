@@ -64,7 +64,7 @@ def profile(tasks: list[str], episodes: int, image_size: int, robot_meshes: str 
 
 def _profiled_demos(tasks, episodes, image_size, robot_meshes, timers) -> dict:
     from peract_data.errors import DemoFailure
-    from peract_data.sim.recorder import record_demo
+    from peract_data.episodes import record_demo
     from peract_data.sim.world import SimConfig
 
     frames = demos = 0

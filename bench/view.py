@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from peract_data import visualize as viz
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.scene import SCENE_BOUNDS
 from peract_data.voxels import unflatten_index
 
 

@@ -19,7 +19,7 @@ import time
 import numpy as np
 import torch
 
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.scene import SCENE_BOUNDS
 from peract_data.voxels import (
     CH_OCC, VoxelGridBuffer, densify_batch, points_from_cameras, sparse_from_points, to_sparse,
     voxelize_points, voxelize_points_numpy,

@@ -49,7 +49,7 @@ def _load(recipe: str):
 @click.option("--overwrite", is_flag=True, help="Replace an existing --out (only once the new one is complete).")
 @click.option("--resume", is_flag=True, help="Continue an interrupted run of the same command.")
 @click.option("--recorder", default=None, hidden=True,
-              help="module:function recording one demo (default peract_data.sim.recorder:record_demo).")
+              help="module:function recording one demo (default peract_data.episodes:record_demo).")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
 def generate(recipe, out, overwrite, resume, recorder, progress, **options) -> None:
     """Record oracle demonstrations into a demos artifact (tasks 'all' = the whole suite)."""

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from peract_data.errors import ArtifactError
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.scene import SCENE_BOUNDS
 from peract_data.voxels import point_to_voxel_index, voxel_center
 
 
@@ -70,12 +70,19 @@ class ActionSpace:
     xyz min then xyz max) and ``rotation_bins`` bins per Euler axis (72 -> 5 degrees)."""
 
     bounds: tuple[float, float, float, float, float, float] = SCENE_BOUNDS
-    voxel_size: int = 100
+    voxel_size: int | None = None
+    """Voxels per axis of the translation grid: the data's or the model's (None: rotations only)."""
     rotation_bins: int = 72
 
     def __post_init__(self):
-        if self.voxel_size < 1 or self.rotation_bins < 1:
+        if (self.voxel_size is not None and self.voxel_size < 1) or self.rotation_bins < 1:
             raise ValueError("voxel_size and rotation_bins must be positive")
+
+    def require_voxel_size(self) -> int:
+        """``voxel_size``; ValueError for a rotations-only space (translations need the grid)."""
+        if self.voxel_size is None:
+            raise ValueError("this ActionSpace has no translation grid: pass voxel_size (the data's or the model's)")
+        return self.voxel_size
 
     @property
     def rotation_resolution(self) -> float:
@@ -85,7 +92,7 @@ class ActionSpace:
     @property
     def voxel_metres(self) -> np.ndarray:
         b = np.asarray(self.bounds, np.float64)
-        return (b[3:] - b[:3]) / self.voxel_size
+        return (b[3:] - b[:3]) / self.require_voxel_size()
 
 
 @dataclass(frozen=True)
@@ -192,7 +199,7 @@ def half_turn_rotation_bins(bins, space: ActionSpace = ActionSpace()) -> np.ndar
 # ----------------------------------------------------------------------------------------------
 
 def discretize(position, quaternion_xyzw, gripper_open, ignore_collisions,
-               space: ActionSpace = ActionSpace(), clip: bool = True) -> DiscreteAction:
+               space: ActionSpace, clip: bool = True) -> DiscreteAction:
     """Continuous keyframe action -> :class:`DiscreteAction`.
 
     ``position`` (3,) metres (the tool point), ``quaternion_xyzw`` (4,), ``gripper_open`` truthy or a
@@ -203,7 +210,7 @@ def discretize(position, quaternion_xyzw, gripper_open, ignore_collisions,
     b = np.asarray(space.bounds, np.float64)
     if not clip and not (np.all(pos >= b[:3]) and np.all(pos <= b[3:])):
         raise ValueError(f"position {pos.tolist()} is outside the bounds {space.bounds}")
-    t = point_to_voxel_index(pos, space.bounds, space.voxel_size)
+    t = point_to_voxel_index(pos, space.bounds, space.require_voxel_size())
     r = quaternion_to_rotation_bins(np.asarray(quaternion_xyzw, np.float64).reshape(4), space)
     return DiscreteAction(
         translation=tuple(int(v) for v in t),
@@ -213,9 +220,9 @@ def discretize(position, quaternion_xyzw, gripper_open, ignore_collisions,
     )
 
 
-def continuous(action: DiscreteAction, space: ActionSpace = ActionSpace()) -> tuple[np.ndarray, np.ndarray]:
+def continuous(action: DiscreteAction, space: ActionSpace) -> tuple[np.ndarray, np.ndarray]:
     """:class:`DiscreteAction` -> (position (3,) = voxel centre, quaternion xyzw (4,) of the bin
     centres, w >= 0). The flags are in ``action.gripper_open`` / ``action.ignore_collisions``."""
-    pos = voxel_center(np.asarray(action.translation), space.bounds, space.voxel_size)
+    pos = voxel_center(np.asarray(action.translation), space.bounds, space.require_voxel_size())
     quat = rotation_bins_to_quaternion(np.asarray(action.rotation), space)
     return pos, quat

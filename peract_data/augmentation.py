@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from peract_data.geometry import quat_multiply, quat_normalize
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.scene import SCENE_BOUNDS
 
 
 @dataclass(frozen=True)

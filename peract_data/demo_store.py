@@ -32,6 +32,7 @@ import numpy as np
 
 from .demos import CAMERA_NAMES, FRAME_ARRAYS, EpisodeRecord, Waypoint, camera_arrays
 from .errors import ArtifactError
+from .scene import LEGACY_ROBOT_VISUAL_MESHES
 from .storage import (
     SHARD_FRAMES, atomic_artifact, check_attributes, chunk_errors, create_array, make_manifest, open_group,
     read_manifest, verify_store, write_manifest,
@@ -620,6 +621,4 @@ def demos_summary(reader: DemoReader) -> dict:
 def robot_visual_meshes_of(demos_manifest: dict) -> str:
     """How the demos' cameras drew the robot (``SimConfig.robot_visual_meshes``): evaluation must
     render it the same way. Demos made before the field existed drew the detailed meshes."""
-    from peract_data.sim.world import LEGACY_ROBOT_VISUAL_MESHES
-
     return demos_manifest["config"].get("sim", {}).get("robot_visual_meshes", LEGACY_ROBOT_VISUAL_MESHES)

@@ -30,7 +30,7 @@ import numpy as np
 
 import rerun as rr
 
-from peract_data.sim.cameras import depth_to_points
+from peract_data.geometry import depth_to_points
 from peract_data.voxels import in_bounds, unflatten_index, voxel_center, voxel_sizes
 
 WORLD = "world"

@@ -3,7 +3,7 @@
 Grid and index convention
 -------------------------
 ``bounds = (x_min, y_min, z_min, x_max, y_max, z_max)`` in metres (world = robot base frame,
-``peract_data.sim.world.SCENE_BOUNDS``), cut into ``V`` equal cells per axis (1 cm at V = 100).
+``peract_data.scene.SCENE_BOUNDS``), cut into ``V`` equal cells per axis (1 cm at V = 100).
 A point ``p`` falls in voxel ``floor((p - min) / (max - min) * V)``, clipped to ``[0, V - 1]``
 (so a point exactly on the upper face belongs to the last voxel). Points outside the closed box
 ``min <= p <= max`` (and NaN/inf points) are dropped. The grid is channels-first,
@@ -49,8 +49,6 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from peract_data.sim.world import SCENE_BOUNDS
-
 NUM_CHANNELS = 10
 CH_XYZ = slice(0, 3)
 CH_RGB = slice(3, 6)
@@ -73,20 +71,20 @@ def _bounds_np(bounds: Bounds) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def voxel_sizes(bounds: Bounds = SCENE_BOUNDS, voxel_size: int = 100) -> np.ndarray:
+def voxel_sizes(bounds: Bounds, voxel_size: int) -> np.ndarray:
     """Edge length of one voxel along x, y, z in metres."""
     lo, hi = _bounds_np(bounds)
     return (hi - lo) / voxel_size
 
 
-def in_bounds(points, bounds: Bounds = SCENE_BOUNDS) -> np.ndarray:
+def in_bounds(points, bounds: Bounds) -> np.ndarray:
     """True where a (..., 3) point lies in the closed box ``min <= p <= max``."""
     lo, hi = _bounds_np(bounds)
     p = np.asarray(points, np.float64)
     return np.all((p >= lo) & (p <= hi), axis=-1)
 
 
-def point_to_voxel_index(points, bounds: Bounds = SCENE_BOUNDS, voxel_size: int = 100) -> np.ndarray:
+def point_to_voxel_index(points, bounds: Bounds, voxel_size: int) -> np.ndarray:
     """(..., 3) metric points -> (..., 3) int64 voxel indices, ``floor((p-min)/(max-min)*V)`` clipped
     to ``[0, V-1]`` (points outside the box map to the nearest face voxel; test with in_bounds)."""
     lo, hi = _bounds_np(bounds)
@@ -95,7 +93,7 @@ def point_to_voxel_index(points, bounds: Bounds = SCENE_BOUNDS, voxel_size: int 
     return np.clip(idx, 0, voxel_size - 1).astype(np.int64)
 
 
-def point_to_voxel_coordinate(points, bounds: Bounds = SCENE_BOUNDS, voxel_size: int = 100) -> np.ndarray:
+def point_to_voxel_coordinate(points, bounds: Bounds, voxel_size: int) -> np.ndarray:
     """(..., 3) metric points -> (..., 3) float64 continuous voxel coordinates, voxel ``i``'s centre
     at ``i`` (so ``voxel_center`` inverts it), kept within half a voxel of
     :func:`point_to_voxel_index` (a point outside the box comes back on its face voxel's far side)."""
@@ -105,7 +103,7 @@ def point_to_voxel_coordinate(points, bounds: Bounds = SCENE_BOUNDS, voxel_size:
     return np.clip(c, idx - 0.5, idx + 0.5)
 
 
-def voxel_center(index, bounds: Bounds = SCENE_BOUNDS, voxel_size: int = 100) -> np.ndarray:
+def voxel_center(index, bounds: Bounds, voxel_size: int) -> np.ndarray:
     """(..., 3) voxel indices -> (..., 3) metric centres ``min + (index + 0.5) * (max-min)/V``."""
     lo, hi = _bounds_np(bounds)
     return lo + (np.asarray(index, np.float64) + 0.5) * (hi - lo) / voxel_size
@@ -129,7 +127,7 @@ def points_from_cameras(depth: torch.Tensor, K: torch.Tensor, T: torch.Tensor) -
     """Batched back-projection: depth (B, N_cam, H, W) metres, K (B, N_cam, 3, 3) intrinsics,
     T (B, N_cam, 4, 4) camera-to-world extrinsics (OpenCV axes) -> (B, N_cam*H*W, 3) world points.
 
-    Same convention and point order as ``peract_data.sim.cameras.depth_to_points`` applied to each
+    Same convention and point order as ``peract_data.geometry.depth_to_points`` applied to each
     camera in turn (camera-major, then row-major pixels): ``x = (u - cx) z / fx``,
     ``y = (v - cy) z / fy`` with u the column and v the row. Skew in K is ignored, as there.
     The result has depth's dtype and device. Pixels that saw nothing (depth = far) become far-away
@@ -268,8 +266,8 @@ def _voxel_means(pts: torch.Tensor, feats: torch.Tensor, bounds: Bounds, V: int)
     return occupied.to(torch.int64), mean
 
 
-def voxelize_points(points: torch.Tensor, features: torch.Tensor | None, bounds: Bounds = SCENE_BOUNDS,
-                    voxel_size: int = 100, out: torch.Tensor | None = None) -> torch.Tensor:
+def voxelize_points(points: torch.Tensor, features: torch.Tensor | None, bounds: Bounds,
+                    voxel_size: int, out: torch.Tensor | None = None) -> torch.Tensor:
     """Points (B, P, 3) metres and features (B, P, C) -> (B, 3 + C + 1 + 3, V, V, V) float grid.
 
     ``features`` of dtype uint8 are RGB in [0, 255] and are normalised to [-1, 1]; floating
@@ -417,7 +415,7 @@ class VoxelGridBuffer:
     before voxelizing the next frame.
     """
 
-    def __init__(self, batch_size: int, voxel_size: int = 100, bounds: Bounds = SCENE_BOUNDS,
+    def __init__(self, batch_size: int, voxel_size: int, bounds: Bounds,
                  device=None, dtype=torch.float32, channels_last: bool = True, use_kernel: bool = True):
         self.batch_size, self.voxel_size, self.bounds = int(batch_size), int(voxel_size), bounds
         B, V = self.batch_size, self.voxel_size
@@ -484,7 +482,7 @@ class VoxelGridBuffer:
         return self._write(torch.from_numpy(ids).to(dev), torch.from_numpy(vals).to(dev))
 
 
-def voxelize_cameras(rgb, depth, K, T, bounds: Bounds = SCENE_BOUNDS, voxel_size: int = 100) -> torch.Tensor:
+def voxelize_cameras(rgb, depth, K, T, bounds: Bounds, voxel_size: int) -> torch.Tensor:
     """Convenience: rgb (B, N_cam, H, W, 3) uint8, depth (B, N_cam, H, W), K, T -> (B, 10, V, V, V)."""
     depth = torch.as_tensor(depth)
     pts = points_from_cameras(depth, K, T)
@@ -497,8 +495,8 @@ def voxelize_cameras(rgb, depth, K, T, bounds: Bounds = SCENE_BOUNDS, voxel_size
 # NumPy reference (test oracle and benchmark baseline)
 # ----------------------------------------------------------------------------------------------
 
-def voxelize_points_numpy(points: np.ndarray, features: np.ndarray | None, bounds: Bounds = SCENE_BOUNDS,
-                          voxel_size: int = 100) -> np.ndarray:
+def voxelize_points_numpy(points: np.ndarray, features: np.ndarray | None, bounds: Bounds,
+                          voxel_size: int) -> np.ndarray:
     """Straightforward NumPy version of :func:`voxelize_points` (``np.add.at``), same conventions.
 
     points (P, 3) or (B, P, 3); features (…, C) (uint8 -> normalised, as there). Returns float32
@@ -547,7 +545,7 @@ def voxelize_points_numpy(points: np.ndarray, features: np.ndarray | None, bound
 # Sparse storage
 # ----------------------------------------------------------------------------------------------
 
-def xyz_quantization_error(bounds: Bounds = SCENE_BOUNDS, voxel_size: int = 100) -> float:
+def xyz_quantization_error(bounds: Bounds, voxel_size: int) -> float:
     """Largest per-axis error in metres of the stored mean xyz (half a 1/255 step of a voxel)."""
     return float(voxel_sizes(bounds, voxel_size).max() / 510.0)
 
@@ -577,7 +575,7 @@ class SparseVoxels:
         return int(self.indices.nbytes + self.xyz.nbytes + self.rgb.nbytes)
 
 
-def to_sparse(dense, bounds: Bounds = SCENE_BOUNDS) -> SparseVoxels:
+def to_sparse(dense, bounds: Bounds) -> SparseVoxels:
     """(10, V, V, V) grid (torch or numpy) -> :class:`SparseVoxels` of its occupied voxels."""
     g = dense.detach().cpu().numpy() if isinstance(dense, torch.Tensor) else np.asarray(dense)
     if g.ndim != 4 or g.shape[0] != NUM_CHANNELS or not (g.shape[1] == g.shape[2] == g.shape[3]):
@@ -607,13 +605,13 @@ def _sparse_values(s: SparseVoxels, voxel_size: int, lo: np.ndarray, size: np.nd
     return np.concatenate([xyz, rgb, np.ones((len(idx), 1))], axis=1).astype(np.float32)
 
 
-def to_dense(sparse: SparseVoxels, voxel_size: int = 100, bounds: Bounds = SCENE_BOUNDS,
+def to_dense(sparse: SparseVoxels, voxel_size: int, bounds: Bounds,
              device=None) -> torch.Tensor:
     """:class:`SparseVoxels` -> (10, V, V, V) float32 torch grid."""
     return densify_batch([sparse], voxel_size, bounds, device=device)[0]
 
 
-def densify_batch(items: Sequence[SparseVoxels], voxel_size: int = 100, bounds: Bounds = SCENE_BOUNDS,
+def densify_batch(items: Sequence[SparseVoxels], voxel_size: int, bounds: Bounds,
                   device=None) -> torch.Tensor:
     """List of :class:`SparseVoxels` -> (B, 10, V, V, V) float32: one flat ``index_copy_`` (an
     index_put) writes all occupied channels of the whole batch, plus one broadcast copy of the
@@ -638,7 +636,7 @@ def densify_batch(items: Sequence[SparseVoxels], voxel_size: int = 100, bounds: 
     return out.view(B, NUM_CHANNELS, V, V, V)
 
 
-def sparse_from_points(points, rgb, bounds: Bounds = SCENE_BOUNDS, voxel_size: int = 100) -> SparseVoxels:
+def sparse_from_points(points, rgb, bounds: Bounds, voxel_size: int) -> SparseVoxels:
     """Voxelize one frame's (P, 3) points with (P, 3) uint8 RGB straight to :class:`SparseVoxels`
     without building the dense grid; equals ``to_sparse(voxelize_points(...)[0])``."""
     pts = torch.as_tensor(points)

@@ -180,7 +180,7 @@ def run_episode(policy, task: str, episode: int, seed: int, config: EvalConfig,
     its data contract); deterministic given the checkpoint, the seed and (balanced variations) the
     episode index."""
     from peract_data.sim.cameras import CameraRig
-    from peract_data.sim.recorder import seeded_episode
+    from peract_data.episodes import seeded_episode
     from peract_data.sim.world import HAND_LINK, sim_config_of
 
     start = time.perf_counter()
@@ -244,7 +244,7 @@ def encode_goals(jobs: list[dict], encoder_name: str) -> None:
     """Adds each job's goal and its language features (tokens, mask), encoded once here for all
     jobs, so that worker processes need not load the encoder."""
     from peract_data.language import encode_unique, get_encoder
-    from peract_data.sim.recorder import make_task, variation_for_seed
+    from peract_data.episodes import make_task, variation_for_seed
 
     if not jobs:
         return

@@ -20,7 +20,7 @@ import numpy as np
 
 from peract_data.errors import ArtifactError, option_int
 from peract_data.frames import FORMAT, IMAGE_ARRAYS, IMAGE_SHARD, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, STORE
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.scene import SCENE_BOUNDS
 from peract_data.storage import (atomic_artifact, check_output, code_version, create_array, make_manifest, open_group,
                                  verify_store, write_manifest)
 

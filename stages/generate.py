@@ -54,6 +54,9 @@ __all__ = [
 ]
 
 DEFAULT_RECORDER = "peract_data.sim.recorder:record_demo"
+"""The default recorder as demos manifests name it (and their content ids hash it), from before it
+moved to ``peract_data.episodes``: :data:`MOVED_RECORDERS` says where it is loaded from."""
+MOVED_RECORDERS = {DEFAULT_RECORDER: "peract_data.episodes:record_demo"}
 PARTIAL_SUFFIX = ".partial"
 PARTIAL_STATE = "partial.json"
 EPISODE_BLOCK = 64  # frames copied per block while concatenating
@@ -221,7 +224,7 @@ def tasks_from_spec(spec: str | Sequence[str], recorder: "Recorder | str | None"
 # ---------------------------------------------------------------------------------------------
 
 def _load_recorder(ref: str) -> Recorder:
-    mod_name, _, attr = ref.partition(":")
+    mod_name, _, attr = MOVED_RECORDERS.get(ref, ref).partition(":")
     if not mod_name or not attr:
         raise ArtifactError(f"recorder {ref!r} must be written module:function")
     try:
@@ -395,7 +398,7 @@ def generate_demos(config: GenerateConfig, out: str | os.PathLike, *, overwrite:
     """Record demonstrations into a demos artifact at ``out``; returns its manifest.
 
     ``recorder``: a callable ``(task, seed, image_size) -> EpisodeRecord`` or a ``"module:function"``
-    string; default ``peract_data.sim.recorder:record_demo`` (imported lazily). With
+    string; default ``peract_data.episodes:record_demo`` (imported lazily). With
     ``workers > 1`` it must be importable by name. Validation happens before anything is written.
     """
     config = config.validated()

@@ -40,7 +40,7 @@ from peract_data.rlbench import (
     opencv_camera,
 )
 from peract_data.seeds import check_split
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.scene import SCENE_BOUNDS
 from peract_data.storage import atomic_artifact, make_manifest, verify_store, write_manifest
 
 __all__ = ["RLBenchImportConfig", "import_rlbench", "format_import_summary", "RLBENCH_SCENE_BOUNDS"]

@@ -217,7 +217,7 @@ def _log_episode(rec, viz, reader: DemoReader, episode: int, meta: dict, kf, con
     import rerun as rr  # noqa: PLC0415
 
     from peract_data.sim.cameras import DEFAULT_CAMERAS  # noqa: PLC0415
-    from peract_data.sim.world import SCENE_BOUNDS  # noqa: PLC0415
+    from peract_data.scene import SCENE_BOUNDS  # noqa: PLC0415
 
     far = {s.name: s.far for s in DEFAULT_CAMERAS}
     cams = reader.cameras

@@ -6,7 +6,7 @@ For every sample of a keyframes artifact (``stages.keyframe``) this stage
 
 * reads the input frame's cameras (every camera of the demos store: rgb, depth, K, T), back-projects
   them into one world-frame point cloud and voxelizes it over ``SCENE_BOUNDS``
-  (``peract_data.sim.world``) straight into sparse voxels (``peract_data.voxels.sparse_from_points``:
+  (``peract_data.scene``) straight into sparse voxels (``peract_data.voxels.sparse_from_points``:
   flat index + quantised point-mean offset + RGB, 10 bytes per occupied voxel);
 * computes the proprioception of the input frame;
 * takes the target action from the **target** keyframe of the same episode: its ``gripper_pose``
@@ -37,7 +37,7 @@ import numpy as np
 from peract_data.augmentation import AugmentConfig
 from peract_data.errors import ArtifactError
 from peract_data.parallel import imap_spawn
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.scene import SCENE_BOUNDS
 from peract_data.storage import (
     atomic_artifact, check_output, code_version, create_array, disk_bytes, make_manifest, open_group, verify_store,
     write_manifest,

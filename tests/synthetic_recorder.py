@@ -1,4 +1,4 @@
-"""A synthetic demo recorder for tests: same contract as ``peract_data.sim.recorder.record_demo``
+"""A synthetic demo recorder for tests: same contract as ``peract_data.episodes.record_demo``
 (``record_demo(task, seed, image_size) -> EpisodeRecord``), deterministic from the seed, no physics.
 
 * ``synth_reach``, ``synth_push``: episodes of 3-9 frames; some seeds fail in the two documented

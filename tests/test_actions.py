@@ -7,9 +7,9 @@ from peract_data.actions import (
     quaternion_to_rotation_bins, rotation_bins_to_quaternion,
 )
 from peract_data.geometry import quat_angle_between, quat_from_axis_angle, quat_multiply, quat_to_matrix, top_down_quat
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.scene import SCENE_BOUNDS
 
-SPACE = ActionSpace()
+SPACE = ActionSpace(voxel_size=100)
 HALF_BIN = 2.5
 # Geodesic bound: sqrt(3)*2.5 = 4.33 deg away from gimbal lock; near pitch +-90 deg roll and yaw
 # errors add: sqrt(2.5^2 + (2*2.5)^2) = 5.59 deg (see peract_data/actions.py).
@@ -34,6 +34,10 @@ def test_space_defaults():
     assert SPACE.bounds == SCENE_BOUNDS and SPACE.voxel_size == 100 and SPACE.rotation_bins == 72
     assert SPACE.rotation_resolution == 5.0
     np.testing.assert_allclose(SPACE.voxel_metres, [0.01, 0.01, 0.01])
+    rotations_only = ActionSpace()                  # no grid: the data's or the model's must be given
+    assert rotations_only.voxel_size is None and rotations_only.rotation_resolution == 5.0
+    with pytest.raises(ValueError, match="no translation grid"):
+        discretize([0.4, 0.0, 0.2], [0, 0, 0, 1], 1, 0, rotations_only)
 
 
 def test_euler_convention_is_extrinsic_xyz():
@@ -91,12 +95,12 @@ def test_round_trip_translation_and_flags():
         assert np.all(np.abs(p2 - pos) <= 0.005 + 1e-12)          # half a voxel per coordinate
         assert abs(np.linalg.norm(q2) - 1) < 1e-12 and q2[3] >= 0
         assert DiscreteAction.from_array(a.as_array()) == a
-    a = discretize(hi, [0, 0, 0, 1], 1.0, 0.0)
+    a = discretize(hi, [0, 0, 0, 1], 1.0, 0.0, SPACE)
     assert a.translation == (99, 99, 99) and a.gripper_open == 1 and a.ignore_collisions == 0
-    assert discretize(lo, [0, 0, 0, 1], 0.0, True).ignore_collisions == 1
-    assert discretize(hi + 1.0, [0, 0, 0, 1], 0, 0).translation == (99, 99, 99)    # clipped
+    assert discretize(lo, [0, 0, 0, 1], 0.0, True, SPACE).ignore_collisions == 1
+    assert discretize(hi + 1.0, [0, 0, 0, 1], 0, 0, SPACE).translation == (99, 99, 99)    # clipped
     with pytest.raises(ValueError):
-        discretize(hi + 0.01, [0, 0, 0, 1], 0, 0, clip=False)
+        discretize(hi + 0.01, [0, 0, 0, 1], 0, 0, SPACE, clip=False)
 
 
 def test_rotation_error_random_rotations():
@@ -137,8 +141,8 @@ def test_top_down_grasps():
     """The common case: straight-down gripper with yaw; pitch 0, roll 180 -> bins (0, 36, yaw bin)."""
     for yaw_deg in range(-180, 180, 7):
         q = top_down_quat(np.radians(yaw_deg))
-        a = discretize([0.4, 0.0, 0.2], q, 1, 0)
-        _, q2 = continuous(a)
+        a = discretize([0.4, 0.0, 0.2], q, 1, 0, SPACE)
+        _, q2 = continuous(a, SPACE)
         assert quat_angle_between(q, q2) <= np.radians(GEODESIC_BOUND)
         R = quat_to_matrix(q2)
         assert R[2, 2] < -0.99                                        # still pointing down

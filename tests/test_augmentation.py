@@ -5,7 +5,7 @@ import torch
 
 from peract_data.augmentation import AugmentConfig, augment_sample, yaw_quaternion
 from peract_data.geometry import quat_angle_between, quat_from_axis_angle, quat_multiply, quat_to_matrix, top_down_quat
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.scene import SCENE_BOUNDS
 
 LO, HI = np.array(SCENE_BOUNDS[:3]), np.array(SCENE_BOUNDS[3:])
 MARKERS = np.array([[0, 0, 0], [0.05, 0, 0], [0, 0.05, 0], [0, 0, 0.05]])   # target frame triad

@@ -4,7 +4,8 @@ import pybullet as p
 import pytest
 
 from peract_data.demos import CAMERA_NAMES
-from peract_data.sim.cameras import CameraRig, depth_to_points
+from peract_data.geometry import depth_to_points
+from peract_data.sim.cameras import CameraRig
 from peract_data.sim.world import HAND_LINK, SimConfig, World
 
 BOX_HALF = (0.06, 0.06, 0.04)

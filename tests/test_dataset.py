@@ -13,7 +13,7 @@ from peract_data.actions import ActionSpace, discretize
 from peract_data.augmentation import AugmentConfig
 from peract_data.dataset import TaskUniformSampler, VoxelShards, loss_targets
 from peract_data.errors import ArtifactError
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.scene import SCENE_BOUNDS
 from peract_data.voxels import CH_OCC, voxel_center
 from stages.voxelize import VoxelizeConfig, voxelize_demos
 

@@ -74,7 +74,7 @@ class OraclePolicy:
 
 
 def test_loop_succeeds_with_a_policy_that_acts_right():
-    from peract_data.sim.recorder import make_task, variation_for_seed
+    from peract_data.episodes import make_task, variation_for_seed
     from peract_data.sim.world import World
 
     seed = 1_000_007

@@ -1,6 +1,6 @@
 """The generate stage with the synthetic recorder (tests/synthetic_recorder.py): seeds, retries,
 workers, shards, resume, content ids. The real simulator is exercised by the last test (skipped
-when peract_data.sim.recorder cannot be imported)."""
+when peract_data.episodes cannot be imported)."""
 from __future__ import annotations
 
 import importlib.util
@@ -240,7 +240,7 @@ def test_balanced_variations_need_variation_counts(tmp_path, monkeypatch):
 def test_real_recorder_generate_with_workers(tmp_path):
     """generate with the real PyBullet recorder and 2 spawn workers: every stored episode is the
     one a direct record_demo call of its seed makes, bit for bit, and passed its success check."""
-    from peract_data.sim.recorder import record_demo
+    from peract_data.episodes import record_demo
 
     tasks = ("slide_block_to_color_target", "push_buttons")
     m = generate_demos(GenerateConfig(tasks=tasks, episodes=1, split="train", image_size=SIZE, workers=2),
@@ -259,7 +259,7 @@ def test_real_recorder_generate_with_workers(tmp_path):
 
 def test_real_recorder_takes_a_variation():
     """An explicit variation replaces the seed's and only it: same scene draw, the other goal."""
-    from peract_data.sim.recorder import record_demo, variation_for_seed
+    from peract_data.episodes import record_demo, variation_for_seed
     from peract_data.tasks import TASKS
 
     task = "slide_block_to_color_target"

@@ -174,7 +174,7 @@ def test_import_matches_the_recorded_demos(rlbench, small_demos):
         np.testing.assert_allclose(y[f"{c}_extrinsics"], x[f"{c}_extrinsics"], atol=1e-12)
     # The same content id from the same files; the offset maps RLBench's bounds onto peract's.
     assert import_rlbench(root, root.parent / "again")["content_id"] == manifest["content_id"]
-    from peract_data.sim.world import SCENE_BOUNDS
+    from peract_data.scene import SCENE_BOUNDS
     np.testing.assert_allclose(np.asarray(RLBENCH_SCENE_BOUNDS) + np.r_[OFFSET, OFFSET], SCENE_BOUNDS, atol=1e-9)
 
 

@@ -23,7 +23,8 @@ import pybullet as p
 import pytest
 
 from peract_data.keyframes import discover_keyframes
-from peract_data.sim.recorder import FrameRecorder, record_demo, seeded_episode, variation_for_seed
+from peract_data.episodes import record_demo, seeded_episode, variation_for_seed
+from peract_data.sim.recorder import FrameRecorder
 from peract_data.sim.world import SCENE_BOUNDS, SimConfig, World
 from peract_data.tasks import TASKS
 

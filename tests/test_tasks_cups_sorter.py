@@ -9,7 +9,7 @@ import pytest
 
 from peract_data.geometry import quat_from_axis_angle, quat_to_matrix
 from peract_data.keyframes import discover_keyframes
-from peract_data.sim.recorder import record_demo
+from peract_data.episodes import record_demo
 from peract_data.sim.world import World
 from peract_data.tasks import TASKS
 from peract_data.tasks.assets import cups

@@ -11,7 +11,7 @@ import pytest
 
 from peract_data.sim.kinematics import PandaKinematics
 from peract_data.sim.planning import cartesian_path
-from peract_data.sim.recorder import record_demo
+from peract_data.episodes import record_demo
 from peract_data.sim.world import HOME_JOINTS, SCENE_BOUNDS, World
 from peract_data.tasks import TASKS
 from peract_data.tasks.assets import drawer as D

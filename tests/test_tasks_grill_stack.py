@@ -7,7 +7,7 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from peract_data.sim.recorder import record_demo, variation_for_seed
+from peract_data.episodes import record_demo, variation_for_seed
 from peract_data.sim.world import World
 from peract_data.tasks import TASKS
 from peract_data.tasks.assets import grill

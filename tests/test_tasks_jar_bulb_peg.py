@@ -9,7 +9,7 @@ import pybullet as p
 import pytest
 
 from peract_data.geometry import quat_from_axis_angle, quat_multiply
-from peract_data.sim.recorder import seeded_episode
+from peract_data.episodes import seeded_episode
 from peract_data.sim.world import SimConfig, World
 from peract_data.tasks import TASKS
 from peract_data.tasks.assets import jar, lamp, spokes

@@ -8,7 +8,7 @@ import pybullet as p
 import pytest
 
 from peract_data.geometry import quat_from_axis_angle, quat_multiply
-from peract_data.sim.recorder import record_demo
+from peract_data.episodes import record_demo
 from peract_data.sim.world import World
 from peract_data.tasks import TASKS, _motion
 from peract_data.tasks.assets import cupboard as cb

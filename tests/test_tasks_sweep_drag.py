@@ -7,7 +7,7 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from peract_data.sim.recorder import seeded_episode
+from peract_data.episodes import seeded_episode
 from peract_data.sim.world import SimConfig, World
 from peract_data.tasks import TASKS
 from peract_data.tasks.assets import dustpan as dp

@@ -11,7 +11,7 @@ rr = pytest.importorskip("rerun")
 from peract_cli.main import cli  # noqa: E402
 from peract_data import visualize as viz  # noqa: E402
 from peract_data.demo_store import DemoReader  # noqa: E402
-from peract_data.sim.cameras import depth_to_points  # noqa: E402
+from peract_data.geometry import depth_to_points  # noqa: E402
 from peract_data.voxels import flat_index, voxel_center, voxel_sizes  # noqa: E402
 from peract_data.keyframes import open_keyframes
 from stages.keyframe import extract_keyframes  # noqa: E402

@@ -13,7 +13,7 @@ from peract_cli.main import cli
 from peract_data.actions import ActionSpace, discretize
 from peract_data.demo_store import DemoReader, write_demos
 from peract_data.errors import ArtifactError
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.scene import SCENE_BOUNDS
 from peract_data.storage import open_group, read_manifest
 from peract_data.keyframes import open_keyframes
 from stages.keyframe import extract_keyframes

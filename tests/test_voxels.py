@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from peract_data.sim.cameras import depth_to_points
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.geometry import depth_to_points
+from peract_data.scene import SCENE_BOUNDS
 from peract_data.voxels import (
     CH_INDEX, CH_OCC, CH_RGB, CH_XYZ, NUM_CHANNELS, RGB_QUANTIZATION_ERROR, SparseVoxels, densify_batch,
     VoxelGridBuffer, in_bounds, point_to_voxel_coordinate, point_to_voxel_index, points_from_cameras, sparse_from_points, to_dense, to_sparse,
@@ -57,7 +57,7 @@ def test_index_conventions():
     p = rng.uniform(lo, hi, (1000, 3))
     c = voxel_center(point_to_voxel_index(p, SCENE_BOUNDS, 100), SCENE_BOUNDS, 100)
     assert np.abs(c - p).max() <= 0.005 + 1e-12
-    assert in_bounds(p).all() and not in_bounds(hi + 1e-6)
+    assert in_bounds(p, SCENE_BOUNDS).all() and not in_bounds(hi + 1e-6, SCENE_BOUNDS)
     # continuous coordinates: voxel_center inverts them, and they stay in the voxel of the index
     coord = point_to_voxel_coordinate(p, SCENE_BOUNDS, 100)
     idx = point_to_voxel_index(p, SCENE_BOUNDS, 100)

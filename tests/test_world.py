@@ -68,7 +68,7 @@ def test_motion_error_names_unreachable_target():
 
 _REPLAY = """
 import hashlib, sys
-from peract_data.sim.recorder import record_demo
+from peract_data.episodes import record_demo
 ep = record_demo("slide_block_to_color_target", 5, image_size=32)
 h = hashlib.sha256()
 for k in sorted(ep.frames):

@@ -29,7 +29,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def _record(task: str, seed: int, image_size: int, meshes: str):
-    from peract_data.sim.recorder import record_demo
+    from peract_data.episodes import record_demo
     from peract_data.sim.world import SimConfig
 
     return record_demo(task, seed, image_size, sim_config=SimConfig(image_size=image_size, robot_visual_meshes=meshes))

@@ -15,7 +15,7 @@ import numpy as np
 
 from peract_data.errors import DemoFailure
 from peract_data.keyframes import discover_keyframes
-from peract_data.sim.recorder import record_demo
+from peract_data.episodes import record_demo
 from peract_data.tasks import TASKS
 
 

@@ -13,7 +13,7 @@ import argparse
 from peract_data.actions import ActionSpace, continuous, discretize
 from peract_data.errors import DemoFailure, MotionError
 from peract_data.keyframes import discover_keyframes
-from peract_data.sim.recorder import record_demo, seeded_episode
+from peract_data.episodes import record_demo, seeded_episode
 from peract_data.sim.world import SimConfig
 from peract_data.tasks import TASKS
 

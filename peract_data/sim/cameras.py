@@ -73,22 +73,6 @@ def linearize_depth(buffer: np.ndarray, near: float, far: float) -> np.ndarray:
     return (far * near / (far - (far - near) * buffer)).astype(np.float32)
 
 
-def depth_to_points(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
-    """Back-project a (H, W) metric depth image to (H*W, 3) world-frame points (row-major order).
-
-    ``K`` and ``T_world_cam`` are the stored intrinsics and camera-to-world extrinsics (OpenCV frame).
-    Works on numpy arrays; a leading batch dimension is not supported (see peract_data voxels for the
-    batched torch version).
-    """
-    h, w = depth.shape
-    v, u = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
-    z = depth.astype(np.float64)
-    x = (u - K[0, 2]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
-    cam = np.stack([x, y, z], axis=-1).reshape(-1, 3)
-    return cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
-
-
 @dataclass
 class CameraImage:
     rgb: np.ndarray          # (H, W, 3) uint8

@@ -15,14 +15,8 @@ import numpy as np
 import pybullet as p
 import pybullet_data
 
+from peract_data.scene import LEGACY_ROBOT_VISUAL_MESHES, ROBOT_VISUAL_MESHES, SCENE_BOUNDS  # noqa: F401 - SCENE_BOUNDS: the sim's importers
 from peract_data.sim.urdf import low_poly_panda_urdf, panda_urdf_path
-
-# The 1 m^3 workspace box in the world (= robot base) frame: x, y, z min then x, y, z max, metres.
-# It covers the table top in front of the robot from 15 cm below its surface (so that the ±12.5 cm
-# z augmentation keeps the table in the grid; RLBench's bounds also leave ~15 cm), up to 85 cm
-# above it. The voxel grid of later stages covers exactly this box (100^3 voxels of 1 cm at the
-# paper's resolution).
-SCENE_BOUNDS = (-0.05, -0.5, -0.15, 0.95, 0.5, 0.85)
 
 ARM_JOINTS = tuple(range(7))
 FINGER_JOINTS = (9, 10)
@@ -30,9 +24,6 @@ HAND_LINK = 8
 TOOL_LINK = 11  # panda_grasptarget: the point between the fingertips' pads
 ARM_FORCES = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 FINGER_OPEN = 0.04
-ROBOT_VISUAL_MESHES = ("collision", "visual")
-# What demos, voxels and checkpoints made before ``SimConfig.robot_visual_meshes`` existed were drawn with.
-LEGACY_ROBOT_VISUAL_MESHES = "visual"
 # A ready pose with the gripper pointing down above the table.
 HOME_JOINTS = (0.0, -0.35, 0.0, -2.3, 0.0, 1.95, 0.785)
 
