@@ -10,8 +10,9 @@ import sys
 
 import click
 
-from peract_cli.options import config_options, given_options
+from peract_cli.options import apply_options, config_options, given_options
 from peract_data.errors import ArtifactError
+from peract_data.keyframes import KeyframeConfig
 from stages.evaluate import EvalConfig
 from stages.frames import FramesConfig
 from stages.generate import GenerateConfig
@@ -54,7 +55,6 @@ def _load(recipe: str):
 def generate(recipe, out, overwrite, resume, recorder, progress, **options) -> None:
     """Record oracle demonstrations into a demos artifact (tasks 'all' = the whole suite)."""
     from stages.generate import format_summary, generate_demos, tasks_from_spec  # noqa: PLC0415
-    from stages.recipes import with_options  # noqa: PLC0415
 
     try:
         given = given_options(GenerateConfig, options)
@@ -66,7 +66,7 @@ def generate(recipe, out, overwrite, resume, recorder, progress, **options) -> N
             load_task_modules(modules)
         if "tasks" in given:
             given["tasks"] = tasks_from_spec(",".join(given["tasks"]), recorder)
-        config = with_options(base, given)
+        config = apply_options(base, given)
         manifest = generate_demos(config, out, overwrite=overwrite, resume=resume, recorder=recorder, progress=progress)
     except ArtifactError as e:
         raise _fail(e) from None
@@ -119,23 +119,19 @@ def _given(**values) -> dict:
                                               "[default: peract/demos]")
 @click.option("--fps", type=int, default=None, help="Frames per second. [default: the demos' recording rate]")
 @click.option("--cameras", default=None, help="Comma-separated cameras to export. [default: all]")
-@click.option("--velocity-threshold", type=float, default=None,
-              help="is_keyframe: joint speed (rad/s) under which the arm counts as stopped. [default: 0.1]")
-@click.option("--refractory-frames", type=int, default=None,
-              help="is_keyframe: frames after a keyframe in which no stop is detected. [default: 4]")
+@config_options(KeyframeConfig, from_recipe=False)
 @click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Output dataset folder.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing --out (only once the new one is complete).")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
-def export_command(demos, fmt, repo_id, fps, cameras, velocity_threshold, refractory_frames, out, overwrite,
-                   progress) -> None:
+def export_command(demos, fmt, repo_id, fps, cameras, out, overwrite, progress, **options) -> None:
     """Export a demos artifact for another toolkit: --format lerobot writes a LeRobot dataset with
     per-frame is_keyframe, state/action columns, the goals as tasks and per-camera images."""
     from stages.export import ExportConfig, export_demos, format_export_summary  # noqa: PLC0415
 
     try:
         cams = tuple(c.strip() for c in cameras.split(",") if c.strip()) if cameras else None
-        config = ExportConfig(**_given(format=fmt, repo_id=repo_id, fps=fps, cameras=cams,
-                                       velocity_threshold=velocity_threshold, refractory_frames=refractory_frames))
+        config = ExportConfig(**_given(format=fmt, repo_id=repo_id, fps=fps, cameras=cams),
+                              keyframes=KeyframeConfig(**given_options(KeyframeConfig, options)))
         manifest = export_demos(demos, out, config, overwrite=overwrite, progress=progress)
     except ArtifactError as e:
         raise _fail(e) from None
@@ -207,10 +203,9 @@ def keyframe(demos, recipe, out, overwrite, **options) -> None:
     """Extract keyframes and training samples from a demos artifact."""
     from peract_data.keyframes import format_keyframe_summary  # noqa: PLC0415
     from stages.keyframe import extract_keyframes  # noqa: PLC0415
-    from stages.recipes import with_options  # noqa: PLC0415
 
     try:
-        config = with_options(_load(recipe).keyframe, given_options(KeyframeStageConfig, options))
+        config = apply_options(_load(recipe).keyframe, given_options(KeyframeStageConfig, options))
         manifest = extract_keyframes(demos, out, config, overwrite=overwrite)
     except ArtifactError as e:
         raise _fail(e) from None
@@ -235,7 +230,6 @@ def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **
     """Train PerAct on a voxels artifact, or a baseline (--method) on a frames artifact (DDP: torchrun)."""
     from click.core import ParameterSource  # noqa: PLC0415
 
-    from stages.recipes import with_options  # noqa: PLC0415
     from stages.train import run_shards, run_train_config, train  # noqa: PLC0415
 
     try:
@@ -252,7 +246,7 @@ def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **
             shards = run_shards(out)
             if shards is None:
                 raise ArtifactError(f"{out} does not say which data it was trained on; pass SHARDS")
-        row = train(shards, out, with_options(base, given), resume=resume, overwrite=overwrite, new_data=new_data,
+        row = train(shards, out, apply_options(base, given), resume=resume, overwrite=overwrite, new_data=new_data,
                     progress=progress)
     except ArtifactError as e:
         raise _fail(e) from None
@@ -283,7 +277,6 @@ def eval_command(run_dir, checkpoint, recipe, out, overwrite, record, record_top
     import dataclasses  # noqa: PLC0415
 
     from stages.evaluate import evaluate_test_split, results_table, run_dir_of, validate_run  # noqa: PLC0415
-    from stages.recipes import with_options  # noqa: PLC0415
 
     try:
         if (run_dir is None) == (checkpoint is None):
@@ -297,7 +290,7 @@ def eval_command(run_dir, checkpoint, recipe, out, overwrite, record, record_top
             raise ArtifactError("--overwrite works with --checkpoint CKPT; --run re-evaluates only what changed")
         r = _load(recipe)
         given = given_options(EvalConfig, options)
-        config = with_options(r.eval, given)
+        config = apply_options(r.eval, given)
         if "episodes" not in given:
             config = dataclasses.replace(config, episodes=r.val_episodes if config.split == "val" else r.test_episodes)
         if record is not None and "workers" not in given:
@@ -367,11 +360,10 @@ def pipeline(recipe, out, method, progress) -> None:
 def voxelize(demos, keyframes, recipe, out, overwrite, progress, **options) -> None:
     """Voxelize the keyframe samples of DEMOS (KEYFRAMES from `peract keyframe`) into training
     shards; the grid follows the recipe's model unless --voxel-size / --patch-size say otherwise."""
-    from stages.recipes import with_options  # noqa: PLC0415
     from stages.voxelize import format_voxelize_summary, voxelize_demos  # noqa: PLC0415
 
     try:
-        config = with_options(_load(recipe).voxelize, given_options(VoxelizeConfig, options))
+        config = apply_options(_load(recipe).voxelize, given_options(VoxelizeConfig, options))
         manifest = voxelize_demos(demos, keyframes, out, config, overwrite=overwrite, progress=progress)
     except ArtifactError as e:
         raise _fail(e) from None
@@ -389,10 +381,9 @@ def frames(demos, keyframes, recipe, out, overwrite, **options) -> None:
     """Store the keyframe samples of DEMOS with their input frames' camera images: the training data
     of the baselines (train --method image_bc_cnn|image_bc_vit|c2farm_bc)."""
     from stages.frames import extract_frames, format_frames_summary  # noqa: PLC0415
-    from stages.recipes import with_options  # noqa: PLC0415
 
     try:
-        config = with_options(_load(recipe).frames, given_options(FramesConfig, options))
+        config = apply_options(_load(recipe).frames, given_options(FramesConfig, options))
         manifest = extract_frames(demos, keyframes, out, config, overwrite=overwrite)
     except ArtifactError as e:
         raise _fail(e) from None

@@ -51,6 +51,7 @@ class AugmentConfig:
     yaw_degrees: float = 45.0
     """Uniform +- yaw about world z, degrees, drawn on a grid of ``yaw_step_degrees``."""
     yaw_step_degrees: float = 5.0
+    """Grid of the yaw draws, degrees (the rotation bins' 5 degrees)."""
     max_tries: int = 100
     """Draws before giving up and returning the sample unaugmented."""
     rotation_center: str = "scene"

@@ -13,11 +13,17 @@ counts are non-integers partly because of it).
 """
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from peract_data.demo_store import DemoReader
+from peract_data.errors import ArtifactError, option_int
+from peract_data.storage import (check_attributes, check_no_overlap, chunk_errors, open_group, read_manifest,
+                                 verify_store)
 
 KIND = "keyframes"
 """Manifest kind of a keyframes artifact (``stages.keyframe``)."""
@@ -27,10 +33,19 @@ STORE = "keyframes.zarr"
 
 @dataclass(frozen=True)
 class KeyframeConfig:
+    """The keyframe heuristic's thresholds, one declaration for ``peract keyframe`` and ``peract export``."""
+
     velocity_threshold: float = 0.1
-    """rad/s; RLBench's ``stopping_delta``."""
+    """Joint speed (rad/s) under which the arm counts as stopped (RLBench's ``stopping_delta``)."""
     refractory_frames: int = 4
     """Frames after a keyframe in which no stop is detected (RLBench's ``stopped_buffer``)."""
+
+    def validated(self) -> "KeyframeConfig":
+        """A normalised copy; ArtifactError (one line, naming the option) for a bad value."""
+        v = self.velocity_threshold
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise ArtifactError(f"--velocity-threshold must be a finite number > 0, got {v}")
+        return KeyframeConfig(float(v), option_int(self.refractory_frames, "--refractory-frames", 0))
 
 
 def discover_keyframes(joint_velocities: np.ndarray, gripper_open: np.ndarray,
@@ -67,9 +82,6 @@ class KeyframeSet:
 
     def __init__(self, path: str | os.PathLike, *, verify: bool = True):
         self.path = Path(path)
-        from peract_data.errors import ArtifactError
-        from peract_data.storage import check_attributes, chunk_errors, open_group, read_manifest, verify_store
-
         self.manifest = read_manifest(path, kind=KIND)
         self.content_id: str = self.manifest["content_id"]
         self.demos_content_id: str = self.manifest["inputs"].get("demos", "")
@@ -121,10 +133,6 @@ def open_samples(demos: str | os.PathLike, keyframes: str | os.PathLike, out: st
     """The inputs of a stage that turns keyframe samples into training samples (voxelize, frames):
     ``(demos manifest, keyframes manifest, DemoReader, KeyframeSet)``, after checking that ``out``
     overlaps neither, that the demos hold episodes and the keyframes come from them and list samples."""
-    from peract_data.demo_store import DemoReader
-    from peract_data.errors import ArtifactError
-    from peract_data.storage import check_no_overlap, read_manifest
-
     demos_manifest = read_manifest(demos, kind="demos")
     kf_manifest = read_manifest(keyframes, kind=KIND)
     check_no_overlap(out, {"demos": demos, "keyframes": keyframes})

@@ -32,7 +32,7 @@ import re
 import secrets
 import shutil
 import sys
-from dataclasses import asdict, is_dataclass
+from dataclasses import asdict, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
@@ -120,6 +120,20 @@ def content_id(config: Mapping[str, Any], code_version: str, inputs: Mapping[str
 def identity_of(config: Mapping[str, Any]) -> dict:
     """What an artifact's content id hashes: its config minus :data:`NON_IDENTITY_FIELDS`."""
     return {k: v for k, v in config.items() if k not in NON_IDENTITY_FIELDS}
+
+
+def flat_config(config) -> dict:
+    """``asdict(config)`` with a nested config's fields in its place, in field order: how a stage
+    records a config whose nested part its options and manifests name flat (``peract keyframe``'s
+    heuristic), so that nesting it changed no content id."""
+    out: dict[str, Any] = {}
+    for f in fields(config):
+        value = getattr(config, f.name)
+        items = asdict(value) if is_dataclass(value) else {f.name: value}
+        if set(items) & set(out):
+            raise ValueError(f"{type(config).__name__}: {sorted(set(items) & set(out))} named twice when flattened")
+        out.update(items)
+    return out
 
 
 def canonical_sha256(obj: Any) -> str:

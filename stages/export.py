@@ -28,7 +28,7 @@ import os
 import secrets
 import shutil
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +37,8 @@ import numpy as np
 from peract_data.demo_store import DemoReader
 from peract_data.errors import ArtifactError, option_int
 from peract_data.keyframes import KeyframeConfig, discover_keyframes
-from peract_data.storage import check_output, commit_folder, make_dirs, make_manifest, read_manifest, write_manifest
+from peract_data.storage import (check_output, commit_folder, flat_config, make_dirs, make_manifest, read_manifest,
+                                 write_manifest)
 
 __all__ = ["ExportConfig", "export_demos", "lerobot_features", "format_export_summary", "FORMATS"]
 
@@ -61,10 +62,8 @@ class ExportConfig:
     """Frames per second; unset = the demos' recording rate (10 for generated demos)."""
     cameras: tuple[str, ...] = ()
     """Cameras exported as ``observation.images.<camera>``; empty = every camera of the demos."""
-    velocity_threshold: float = 0.1
-    """is_keyframe: joint speed (rad/s) under which the arm counts as stopped, as in ``peract keyframe``."""
-    refractory_frames: int = 4
-    """is_keyframe: frames after a keyframe in which no stop is detected, as in ``peract keyframe``."""
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    """The heuristic marking ``is_keyframe``, as in ``peract keyframe`` (the manifest records its fields flat)."""
     image_writer_threads: int = 2
     """Threads writing the camera images while an episode is added (LeRobot's image writer)."""
 
@@ -79,11 +78,8 @@ class ExportConfig:
         unknown = [c for c in chosen if c not in cameras]
         if unknown:
             raise ArtifactError(f"unknown camera(s) {', '.join(unknown)}; the demos have {', '.join(cameras)}")
-        if self.velocity_threshold <= 0:
-            raise ArtifactError(f"--velocity-threshold must be > 0, got {self.velocity_threshold}")
         return ExportConfig(format=self.format, repo_id=self.repo_id.strip(), fps=fps, cameras=chosen,
-                            velocity_threshold=float(self.velocity_threshold),
-                            refractory_frames=option_int(self.refractory_frames, "--refractory-frames", 0),
+                            keyframes=self.keyframes.validated(),
                             image_writer_threads=option_int(self.image_writer_threads, "--image-writer-threads", 0))
 
 
@@ -155,7 +151,6 @@ def export_demos(demos: str | os.PathLike, out: str | os.PathLike, config: Expor
     make_dirs(out_path.parent, for_out=out_path)
     tmp = out_path.with_name(f"{out_path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
     fps = config.fps or demos_fps(demos_manifest)
-    heuristic = KeyframeConfig(config.velocity_threshold, config.refractory_frames)
     if not progress:
         _quiet_datasets()
     episodes = []
@@ -168,7 +163,7 @@ def export_demos(demos: str | os.PathLike, out: str | os.PathLike, config: Expor
         for e in tqdm(range(reader.num_episodes), desc="export", unit="episode", disable=not progress):
             m = reader.episode_meta(e)
             low = reader.episode_frames(e, names=list(_LOW_DIM))
-            kf = discover_keyframes(low["joint_velocities"], low["gripper_open"], heuristic)
+            kf = discover_keyframes(low["joint_velocities"], low["gripper_open"], config.keyframes)
             cols = episode_columns(low, kf)
             images = reader.episode_frames(e, names=[f"{c}_rgb" for c in config.cameras])
             for t in range(m["num_frames"]):
@@ -186,7 +181,7 @@ def export_demos(demos: str | os.PathLike, out: str | os.PathLike, config: Expor
         ds.finalize()
         _stop_image_writer(ds)
         shutil.rmtree(tmp / "images", ignore_errors=True)  # LeRobot's scratch PNGs, now in the parquet files
-        resolved = {**asdict(config), "cameras": list(config.cameras), "fps": fps, "lerobot_format": LEROBOT_FORMAT,
+        resolved = {**flat_config(config), "cameras": list(config.cameras), "fps": fps, "lerobot_format": LEROBOT_FORMAT,
                     "image_size": reader.image_size}
         summary = {"episodes": len(episodes), "frames": int(sum(d["frames"] for d in episodes)),
                    "keyframes": int(sum(d["keyframes"] for d in episodes)), "tasks": len(set(reader.goals)),

@@ -11,16 +11,17 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
 from peract_data.demo_store import DemoReader
 from peract_data.errors import ArtifactError
 from peract_data.keyframes import KeyframeConfig, discover_keyframes
-from peract_data.storage import (atomic_artifact, check_no_overlap, create_array, make_manifest, open_group,
-                                 read_manifest, write_manifest)
+from peract_data.storage import (atomic_artifact, check_no_overlap, create_array, flat_config, make_manifest,
+                                 open_group, read_manifest, write_manifest)
 
 from peract_data.keyframes import KIND, SCHEMA_VERSION, STORE
 KIND_KEYFRAME, KIND_AUGMENTED = 0, 1
@@ -37,10 +38,9 @@ PAPER_AVG_KEYFRAMES = {
 
 @dataclass(frozen=True)
 class KeyframeStageConfig:
-    velocity_threshold: float = 0.1
-    """Joint speed (rad/s) under which the arm counts as stopped (RLBench's ``stopping_delta``)."""
-    refractory_frames: int = 4
-    """Frames after a keyframe in which no stop is detected."""
+    heuristic: KeyframeConfig = field(default_factory=KeyframeConfig)
+    """The keyframe heuristic's thresholds (``peract_data.keyframes.KeyframeConfig``); a recipe nests
+    them, ``"keyframe": {"heuristic": {"velocity_threshold": 0.2}}``, options and manifests flatten them."""
     every_n: int = 10
     """Demo augmentation: every n-th frame is also paired with the next keyframe; 0 turns it off."""
     augment_min_gap: int = 0
@@ -51,14 +51,20 @@ class KeyframeStageConfig:
     match_tolerance: float = 0.01
     """Metres: a keyframe matches its oracle waypoint when the tool positions are this close (1 voxel)."""
 
+    def __post_init__(self):
+        if isinstance(self.heuristic, Mapping):  # a recipe's nested section
+            known = sorted(f.name for f in fields(KeyframeConfig))
+            unknown = sorted(set(self.heuristic) - set(known))
+            if unknown:
+                raise ArtifactError(f"the keyframe heuristic has unknown fields {unknown}; known: {known}")
+            object.__setattr__(self, "heuristic", KeyframeConfig(**self.heuristic))
+
     def validated(self) -> "KeyframeStageConfig":
-        if not math.isfinite(self.velocity_threshold) or self.velocity_threshold <= 0:
-            raise ArtifactError(f"--velocity-threshold must be a finite number > 0, got {self.velocity_threshold}")
         if not math.isfinite(self.match_tolerance) or self.match_tolerance < 0:
             raise ArtifactError(f"--match-tolerance must be a finite number >= 0, got {self.match_tolerance}")
-        if self.refractory_frames < 0 or self.every_n < 0 or self.augment_min_gap < 0:
-            raise ArtifactError("refractory frames, every-n and augment-min-gap must be >= 0")
-        return self
+        if self.every_n < 0 or self.augment_min_gap < 0:
+            raise ArtifactError("every-n and augment-min-gap must be >= 0")
+        return replace(self, heuristic=self.heuristic.validated())
 
 
 def episode_samples(keyframes: np.ndarray, num_frames: int, every_n: int,
@@ -98,7 +104,6 @@ def extract_keyframes(demos: str | os.PathLike, out: str | os.PathLike,
     reader = DemoReader(demos)
     if reader.num_episodes == 0:
         raise ArtifactError(f"{demos} holds no episodes; generate some demos first")
-    heuristic = KeyframeConfig(config.velocity_threshold, config.refractory_frames)
     low = reader.low_dim(["joint_velocities", "gripper_open", "gripper_pose"])
     ends = np.asarray(reader.meta["episode_ends"])
     starts = np.concatenate([[0], ends[:-1]])
@@ -106,7 +111,7 @@ def extract_keyframes(demos: str | os.PathLike, out: str | os.PathLike,
     per_task: dict[str, dict] = {}
     for e in range(reader.num_episodes):
         sl = slice(int(starts[e]), int(ends[e]))
-        kf = np.asarray(discover_keyframes(low["joint_velocities"][sl], low["gripper_open"][sl], heuristic), np.int64)
+        kf = np.asarray(discover_keyframes(low["joint_velocities"][sl], low["gripper_open"][sl], config.heuristic), np.int64)
         ok, err = waypoints_match(kf, low["gripper_pose"][sl, :3], reader.waypoint_array(e), config.match_tolerance)
         kf_frames.extend(kf.tolist())
         kf_ends.append(len(kf_frames))
@@ -141,7 +146,7 @@ def extract_keyframes(demos: str | os.PathLike, out: str | os.PathLike,
             a = create_array(g, name, shape=arr.shape, dtype=arr.dtype, chunks=(max(1, min(len(arr), 65536)),))
             if len(arr):
                 a[:] = arr
-        manifest = make_manifest(KIND, asdict(config), schema_version=SCHEMA_VERSION,
+        manifest = make_manifest(KIND, flat_config(config), schema_version=SCHEMA_VERSION,
                                  inputs={"demos": demos_manifest["content_id"]}, summary=summary,
                                  store=Path(tmp) / STORE)
         write_manifest(tmp, manifest)

@@ -65,6 +65,7 @@ def test_export_loads_in_lerobot_dataset(exported, small_demos, small_keyframes)
                 img = x[f"observation.images.{c}"].numpy()             # (3, S, S) in [0, 1]
                 np.testing.assert_allclose(img, low[f"{c}_rgb"][t].transpose(2, 0, 1) / 255.0, atol=1e-6)
     assert manifest["summary"]["keyframes"] == n_keyframes
+    assert (manifest["config"]["velocity_threshold"], manifest["config"]["refractory_frames"]) == (0.1, 4)  # flat
 
 
 def test_export_cli_refuses_existing_out_and_bad_camera(exported, small_demos, tmp_path):
@@ -74,3 +75,7 @@ def test_export_cli_refuses_existing_out_and_bad_camera(exported, small_demos, t
     r = CliRunner().invoke(cli, ["export", str(small_demos), "--cameras", "front,overhead", "--out",
                                  str(tmp_path / "x"), "--no-progress"])
     assert r.exit_code != 0 and "unknown camera(s) overhead" in r.output and not (tmp_path / "x").exists()
+    r = CliRunner().invoke(cli, ["export", str(small_demos), "--velocity-threshold", "0", "--out", str(tmp_path / "y"),
+                                 "--no-progress"])
+    assert r.exit_code != 0 and "--velocity-threshold must be" in r.output and not (tmp_path / "y").exists()
+    assert "[default: 0.1]" in CliRunner().invoke(cli, ["export", "--help"]).output

@@ -1,4 +1,6 @@
 """The keyframe stage on real demos: agreement with the oracle, sample pairs, bad input."""
+import json
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -7,7 +9,7 @@ from peract_cli.main import cli
 from peract_data.demo_store import DemoReader
 from peract_data.errors import ArtifactError
 from peract_data.storage import read_manifest
-from peract_data.keyframes import open_keyframes
+from peract_data.keyframes import KeyframeConfig, open_keyframes
 from stages.keyframe import KIND_AUGMENTED, KIND_KEYFRAME, KeyframeStageConfig, episode_samples, extract_keyframes
 
 
@@ -67,9 +69,24 @@ def test_manifest_records_thresholds_and_input(small_demos, keyframes):
     assert t["match_rate"] == 1.0 and t["paper_avg_keyframes"] == 4.7
 
 
+def test_heuristic_options_and_recipe_section_reach_the_nested_config(small_demos, tmp_path):
+    """--velocity-threshold / --refractory-frames set the nested heuristic over the recipe's nested
+    section, field by field; the manifest records the thresholds flat, as before the nesting."""
+    recipe = tmp_path / "recipe.json"
+    recipe.write_text(json.dumps({"keyframe": {"heuristic": {"refractory_frames": 6}, "every_n": 0}}))
+    r = CliRunner().invoke(cli, ["keyframe", str(small_demos), "--recipe", str(recipe), "--velocity-threshold", "0.2",
+                                 "--out", str(tmp_path / "kf")])
+    assert r.exit_code == 0, r.output
+    assert read_manifest(tmp_path / "kf")["config"] == {"velocity_threshold": 0.2, "refractory_frames": 6, "every_n": 0,
+                                                        "augment_min_gap": 0, "match_tolerance": 0.01}
+    recipe.write_text(json.dumps({"keyframe": {"heuristic": {"stopping_delta": 0.2}}}))
+    r = CliRunner().invoke(cli, ["keyframe", str(small_demos), "--recipe", str(recipe), "--out", str(tmp_path / "x")])
+    assert r.exit_code != 0 and "unknown fields ['stopping_delta']" in r.output and len(r.output.strip().splitlines()) == 1
+
+
 def test_a_stricter_threshold_breaks_agreement(small_demos, tmp_path):
     # With an impossible stop threshold only gripper changes and the last frame remain.
-    m = extract_keyframes(small_demos, tmp_path / "kf", KeyframeStageConfig(velocity_threshold=1e-9))
+    m = extract_keyframes(small_demos, tmp_path / "kf", KeyframeStageConfig(heuristic=KeyframeConfig(velocity_threshold=1e-9)))
     assert m["summary"]["tasks"]["slide_block_to_color_target"]["match_rate"] < 1.0
 
 
@@ -78,7 +95,7 @@ def test_bad_input_writes_nothing(small_demos, keyframes, tmp_path):
         extract_keyframes(keyframes, tmp_path / "x")
     assert not (tmp_path / "x").exists()
     with pytest.raises(ArtifactError):
-        extract_keyframes(small_demos, tmp_path / "y", KeyframeStageConfig(velocity_threshold=-1))
+        extract_keyframes(small_demos, tmp_path / "y", KeyframeStageConfig(heuristic=KeyframeConfig(velocity_threshold=-1)))
     assert not (tmp_path / "y").exists()
     r = CliRunner().invoke(cli, ["keyframe", str(small_demos), "--out", str(keyframes)])
     assert r.exit_code != 0 and "already exists" in r.output and len(r.output.strip().splitlines()) == 1

@@ -58,21 +58,17 @@ def test_recipe_errors_are_one_line(tmp_path):
 
 def test_stage_options_are_generated_from_the_config_fields():
     """One declaration per setting: each stage command has an option per config field, with its doc."""
-    import dataclasses
-
-    from peract_cli.options import field_docs
+    from peract_cli.options import field_docs, option_fields
     from stages.recipes import SECTIONS
 
     commands = {"generate": "generate", "keyframe": "keyframe", "voxelize": "voxelize", "frames": "frames",
                 "train": "train", "eval": "eval"}
     for section, cls in SECTIONS.items():
         params = {p.name: p for p in cli.commands[commands[section]].params}
-        for f in dataclasses.fields(cls):
-            if dataclasses.is_dataclass(f.type) or f.name == "augment":
-                continue
+        for owner, f, _ in option_fields(cls):                              # a nested config's fields too
             assert f.name in params, (section, f.name)
             assert params[f.name].default is None, (section, f.name)       # unset: the recipe decides
-            doc = field_docs(cls).get(f.name, "")
+            doc = field_docs(owner).get(f.name, "")
             assert doc and doc.replace("``", "").split(". ")[0].rstrip(".") in params[f.name].help, (section, f.name)
     r = CliRunner().invoke(cli, ["generate", "--out", "/nonexistent/x", "--shard", "x/y"])
     assert r.exit_code != 0 and r.output.strip().splitlines()[-1].startswith("Error: --shard 'x/y' is invalid")
