@@ -78,4 +78,5 @@ def test_export_cli_refuses_existing_out_and_bad_camera(exported, small_demos, t
     r = CliRunner().invoke(cli, ["export", str(small_demos), "--velocity-threshold", "0", "--out", str(tmp_path / "y"),
                                  "--no-progress"])
     assert r.exit_code != 0 and "--velocity-threshold must be" in r.output and not (tmp_path / "y").exists()
-    assert "[default: 0.1]" in CliRunner().invoke(cli, ["export", "--help"]).output
+    helps = {p.name: p.help for p in cli.commands["export"].params}
+    assert helps["velocity_threshold"].endswith("[default: 0.1]") and helps["refractory_frames"].endswith("[default: 4]")
