@@ -52,6 +52,10 @@ labels made under another convention (``euler-xyz-floor``: the floored bins of p
 before this change) are refused instead of silently decoded 2.5 deg off."""
 
 
+ROTATION_BINS = 72
+"""Bins per Euler axis of the data (72 -> 5 degrees): what the stages discretise with and record."""
+
+
 LEGACY_ROTATION_CONVENTION = "euler-xyz-floor"
 """What a voxels store or checkpoint without a ``rotation_convention`` field was made with."""
 
@@ -72,7 +76,7 @@ class ActionSpace:
     bounds: tuple[float, float, float, float, float, float] = SCENE_BOUNDS
     voxel_size: int | None = None
     """Voxels per axis of the translation grid: the data's or the model's (None: rotations only)."""
-    rotation_bins: int = 72
+    rotation_bins: int = ROTATION_BINS
 
     def __post_init__(self):
         if (self.voxel_size is not None and self.voxel_size < 1) or self.rotation_bins < 1:

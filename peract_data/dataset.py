@@ -43,8 +43,12 @@ from typing import Any, Iterator, Mapping, Sequence
 import numpy as np
 import torch
 
+from .actions import ROTATION_BINS, ActionSpace, discretize
+from .augmentation import augment_sample
 from .errors import ArtifactError
 from .storage import check_attributes, chunk_errors, create_array, open_group, read_manifest, verify_store
+from .voxels import (SparseVoxels, _bounds_np, densify_batch, point_to_voxel_coordinate, unflatten_index,
+                     voxelize_points)
 
 __all__ = ["VoxelShards", "TaskUniformSampler", "loss_targets", "RaggedArrayWriter", "SAMPLE_COLUMNS"]
 
@@ -276,8 +280,6 @@ class VoxelShards:
 
     def sparse(self, indices: Sequence[int] | np.ndarray) -> list:
         """:class:`~peract_data.voxels.SparseVoxels` of the given samples (any order, repeats ok)."""
-        from .voxels import SparseVoxels
-
         idx = self._check(indices)
         if not len(idx):
             return []
@@ -316,7 +318,6 @@ class VoxelShards:
         ``augment``: an :class:`~peract_data.augmentation.AugmentConfig` to apply a random SE(3)
         augmentation per sample (needs ``rng``, a ``np.random.Generator``; deterministic for a given
         generator state)."""
-        from .voxels import densify_batch, point_to_voxel_coordinate
 
         idx = self._check(indices)
         sparse = self.sparse(idx)
@@ -352,14 +353,11 @@ class VoxelShards:
     def _augment(self, sparse, pose, translation, rotation, augment, rng):
         """Move each sample's stored points (voxel means) and target by one random SE(3) draw, then
         voxelize the whole batch at once (``voxelize_points``, NaN padding is dropped)."""
-        from .actions import ActionSpace, discretize
-        from .augmentation import augment_sample
-        from .voxels import _bounds_np, densify_batch, unflatten_index, voxelize_points
-
         V = self.voxel_size
         lo, hi = _bounds_np(self.bounds)
         size = (hi - lo) / V
-        space = ActionSpace(bounds=self.bounds, voxel_size=V, rotation_bins=int(self.attrs.get("rotation_bins", 72)))
+        space = ActionSpace(bounds=self.bounds, voxel_size=V,
+                            rotation_bins=int(self.attrs.get("rotation_bins", ROTATION_BINS)))
         pose, translation, rotation = pose.copy(), translation.copy(), rotation.copy()
         B = len(sparse)
         P = max([len(s) for s in sparse] + [1])

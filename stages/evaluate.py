@@ -32,6 +32,7 @@ from typing import Any, Iterator, Protocol, Sequence
 import numpy as np
 
 from peract_data.errors import ArtifactError, MotionError, option_int
+from peract_data.observation import EPISODE_LENGTH
 from peract_data.parallel import SpawnPool, imap_spawn
 from peract_data.ray_backend import check_backend
 from peract_data.seeds import SPLIT_SEED_RANGES, VARIATION_MODES, balanced_variation, check_split
@@ -153,7 +154,7 @@ class Recording(Protocol):
 
 def episode_length_of(config: EvalConfig, contract: dict) -> int:
     """Actions per episode: the config's, else the checkpoint's data contract's."""
-    return int(config.episode_length or contract.get("episode_length", 25))
+    return int(config.episode_length or contract.get("episode_length", EPISODE_LENGTH))
 
 
 def load_policy(checkpoint: str | os.PathLike, no_language: bool = False, device: str = "cpu"):

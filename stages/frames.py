@@ -18,15 +18,21 @@ from pathlib import Path
 
 import numpy as np
 
+from peract_data.actions import ROTATION_BINS, ROTATION_CONVENTION, ActionSpace, quaternion_to_rotation_bins
+from peract_data.dataset import RaggedArrayWriter
+from peract_data.demo_store import robot_visual_meshes_of
 from peract_data.errors import ArtifactError, option_int
 from peract_data.frames import FORMAT, IMAGE_ARRAYS, IMAGE_SHARD, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, STORE
+from peract_data.geometry import quat_normalize
+from peract_data.keyframes import open_samples
+from peract_data.language import encode_unique, stage_encoder
+from peract_data.observation import EPISODE_LENGTH, PROPRIO_FIELDS, proprio_vector
 from peract_data.scene import SCENE_BOUNDS
 from peract_data.storage import (atomic_artifact, check_output, code_version, create_array, make_manifest, open_group,
                                  verify_store, write_manifest)
 
 __all__ = ["FramesConfig", "extract_frames", "format_frames_summary"]
 
-ROTATION_BINS = 72
 
 
 @dataclass(frozen=True)
@@ -37,7 +43,7 @@ class FramesConfig:
     """Cameras whose images are kept (empty = every camera of the demos; Image-BC reads one, C2F-ARM-BC all)."""
     language_encoder: str = "minilm"
     """Language encoder for the goals, as voxelize's (minilm, hash, hash:DIM, clip:PATH)."""
-    episode_length: int = 25
+    episode_length: int = EPISODE_LENGTH
     """Action budget used to normalise the proprio time, as voxelize's."""
 
     def validated(self) -> "FramesConfig":
@@ -50,10 +56,6 @@ class FramesConfig:
 
 def _episode_samples(reader, kf, e: int, rows: np.ndarray, episode_length: int) -> dict:
     """Sample columns (less frame_row and the per-episode ids) of episode ``e``'s keyframe samples."""
-    from peract_data.actions import ActionSpace, quaternion_to_rotation_bins
-    from peract_data.geometry import quat_normalize
-    from peract_data.observation import proprio_vector
-
     low = reader.episode_frames(e, names=["gripper_open", "finger_positions", "gripper_pose", "ignore_collisions"])
     frames, targets = kf.samples["frame"][rows], kf.samples["target"][rows]
     n_frames = len(low["gripper_open"])
@@ -84,14 +86,6 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
                    config: FramesConfig = FramesConfig(), *, overwrite: bool = False) -> dict:
     """Write the frames artifact of every sample of ``keyframes`` (extracted from ``demos``) to
     ``out``; returns its manifest. Every check happens before anything is written."""
-    from peract_data.actions import ROTATION_CONVENTION
-    from peract_data.dataset import RaggedArrayWriter
-    from peract_data.keyframes import open_samples
-    from peract_data.language import encode_unique
-    from peract_data.observation import PROPRIO_FIELDS
-    from peract_data.demo_store import robot_visual_meshes_of
-    from peract_data.language import stage_encoder
-
     config = config.validated()
     demos_manifest, kf_manifest, reader, kf = open_samples(demos, keyframes, out)
     cameras = config.cameras or tuple(reader.cameras)

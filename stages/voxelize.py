@@ -1,6 +1,6 @@
 """The ``voxelize`` stage: turn (input frame -> target keyframe) samples into training shards.
 
-    voxelize_demos("runs/demos", "runs/keyframes", "runs/voxels", VoxelizeConfig(voxel_size=100))
+    voxelize_demos("runs/demos", "runs/keyframes", "runs/voxels", VoxelizeConfig())  # the default model's grid
 
 For every sample of a keyframes artifact (``stages.keyframe``) this stage
 
@@ -34,24 +34,27 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from peract_data.augmentation import AugmentConfig
-from peract_data.errors import ArtifactError
+from peract_data.actions import ROTATION_BINS, ROTATION_CONVENTION, ActionSpace, discretize
+from peract_data.augmentation import AugmentConfig, augment_sample
+from peract_data.dataset import (FORMAT, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, STORE, VOXEL_CHUNK, VOXEL_SHARD_CHUNKS,
+                                  RaggedArrayWriter)
+from peract_data.demo_store import DemoReader, robot_visual_meshes_of
+from peract_data.errors import ArtifactError, option_int
+from peract_data.keyframes import open_samples
+from peract_data.language import encode_unique
+from peract_data.language import stage_encoder as _encoder
+from peract_data.observation import EPISODE_LENGTH, PROPRIO_FIELDS, fused_point_cloud, proprio_vector
 from peract_data.parallel import imap_spawn
 from peract_data.scene import SCENE_BOUNDS
 from peract_data.storage import (
     atomic_artifact, check_output, code_version, create_array, disk_bytes, make_manifest, open_group, verify_store,
     write_manifest,
 )
-from peract_data.dataset import (FORMAT, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, STORE, VOXEL_CHUNK, VOXEL_SHARD_CHUNKS,
-                                  RaggedArrayWriter)
-from peract_data.errors import option_int
-from peract_data.demo_store import robot_visual_meshes_of
-from peract_data.language import stage_encoder as _encoder
-from peract_data.observation import PROPRIO_FIELDS, fused_point_cloud, proprio_vector
+from peract_data.voxels import sparse_from_points
+from peract_model.presets import DEFAULT_PRESET, MODEL_PRESETS
 
 __all__ = ["VoxelizeConfig", "voxelize_demos", "format_voxelize_summary"]
 
-ROTATION_BINS = 72
 MAX_AUGMENT_COPIES = 1000
 """Bound of ``augment_copies``: a worker holds all copies of an episode's samples in memory."""
 
@@ -60,11 +63,15 @@ MAX_AUGMENT_COPIES = 1000
 # Configuration
 # ---------------------------------------------------------------------------------------------
 
+DEFAULT_MODEL = MODEL_PRESETS[DEFAULT_PRESET]
+"""The model that ``TrainConfig()`` trains: its grid is voxelize's default, so the two stages agree."""
+
+
 @dataclass(frozen=True)
 class VoxelizeConfig:
-    voxel_size: int = 100
-    """V: voxels per axis over SCENE_BOUNDS (100 -> 1 cm, the paper's grid). Must be a multiple of
-    ``patch_size``."""
+    voxel_size: int = DEFAULT_MODEL.voxel_size
+    """V: voxels per axis over SCENE_BOUNDS (100 -> 1 cm, the paper's grid); a recipe's is its model
+    preset's, the default the default preset's. Must be a multiple of ``patch_size``."""
     augment_copies: int = 0
     """K: SE(3)-augmented copies stored per sample besides the original (0 = none; on-the-fly
     augmentation at training time is the alternative, see peract_data.dataset)."""
@@ -79,9 +86,9 @@ class VoxelizeConfig:
     """Translation / yaw ranges of the stored augmented copies (Appendix E defaults)."""
     seed: int = 0
     """Seed of the augmented copies: copy c of sample s draws from SeedSequence([seed, s, c])."""
-    patch_size: int = 5
+    patch_size: int = DEFAULT_MODEL.patch_size
     """The model's patch size; only checked (``voxel_size % patch_size == 0``)."""
-    episode_length: int = 25
+    episode_length: int = EPISODE_LENGTH
     """Action budget used to normalise the proprio time: ``(1 - t / (episode_length - 1)) * 2 - 1``."""
 
     def validated(self) -> "VoxelizeConfig":
@@ -134,8 +141,6 @@ _READERS: dict[str, Any] = {}
 
 
 def _reader(path: str, cid: str):
-    from peract_data.demo_store import DemoReader
-
     key = f"{path}\0{cid}"
     r = _READERS.get(key)
     if r is None:
@@ -151,10 +156,6 @@ def _frame_cloud(cams: Mapping[str, np.ndarray], j: int, cameras: Sequence[str])
 
 def _voxelize_episode(job: Mapping[str, Any]) -> dict:
     """Voxelize every sample (and its augmented copies) of one episode; returns numpy arrays."""
-    from peract_data.actions import ActionSpace, discretize
-    from peract_data.augmentation import augment_sample
-    from peract_data.voxels import sparse_from_points
-
     cfg = VoxelizeConfig.from_dict(job["config"])
     reader = _reader(job["demos"], job["demos_id"])
     e = int(job["episode"])
@@ -287,9 +288,6 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
                    progress: bool = False) -> dict:
     """Voxelize every sample of ``keyframes`` (extracted from ``demos``) into a voxels artifact at
     ``out``; returns its manifest. Every check happens before anything is written."""
-    from peract_data.actions import ROTATION_CONVENTION
-    from peract_data.keyframes import open_samples
-
     config = config.validated()
     demos_manifest, kf_manifest, reader, kf = open_samples(demos, keyframes, out)
     out_path = check_output(out, overwrite=overwrite)
@@ -297,7 +295,6 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     jobs = _jobs(demos_path, demos_manifest["content_id"], kf, reader, config)
     encoder = _encoder(config.language_encoder)
 
-    from peract_data.language import encode_unique
 
     goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals), encoder)
     V = config.voxel_size

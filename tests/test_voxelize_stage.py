@@ -17,7 +17,7 @@ from peract_data.scene import SCENE_BOUNDS
 from peract_data.storage import open_group, read_manifest
 from peract_data.keyframes import open_keyframes
 from stages.keyframe import extract_keyframes
-from peract_data.observation import proprio_time
+from peract_data.observation import EPISODE_LENGTH, proprio_time
 from stages.voxelize import VoxelizeConfig, voxelize_demos
 
 V = 20
@@ -119,7 +119,7 @@ def test_targets_come_from_the_target_keyframe(inputs, voxels):
         step = int(np.searchsorted(ks.keyframes(e), c["target_frame"][i]))
         assert c["keyframe_step"][i] == step
         np.testing.assert_allclose(c["proprio"][i], [low["gripper_open"][g_in], *low["finger_positions"][g_in],
-                                                     proprio_time(step)], atol=1e-6)
+                                                     proprio_time(step, EPISODE_LENGTH)], atol=1e-6)
     # slide_block: the first motion avoids collisions, the later slides ignore them
     assert differs > 0
     assert c["proprio"][0, 3] == pytest.approx(1.0)
@@ -213,7 +213,7 @@ def test_refuses_bad_voxel_size_and_empty_demos(inputs, tmp_path):
     demos, kf = inputs
     out = tmp_path / "voxels"
     with pytest.raises(ArtifactError, match="not a multiple of the model's patch size 5; use 20 or 25"):
-        voxelize_demos(demos, kf, out, VoxelizeConfig(voxel_size=22, language_encoder="hash"))
+        voxelize_demos(demos, kf, out, VoxelizeConfig(voxel_size=22, patch_size=5, language_encoder="hash"))
     with pytest.raises(ArtifactError, match="voxel-size"):
         voxelize_demos(demos, kf, out, VoxelizeConfig(voxel_size=0, language_encoder="hash"))
     empty = tmp_path / "empty"
@@ -251,8 +251,8 @@ def test_cli(inputs, voxels, tmp_path):
     _one_line_error(run("voxelize", demos, kf, "--out", out, "--voxel-size", "33", "--language-encoder", "hash"),
                     "not a multiple")
     assert siblings(out) == []
-    r = run("voxelize", demos, kf, "--out", out, "--voxel-size", V, "--patch-size", 5, "--language-encoder", "hash",
-            "--no-progress")
+    r = run("voxelize", demos, kf, "--out", out, "--voxel-size", V, "--patch-size", VoxelizeConfig().patch_size,
+            "--language-encoder", "hash", "--no-progress")
     assert r.exit_code == 0, r.output
     assert "wrote" in r.output and TASK in r.output
     assert read_manifest(out)["content_id"] == voxels[1]["content_id"]  # workers/CLI do not change the id
@@ -262,3 +262,12 @@ def test_cli(inputs, voxels, tmp_path):
     r = run("info", out, "--json", "--verify")
     assert r.exit_code == 0, r.output
     assert json.loads(r.output)["verified"].startswith("all chunks decoded")
+
+
+def test_default_grid_is_the_default_models():
+    """voxelize with its defaults makes the grid that ``TrainConfig()``'s model takes (a recipe sets its own)."""
+    from peract_model.presets import MODEL_PRESETS
+    from stages.train import TrainConfig
+
+    model = MODEL_PRESETS[TrainConfig().model]
+    assert (VoxelizeConfig().voxel_size, VoxelizeConfig().patch_size) == (model.voxel_size, model.patch_size)
