@@ -70,7 +70,7 @@ def option_fields(cls, path: tuple[str, ...] = ()) -> list[tuple[type, dataclass
     names = [f.name for _, f, _ in out]
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
-        raise TypeError(f"{cls.__name__}: the options {twice} would be declared twice (a nested config repeats a field name)")
+        raise TypeError(f"{cls.__name__}: options {twice} declared twice (a nested config repeats a field name)")
     return out
 
 

@@ -33,8 +33,9 @@ def variation_for_seed(task_cls, seed: int) -> tuple[int, np.random.Generator]:
 def record_demo(task: str, seed: int, image_size: int = 128, sim_config: SimConfig | None = None,
                 max_waypoints: int = 64, render: bool = True, variation: int | None = None) -> EpisodeRecord:
     """One oracle demo of ``task`` from ``seed``; ``variation`` None takes the seed's
-    (:func:`variation_for_seed`), an int overrides it (the scene still comes from the seed). Raises DemoFailure when a motion fails or the task's
-    success check does not pass (the caller retries with the next seed and counts it).
+    (:func:`variation_for_seed`), an int overrides it (the scene still comes from the seed).
+    Raises DemoFailure when a motion fails or the task's success check does not pass (the caller
+    retries with the next seed and counts it).
 
     ``render=False`` records the low-dimensional state only (no camera arrays): for measuring the
     oracle and the keyframe heuristic quickly."""

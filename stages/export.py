@@ -181,8 +181,8 @@ def export_demos(demos: str | os.PathLike, out: str | os.PathLike, config: Expor
         ds.finalize()
         _stop_image_writer(ds)
         shutil.rmtree(tmp / "images", ignore_errors=True)  # LeRobot's scratch PNGs, now in the parquet files
-        resolved = {**flat_config(config), "cameras": list(config.cameras), "fps": fps, "lerobot_format": LEROBOT_FORMAT,
-                    "image_size": reader.image_size}
+        resolved = {**flat_config(config), "cameras": list(config.cameras), "fps": fps,
+                    "lerobot_format": LEROBOT_FORMAT, "image_size": reader.image_size}
         summary = {"episodes": len(episodes), "frames": int(sum(d["frames"] for d in episodes)),
                    "keyframes": int(sum(d["keyframes"] for d in episodes)), "tasks": len(set(reader.goals)),
                    "fps": fps, "per_episode": episodes}

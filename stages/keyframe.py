@@ -111,7 +111,8 @@ def extract_keyframes(demos: str | os.PathLike, out: str | os.PathLike,
     per_task: dict[str, dict] = {}
     for e in range(reader.num_episodes):
         sl = slice(int(starts[e]), int(ends[e]))
-        kf = np.asarray(discover_keyframes(low["joint_velocities"][sl], low["gripper_open"][sl], config.heuristic), np.int64)
+        kf = np.asarray(discover_keyframes(low["joint_velocities"][sl], low["gripper_open"][sl], config.heuristic),
+                        np.int64)
         ok, err = waypoints_match(kf, low["gripper_pose"][sl, :3], reader.waypoint_array(e), config.match_tolerance)
         kf_frames.extend(kf.tolist())
         kf_ends.append(len(kf_frames))

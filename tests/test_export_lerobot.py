@@ -79,4 +79,5 @@ def test_export_cli_refuses_existing_out_and_bad_camera(exported, small_demos, t
                                  "--no-progress"])
     assert r.exit_code != 0 and "--velocity-threshold must be" in r.output and not (tmp_path / "y").exists()
     helps = {p.name: p.help for p in cli.commands["export"].params}
-    assert helps["velocity_threshold"].endswith("[default: 0.1]") and helps["refractory_frames"].endswith("[default: 4]")
+    assert helps["velocity_threshold"].endswith("[default: 0.1]")
+    assert helps["refractory_frames"].endswith("[default: 4]")

@@ -81,12 +81,14 @@ def test_heuristic_options_and_recipe_section_reach_the_nested_config(small_demo
                                                         "augment_min_gap": 0, "match_tolerance": 0.01}
     recipe.write_text(json.dumps({"keyframe": {"heuristic": {"stopping_delta": 0.2}}}))
     r = CliRunner().invoke(cli, ["keyframe", str(small_demos), "--recipe", str(recipe), "--out", str(tmp_path / "x")])
-    assert r.exit_code != 0 and "unknown fields ['stopping_delta']" in r.output and len(r.output.strip().splitlines()) == 1
+    assert r.exit_code != 0 and "unknown fields ['stopping_delta']" in r.output
+    assert len(r.output.strip().splitlines()) == 1
 
 
 def test_a_stricter_threshold_breaks_agreement(small_demos, tmp_path):
     # With an impossible stop threshold only gripper changes and the last frame remain.
-    m = extract_keyframes(small_demos, tmp_path / "kf", KeyframeStageConfig(heuristic=KeyframeConfig(velocity_threshold=1e-9)))
+    stricter = KeyframeStageConfig(heuristic=KeyframeConfig(velocity_threshold=1e-9))
+    m = extract_keyframes(small_demos, tmp_path / "kf", stricter)
     assert m["summary"]["tasks"]["slide_block_to_color_target"]["match_rate"] < 1.0
 
 
@@ -95,7 +97,7 @@ def test_bad_input_writes_nothing(small_demos, keyframes, tmp_path):
         extract_keyframes(keyframes, tmp_path / "x")
     assert not (tmp_path / "x").exists()
     with pytest.raises(ArtifactError):
-        extract_keyframes(small_demos, tmp_path / "y", KeyframeStageConfig(heuristic=KeyframeConfig(velocity_threshold=-1)))
+        extract_keyframes(small_demos, tmp_path / "y", KeyframeStageConfig(heuristic=KeyframeConfig(-1.0)))
     assert not (tmp_path / "y").exists()
     r = CliRunner().invoke(cli, ["keyframe", str(small_demos), "--out", str(keyframes)])
     assert r.exit_code != 0 and "already exists" in r.output and len(r.output.strip().splitlines()) == 1

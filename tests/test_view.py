@@ -251,8 +251,8 @@ def shards(small_demos, keyframes, tmp_path_factory):
     from stages.voxelize import VoxelizeConfig, voxelize_demos
 
     out = tmp_path_factory.mktemp("view_vox") / "vox"
-    voxelize_demos(small_demos, keyframes, out,
-                   VoxelizeConfig(voxel_size=50, patch_size=5, augment_copies=1, language_encoder="hash"), progress=False)
+    config = VoxelizeConfig(voxel_size=50, patch_size=5, augment_copies=1, language_encoder="hash")
+    voxelize_demos(small_demos, keyframes, out, config, progress=False)
     return out
 
 

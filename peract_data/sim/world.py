@@ -15,7 +15,8 @@ import numpy as np
 import pybullet as p
 import pybullet_data
 
-from peract_data.scene import LEGACY_ROBOT_VISUAL_MESHES, ROBOT_VISUAL_MESHES, SCENE_BOUNDS  # noqa: F401 - SCENE_BOUNDS: the sim's importers
+from peract_data.scene import LEGACY_ROBOT_VISUAL_MESHES, ROBOT_VISUAL_MESHES
+from peract_data.scene import SCENE_BOUNDS  # noqa: F401 - importers of the world that predate peract_data.scene
 from peract_data.sim.urdf import low_poly_panda_urdf, panda_urdf_path
 
 ARM_JOINTS = tuple(range(7))
