@@ -12,14 +12,16 @@ import click
 
 from peract_cli.options import apply_options, config_options, given_options
 from peract_data.errors import ArtifactError
-from peract_data.keyframes import KeyframeConfig
+from peract_data.keyframes import KeyframeConfig, format_keyframe_summary
 from stages.evaluate import EvalConfig
-from stages.frames import FramesConfig
-from stages.generate import GenerateConfig
-from stages.keyframe import KeyframeStageConfig
-from stages.recipes import DEFAULT_RECIPE
+from stages.export import ExportConfig, export_demos, format_export_summary
+from stages.frames import FramesConfig, extract_frames, format_frames_summary
+from stages.generate import GenerateConfig, format_summary, generate_demos, merge_demos, tasks_from_spec
+from stages.import_rlbench import RLBenchImportConfig, format_import_summary, import_rlbench
+from stages.keyframe import KeyframeStageConfig, extract_keyframes
+from stages.recipes import DEFAULT_RECIPE, load_recipe
 from stages.train import TrainConfig
-from stages.voxelize import VoxelizeConfig
+from stages.voxelize import VoxelizeConfig, format_voxelize_summary, voxelize_demos
 
 
 def _fail(e: Exception) -> "click.ClickException":
@@ -37,12 +39,6 @@ def _recipe_option(fn):
                         help="Recipe (stages/recipes/NAME.json or a path) whose settings the options override.")(fn)
 
 
-def _load(recipe: str):
-    from stages.recipes import load_recipe  # noqa: PLC0415
-
-    return load_recipe(recipe)
-
-
 @cli.command()
 @_recipe_option
 @config_options(GenerateConfig)
@@ -54,14 +50,13 @@ def _load(recipe: str):
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
 def generate(recipe, out, overwrite, resume, recorder, progress, **options) -> None:
     """Record oracle demonstrations into a demos artifact (tasks 'all' = the whole suite)."""
-    from stages.generate import format_summary, generate_demos, tasks_from_spec  # noqa: PLC0415
 
     try:
         given = given_options(GenerateConfig, options)
-        base = _load(recipe).generate
+        base = load_recipe(recipe).generate
         modules = given.get("task_module", base.task_module)
         if modules:  # the user's own tasks join the registry before --tasks is checked against it
-            from peract_data.tasks import load_task_modules  # noqa: PLC0415
+            from peract_data.tasks import load_task_modules  # noqa: PLC0415 - lazy: pulls in the simulator
 
             load_task_modules(modules)
         if "tasks" in given:
@@ -97,8 +92,6 @@ def info(path, as_json, verify) -> None:
 @click.option("--overwrite", is_flag=True, help="Replace an existing --out (only once the new one is complete).")
 def merge(paths, out, overwrite) -> None:
     """Merge the shard artifacts of one generate run (--shard 0/n .. n-1/n) into one."""
-    from stages.generate import format_summary, merge_demos  # noqa: PLC0415
-
     try:
         manifest = merge_demos(list(paths), out, overwrite=overwrite)
     except ArtifactError as e:
@@ -126,8 +119,6 @@ def _given(**values) -> dict:
 def export_command(demos, fmt, repo_id, fps, cameras, out, overwrite, progress, **options) -> None:
     """Export a demos artifact for another toolkit: --format lerobot writes a LeRobot dataset with
     per-frame is_keyframe, state/action columns, the goals as tasks and per-camera images."""
-    from stages.export import ExportConfig, export_demos, format_export_summary  # noqa: PLC0415
-
     try:
         cams = tuple(c.strip() for c in cameras.split(",") if c.strip()) if cameras else None
         config = ExportConfig(**_given(format=fmt, repo_id=repo_id, fps=fps, cameras=cams),
@@ -161,8 +152,6 @@ def import_rlbench_command(path, cameras, tasks, world_offset, fps, split, out, 
     """Read RLBench's saved demos (PATH: a folder of <task>/variation<k>/episodes/episode<i>/) into a
     demos artifact for peract keyframe -> voxelize -> train. Pickles are read with a restricted
     unpickler (RLBench's Demo/Observation only; nothing runs)."""
-    from stages.import_rlbench import RLBenchImportConfig, format_import_summary, import_rlbench  # noqa: PLC0415
-
     def split_list(text):
         return tuple(t.strip() for t in text.split(",") if t.strip()) if text else None
 
@@ -179,7 +168,7 @@ def import_rlbench_command(path, cameras, tasks, world_offset, fps, split, out, 
 @click.option("--json", "as_json", is_flag=True, help="Print the list as JSON.")
 def tasks_command(as_json) -> None:
     """List the task suite: name, number of variations, language template."""
-    from peract_data.tasks import TASKS  # noqa: PLC0415
+    from peract_data.tasks import TASKS  # noqa: PLC0415 - lazy: pulls in the simulator
 
     rows = [{"name": n, "variations": t.num_variations, "template": t.template, "example": t().goal(0)}
             for n, t in TASKS.items()]
@@ -201,11 +190,9 @@ def tasks_command(as_json) -> None:
 @click.option("--overwrite", is_flag=True, help="Replace an existing --out (only once the new one is complete).")
 def keyframe(demos, recipe, out, overwrite, **options) -> None:
     """Extract keyframes and training samples from a demos artifact."""
-    from peract_data.keyframes import format_keyframe_summary  # noqa: PLC0415
-    from stages.keyframe import extract_keyframes  # noqa: PLC0415
 
     try:
-        config = apply_options(_load(recipe).keyframe, given_options(KeyframeStageConfig, options))
+        config = apply_options(load_recipe(recipe).keyframe, given_options(KeyframeStageConfig, options))
         manifest = extract_keyframes(demos, out, config, overwrite=overwrite)
     except ArtifactError as e:
         raise _fail(e) from None
@@ -238,7 +225,7 @@ def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **
         if resume and not recipe_given:
             base = run_train_config(out)      # the run's own settings: nothing to retype
         else:
-            base = _load(recipe).train
+            base = load_recipe(recipe).train
         if shards is None:
             if not resume:
                 raise ArtifactError("missing SHARDS: pass the voxels artifact (a frames artifact for a baseline) "
@@ -288,7 +275,7 @@ def eval_command(run_dir, checkpoint, recipe, out, overwrite, record, record_top
                                 f"{os.path.join(run_dir, 'eval', 'SPLIT')}")
         if run_dir is not None and overwrite:
             raise ArtifactError("--overwrite works with --checkpoint CKPT; --run re-evaluates only what changed")
-        r = _load(recipe)
+        r = load_recipe(recipe)
         given = given_options(EvalConfig, options)
         config = apply_options(r.eval, given)
         if "episodes" not in given:
@@ -337,7 +324,7 @@ def pipeline(recipe, out, method, progress) -> None:
     from stages.pipeline import report_name, report_text, run_pipeline  # noqa: PLC0415
 
     try:
-        r = _load(recipe)
+        r = load_recipe(recipe)
         if method is not None:
             r = dataclasses.replace(r, train=dataclasses.replace(r.train, method=method))
         report = run_pipeline(r, out, progress=progress)
@@ -360,10 +347,9 @@ def pipeline(recipe, out, method, progress) -> None:
 def voxelize(demos, keyframes, recipe, out, overwrite, progress, **options) -> None:
     """Voxelize the keyframe samples of DEMOS (KEYFRAMES from `peract keyframe`) into training
     shards; the grid follows the recipe's model unless --voxel-size / --patch-size say otherwise."""
-    from stages.voxelize import format_voxelize_summary, voxelize_demos  # noqa: PLC0415
 
     try:
-        config = apply_options(_load(recipe).voxelize, given_options(VoxelizeConfig, options))
+        config = apply_options(load_recipe(recipe).voxelize, given_options(VoxelizeConfig, options))
         manifest = voxelize_demos(demos, keyframes, out, config, overwrite=overwrite, progress=progress)
     except ArtifactError as e:
         raise _fail(e) from None
@@ -380,10 +366,9 @@ def voxelize(demos, keyframes, recipe, out, overwrite, progress, **options) -> N
 def frames(demos, keyframes, recipe, out, overwrite, **options) -> None:
     """Store the keyframe samples of DEMOS with their input frames' camera images: the training data
     of the baselines (train --method image_bc_cnn|image_bc_vit|c2farm_bc)."""
-    from stages.frames import extract_frames, format_frames_summary  # noqa: PLC0415
 
     try:
-        config = apply_options(_load(recipe).frames, given_options(FramesConfig, options))
+        config = apply_options(load_recipe(recipe).frames, given_options(FramesConfig, options))
         manifest = extract_frames(demos, keyframes, out, config, overwrite=overwrite)
     except ArtifactError as e:
         raise _fail(e) from None

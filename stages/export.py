@@ -37,6 +37,7 @@ import numpy as np
 from peract_data.demo_store import DemoReader
 from peract_data.errors import ArtifactError, option_int
 from peract_data.keyframes import KeyframeConfig, discover_keyframes
+from peract_data.lerobot import LEROBOT_FORMAT, lerobot_dataset_class
 from peract_data.storage import (check_output, commit_folder, flat_config, make_dirs, make_manifest, read_manifest,
                                  write_manifest)
 
@@ -138,8 +139,6 @@ def export_demos(demos: str | os.PathLike, out: str | os.PathLike, config: Expor
     """Export the demos artifact ``demos`` to ``out`` (see the module docstring); returns the
     manifest written beside the dataset. Every check happens before anything is written."""
     from tqdm import tqdm
-
-    from peract_data.lerobot import LEROBOT_FORMAT, lerobot_dataset_class
 
     demos_manifest = read_manifest(demos, kind="demos")
     reader = DemoReader(demos)
