@@ -154,6 +154,20 @@ def _frame_cloud(cams: Mapping[str, np.ndarray], j: int, cameras: Sequence[str])
     return fused_point_cloud(*([cams[f"{c}_{n}"][j] for c in cameras] for n in ("depth", "intrinsics", "extrinsics", "rgb")))
 
 
+def _episode_inputs(reader, e: int, frames: np.ndarray, targets: np.ndarray, cameras: Sequence[str]):
+    """Episode ``e``'s low-dimensional state, its input frames' camera arrays and the row of each
+    input frame in them; ArtifactError when the keyframes name frames the episode does not have."""
+    low = reader.episode_frames(e, names=["gripper_open", "finger_positions", "gripper_pose", "ignore_collisions"])
+    n_frames = len(low["gripper_open"])
+    if len(frames) and (frames.min() < 0 or max(frames.max(), targets.max()) >= n_frames):
+        raise ArtifactError(f"keyframes refer to frame {int(max(frames.max(), targets.max()))} of episode {e}, "
+                            f"which has {n_frames} frames: rerun peract keyframe on these demos")
+    unique = np.unique(frames)
+    names = [f"{c}_{n}" for c in cameras for n in ("rgb", "depth", "intrinsics", "extrinsics")]
+    cams = reader.read_frames(int(reader.episode_starts[e]) + unique, names=names)
+    return low, cams, {int(f): j for j, f in enumerate(unique)}
+
+
 def _voxelize_episode(job: Mapping[str, Any]) -> dict:
     """Voxelize every sample (and its augmented copies) of one episode; returns numpy arrays."""
     cfg = VoxelizeConfig.from_dict(job["config"])
@@ -170,17 +184,7 @@ def _voxelize_episode(job: Mapping[str, Any]) -> dict:
     keyframes = np.asarray(job["keyframes"], np.int64)
     cameras = list(reader.cameras)
 
-    low = reader.episode_frames(e, names=["gripper_open", "finger_positions", "gripper_pose", "ignore_collisions"])
-    n_frames = len(low["gripper_open"])
-    if len(frames) and (frames.min() < 0 or max(frames.max(), targets.max()) >= n_frames):
-        raise ArtifactError(f"keyframes refer to frame {int(max(frames.max(), targets.max()))} of episode {e}, "
-                            f"which has {n_frames} frames: rerun peract keyframe on these demos")
-    start = int(reader.episode_starts[e])
-    unique = np.unique(frames)
-    names = [f"{c}_{n}" for c in cameras for n in ("rgb", "depth", "intrinsics", "extrinsics")]
-    cams = reader.read_frames(start + unique, names=names)
-    row_of = {int(f): j for j, f in enumerate(unique)}
-
+    low, cams, row_of = _episode_inputs(reader, e, frames, targets, cameras)
     clouds: dict[int, tuple] = {}
     original: dict[int, Any] = {}
     n_out = len(frames) * (1 + cfg.augment_copies)
@@ -283,6 +287,45 @@ def _results(jobs: list[dict], config: VoxelizeConfig, progress: bool) -> Iterab
         bar.close()
 
 
+def _gather(results: Iterable[dict], writers: dict, task_index: np.ndarray, variation: np.ndarray,
+            goal_index: np.ndarray) -> tuple[dict[str, np.ndarray], int, tuple[int, int, int]]:
+    """Append every episode's voxels (in order) to ``writers``; return the per-sample columns, the
+    number of voxels and the augmentation counts (draws, gave up, targets outside the bounds)."""
+    cols: dict[str, list[np.ndarray]] = {name: [] for name in SAMPLE_COLUMNS}
+    tries = gave_up = clipped = 0
+    total = 0
+    for res in results:
+        e = int(res["episode"])
+        n = len(res["counts"])
+        for name, arr in res["columns"].items():
+            cols[name].append(arr)
+        cols["voxel_ends"].append(total + np.cumsum(res["counts"]))
+        total += int(res["counts"].sum())
+        cols["task"].append(np.full(n, task_index[e], np.int32))
+        cols["variation"].append(np.full(n, variation[e], np.int32))
+        cols["lang_index"].append(np.full(n, goal_index[e], np.int32))
+        cols["episode"].append(np.full(n, e, np.int64))
+        for name in ("index", "xyz", "rgb"):
+            writers[name].append(res[name])
+        tries += res["tries"]
+        gave_up += res["gave_up"]
+        clipped += res["clipped"]
+    n_vox = {name: w.close() for name, w in writers.items()}
+    assert len(set(n_vox.values())) == 1 and n_vox["index"] == total
+    columns = {name: (np.concatenate(parts).astype(SAMPLE_COLUMNS[name][0], copy=False) if parts else
+                      np.zeros((0,) + SAMPLE_COLUMNS[name][1], SAMPLE_COLUMNS[name][0]))
+               for name, parts in cols.items()}
+    return columns, total, (tries, gave_up, clipped)
+
+
+def _write_table(group, columns: Mapping[str, np.ndarray], rows_per_chunk: int) -> None:
+    """One array per column in ``group``, chunked by ``rows_per_chunk`` rows."""
+    for name, arr in columns.items():
+        a = create_array(group, name, shape=arr.shape, dtype=arr.dtype, chunks=(rows_per_chunk,) + arr.shape[1:])
+        if len(arr):
+            a[...] = arr
+
+
 def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: str | os.PathLike,
                    config: VoxelizeConfig = VoxelizeConfig(), *, overwrite: bool = False,
                    progress: bool = False) -> dict:
@@ -294,8 +337,6 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     demos_path = str(Path(os.path.abspath(os.fspath(demos))))
     jobs = _jobs(demos_path, demos_manifest["content_id"], kf, reader, config)
     encoder = _encoder(config.language_encoder)
-
-
     goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals), encoder)
     V = config.voxel_size
     resolved = config.to_dict()
@@ -320,49 +361,19 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
             "xyz": RaggedArrayWriter(vg, "xyz", np.uint8, (3,), VOXEL_CHUNK, VOXEL_SHARD_CHUNKS),
             "rgb": RaggedArrayWriter(vg, "rgb", np.uint8, (3,), VOXEL_CHUNK, VOXEL_SHARD_CHUNKS),
         }
-        cols: dict[str, list[np.ndarray]] = {name: [] for name in SAMPLE_COLUMNS}
-        tries = gave_up = clipped = 0
-        total = 0
-        for res in _results(jobs, config, progress):
-            e = int(res["episode"])
-            n = len(res["counts"])
-            for name, arr in res["columns"].items():
-                cols[name].append(arr)
-            cols["voxel_ends"].append(total + np.cumsum(res["counts"]))
-            total += int(res["counts"].sum())
-            cols["task"].append(np.full(n, task_index[e], np.int32))
-            cols["variation"].append(np.full(n, variation[e], np.int32))
-            cols["lang_index"].append(np.full(n, goal_index[e], np.int32))
-            cols["episode"].append(np.full(n, e, np.int64))
-            for name in ("index", "xyz", "rgb"):
-                writers[name].append(res[name])
-            tries += res["tries"]
-            gave_up += res["gave_up"]
-            clipped += res["clipped"]
-        n_vox = {name: w.close() for name, w in writers.items()}
-        assert len(set(n_vox.values())) == 1 and n_vox["index"] == total
-        columns = {name: (np.concatenate(parts).astype(SAMPLE_COLUMNS[name][0], copy=False) if parts else
-                          np.zeros((0,) + SAMPLE_COLUMNS[name][1], SAMPLE_COLUMNS[name][0]))
-                   for name, parts in cols.items()}
+        columns, total, (tries, gave_up, clipped) = _gather(_results(jobs, config, progress), writers, task_index,
+                                                            variation, goal_index)
         S = len(columns["voxel_ends"])
-        sg = g.create_group("samples")
-        for name, arr in columns.items():
-            a = create_array(sg, name, shape=arr.shape, dtype=arr.dtype,
-                             chunks=(max(1, min(config.shard_size, S)),) + arr.shape[1:])
-            if S:
-                a[...] = arr
-        lg = g.create_group("language")
-        G = len(goals)
-        for name, arr in (("tokens", tokens.astype(np.float32)), ("mask", mask.astype(bool)),
-                          ("pooled", pooled.astype(np.float32))):
-            a = create_array(lg, name, shape=arr.shape, dtype=arr.dtype, chunks=(max(G, 1),) + arr.shape[1:])
-            if G:
-                a[...] = arr
+        _write_table(g.create_group("samples"), columns, max(1, min(config.shard_size, S)))
+        language = {"tokens": tokens.astype(np.float32), "mask": mask.astype(bool),
+                    "pooled": pooled.astype(np.float32)}
+        _write_table(g.create_group("language"), language, max(len(goals), 1))
         counts = np.diff(np.concatenate([[0], columns["voxel_ends"]]))
         g.update_attributes({
             "format": FORMAT, "schema_version": SCHEMA_VERSION, "voxel_size": V,
             "scene_bounds": list(SCENE_BOUNDS), "tasks": list(reader.tasks), "cameras": list(reader.cameras),
-            "image_size": int(reader.image_size), "robot_visual_meshes": robot_meshes, "goals": list(goals), "language_encoder": encoder.name, "language_dim": int(encoder.dim),
+            "image_size": int(reader.image_size), "robot_visual_meshes": robot_meshes, "goals": list(goals),
+            "language_encoder": encoder.name, "language_dim": int(encoder.dim),
             "max_tokens": int(encoder.max_tokens), "rotation_bins": ROTATION_BINS,
             "rotation_convention": ROTATION_CONVENTION,
             "proprio": list(PROPRIO_FIELDS), "episode_length": config.episode_length,
