@@ -61,6 +61,76 @@ def _array_to_state(space: ob.RealVectorStateSpace, values: np.ndarray):
     return state
 
 
+def _checked_query(q_start, q_goal, is_valid, lower, upper, resolution: float):
+    """``(q_start, q_goal, lower, upper)`` as float64 vectors; ValueError for inconsistent shapes,
+    bounds or resolution, PlanningError for a start or goal out of bounds or in collision."""
+    lower = np.asarray(lower, np.float64).reshape(-1)
+    upper = np.asarray(upper, np.float64).reshape(-1)
+    q_start = np.asarray(q_start, np.float64).reshape(-1)
+    q_goal = np.asarray(q_goal, np.float64).reshape(-1)
+    dim = lower.shape[0]
+    if not (upper.shape == (dim,) and q_start.shape == (dim,) and q_goal.shape == (dim,)):
+        raise ValueError(f"shape mismatch: lower {lower.shape}, upper {upper.shape}, "
+                         f"start {q_start.shape}, goal {q_goal.shape}")
+    if not np.all(upper > lower):
+        raise ValueError("every upper bound must exceed its lower bound")
+    if not 0.0 < resolution <= 1.0:
+        raise ValueError(f"resolution must be in (0, 1], got {resolution}")
+    for name, q in (("start", q_start), ("goal", q_goal)):
+        if np.any(q < lower) or np.any(q > upper):
+            bad = np.flatnonzero((q < lower) | (q > upper)).tolist()
+            raise PlanningError(f"{name} configuration is outside the joint limits (joints {bad}): {q.tolist()}")
+        if not is_valid(q.copy()):
+            raise PlanningError(f"{name} configuration is invalid (in collision): {np.round(q, 4).tolist()}")
+    return q_start, q_goal, lower, upper
+
+
+def _simplify(simplifier, path, rounds: int, errors: list[BaseException]) -> None:
+    """Count-bounded shortcutting of ``path`` in place (``PathSimplifier.simplify(path, maxTime)`` is
+    time-bound); each pass is bounded by the path's vertex count, and a pass that changes nothing ends it."""
+    for _ in range(max(0, rounds)):
+        changed = simplifier.reduceVertices(path)
+        changed = simplifier.partialShortcutPath(path) or changed
+        changed = simplifier.collapseCloseVertices(path) or changed
+        if errors:
+            raise errors[0]
+        if not changed:
+            break
+
+
+def _guarded(is_valid, dim: int, errors: list[BaseException]):
+    """OMPL's state validity checker around ``is_valid``. An exception escaping into OMPL's C++ would
+    abort the process or be lost: it is parked in ``errors`` and the state reported invalid, so
+    OMPL unwinds normally and the caller re-raises it once control is back."""
+
+    def checker(state) -> bool:
+        if errors:
+            return False
+        try:
+            return bool(is_valid(_state_to_array(state, dim)))
+        except BaseException as exc:  # noqa: BLE001 - re-raised by the caller
+            errors.append(exc)
+            return False
+    return checker
+
+
+def _space_information(lower: np.ndarray, upper: np.ndarray, checker, resolution: float):
+    """``(state space, space information)`` of the joint box ``lower`` .. ``upper`` with ``checker``
+    validating states every ``resolution`` (a fraction of the box's diagonal) along a motion."""
+    dim = lower.shape[0]
+    space = ob.RealVectorStateSpace(dim)
+    bounds = ob.RealVectorBounds(dim)
+    for i in range(dim):
+        bounds.setLow(i, float(lower[i]))
+        bounds.setHigh(i, float(upper[i]))
+    space.setBounds(bounds)
+    si = ob.SpaceInformation(space)
+    si.setStateValidityChecker(checker)
+    si.setStateValidityCheckingResolution(float(resolution))
+    si.setup()
+    return space, si
+
+
 def plan_joint_path(
     q_start,
     q_goal,
@@ -93,54 +163,15 @@ def plan_joint_path(
     Raises ``PlanningError`` when the start or goal is invalid or out of bounds, or when no path
     is found within ``max_iterations``.
     """
-    lower = np.asarray(lower, np.float64).reshape(-1)
-    upper = np.asarray(upper, np.float64).reshape(-1)
-    q_start = np.asarray(q_start, np.float64).reshape(-1)
-    q_goal = np.asarray(q_goal, np.float64).reshape(-1)
+    q_start, q_goal, lower, upper = _checked_query(q_start, q_goal, is_valid, lower, upper, resolution)
     dim = lower.shape[0]
-    if not (upper.shape == (dim,) and q_start.shape == (dim,) and q_goal.shape == (dim,)):
-        raise ValueError(f"shape mismatch: lower {lower.shape}, upper {upper.shape}, "
-                         f"start {q_start.shape}, goal {q_goal.shape}")
-    if not np.all(upper > lower):
-        raise ValueError("every upper bound must exceed its lower bound")
-    if not 0.0 < resolution <= 1.0:
-        raise ValueError(f"resolution must be in (0, 1], got {resolution}")
-    for name, q in (("start", q_start), ("goal", q_goal)):
-        if np.any(q < lower) or np.any(q > upper):
-            bad = np.flatnonzero((q < lower) | (q > upper)).tolist()
-            raise PlanningError(f"{name} configuration is outside the joint limits (joints {bad}): {q.tolist()}")
-        if not is_valid(q.copy()):
-            raise PlanningError(f"{name} configuration is invalid (in collision): {np.round(q, 4).tolist()}")
-
     prev_level = ou.getLogLevel()
     ou.setLogLevel(ou.LOG_WARN)
     try:
         _set_ompl_seed(seed)
-        space = ob.RealVectorStateSpace(dim)
-        bounds = ob.RealVectorBounds(dim)
-        for i in range(dim):
-            bounds.setLow(i, float(lower[i]))
-            bounds.setHigh(i, float(upper[i]))
-        space.setBounds(bounds)
-        si = ob.SpaceInformation(space)
-
-        # An exception escaping into OMPL's C++ would abort the process or be lost; park it, report
-        # the state as invalid so OMPL unwinds normally, and re-raise once control is back here.
         errors: list[BaseException] = []
-
-        def checker(state) -> bool:
-            if errors:
-                return False
-            try:
-                return bool(is_valid(_state_to_array(state, dim)))
-            except BaseException as exc:  # noqa: BLE001 - re-raised below
-                errors.append(exc)
-                return False
-
-        si.setStateValidityChecker(checker)
-        si.setStateValidityCheckingResolution(float(resolution))
-        si.setup()
-
+        checker = _guarded(is_valid, dim, errors)  # held here while OMPL calls it
+        space, si = _space_information(lower, upper, checker, resolution)
         start = _array_to_state(space, q_start)
         goal = _array_to_state(space, q_goal)
 
@@ -174,17 +205,7 @@ def plan_joint_path(
                 f"(status: {status.asString() if hasattr(status, 'asString') else status})")
         path = pdef.getSolutionPath()
 
-        # Count-bounded simplification only (PathSimplifier.simplify(path, maxTime) is time-bound).
-        simplifier = og.PathSimplifier(si)
-        for _ in range(max(0, simplify_rounds)):
-            # Each pass is bounded by the path's vertex count; stop as soon as a round changes nothing.
-            changed = simplifier.reduceVertices(path)
-            changed = simplifier.partialShortcutPath(path) or changed
-            changed = simplifier.collapseCloseVertices(path) or changed
-            if errors:
-                raise errors[0]
-            if not changed:
-                break
+        _simplify(og.PathSimplifier(si), path, simplify_rounds, errors)
         waypoints = [_state_to_array(path.getState(i), dim) for i in range(path.getStateCount())]
     finally:
         ou.setLogLevel(prev_level)
