@@ -197,7 +197,7 @@ BENCH_CONTRACT = {"voxel_size": 40, "language_dim": 384, "episode_length": 25, "
 def _method_batch(method: str, cfg, batch: int, g) -> dict:
     """A synthetic training batch of a baseline, shaped as ``peract_model.registry`` builds them."""
     import torch
-    from peract_data.sim.world import SCENE_BOUNDS
+    from peract_data.scene import SCENE_BOUNDS
 
     lang = torch.randn(batch, 77, BENCH_CONTRACT["language_dim"], generator=g)
     mask = torch.zeros(batch, 77, dtype=torch.bool)

@@ -43,8 +43,14 @@ from typing import Any, Iterator, Mapping, Sequence
 import numpy as np
 import torch
 
+from .actions import LEGACY_ROTATION_CONVENTION, ROTATION_BINS, ActionSpace, discretize
+from .augmentation import augment_sample
 from .errors import ArtifactError
+from .observation import EPISODE_LENGTH
+from .scene import LEGACY_ROBOT_VISUAL_MESHES
 from .storage import check_attributes, chunk_errors, create_array, open_group, read_manifest, verify_store
+from .voxels import (SparseVoxels, _bounds_np, densify_batch, point_to_voxel_coordinate, unflatten_index,
+                     voxelize_points)
 
 __all__ = ["VoxelShards", "TaskUniformSampler", "loss_targets", "RaggedArrayWriter", "SAMPLE_COLUMNS", "CONTRACT_FIELDS",
            "voxels_contract", "check_contract"]
@@ -277,8 +283,6 @@ class VoxelShards:
 
     def sparse(self, indices: Sequence[int] | np.ndarray) -> list:
         """:class:`~peract_data.voxels.SparseVoxels` of the given samples (any order, repeats ok)."""
-        from .voxels import SparseVoxels
-
         idx = self._check(indices)
         if not len(idx):
             return []
@@ -317,7 +321,6 @@ class VoxelShards:
         ``augment``: an :class:`~peract_data.augmentation.AugmentConfig` to apply a random SE(3)
         augmentation per sample (needs ``rng``, a ``np.random.Generator``; deterministic for a given
         generator state)."""
-        from .voxels import densify_batch, point_to_voxel_coordinate
 
         idx = self._check(indices)
         sparse = self.sparse(idx)
@@ -353,14 +356,11 @@ class VoxelShards:
     def _augment(self, sparse, pose, translation, rotation, augment, rng):
         """Move each sample's stored points (voxel means) and target by one random SE(3) draw, then
         voxelize the whole batch at once (``voxelize_points``, NaN padding is dropped)."""
-        from .actions import ActionSpace, discretize
-        from .augmentation import augment_sample
-        from .voxels import _bounds_np, densify_batch, unflatten_index, voxelize_points
-
         V = self.voxel_size
         lo, hi = _bounds_np(self.bounds)
         size = (hi - lo) / V
-        space = ActionSpace(bounds=self.bounds, voxel_size=V, rotation_bins=int(self.attrs.get("rotation_bins", 72)))
+        space = ActionSpace(bounds=self.bounds, voxel_size=V,
+                            rotation_bins=int(self.attrs.get("rotation_bins", ROTATION_BINS)))
         pose, translation, rotation = pose.copy(), translation.copy(), rotation.copy()
         B = len(sparse)
         P = max([len(s) for s in sparse] + [1])
@@ -539,15 +539,12 @@ CONTRACT_FIELDS = ("voxel_size", "scene_bounds", "rotation_bins", "rotation_conv
 def voxels_contract(shards: "VoxelShards") -> dict:
     """The data contract of a voxels artifact (:class:`VoxelShards`): what a model
     trained on it expects of its inputs. Fields missing in older artifacts take their old values."""
-    from peract_data.actions import LEGACY_ROTATION_CONVENTION
-    from peract_data.sim.world import LEGACY_ROBOT_VISUAL_MESHES
-
     a = shards.attrs
     return {"voxel_size": int(a["voxel_size"]), "scene_bounds": [float(b) for b in a["scene_bounds"]],
-            "rotation_bins": int(a.get("rotation_bins", 72)),
+            "rotation_bins": int(a.get("rotation_bins", ROTATION_BINS)),
             "rotation_convention": a.get("rotation_convention", LEGACY_ROTATION_CONVENTION),
             "cameras": list(a.get("cameras", [])),
-            "image_size": int(a.get("image_size", 128)), "episode_length": int(a.get("episode_length", 25)),
+            "image_size": int(a.get("image_size", 128)), "episode_length": int(a.get("episode_length", EPISODE_LENGTH)),
             "robot_visual_meshes": a.get("robot_visual_meshes", LEGACY_ROBOT_VISUAL_MESHES),
             "language_encoder": a["language_encoder"], "language_dim": int(a["language_dim"]),
             "tasks": list(a["tasks"])}

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from peract_data.actions import ROTATION_BINS
 from peract_data.errors import ArtifactError
 from peract_model.optim import check_finite
 
@@ -271,7 +272,7 @@ def metrics(outputs: dict, targets: dict) -> dict[str, torch.Tensor]:
     return out
 
 
-def uniform_loss_value(voxel_size: int, rotation_bins: int = 72, grip_classes: int = 2,
+def uniform_loss_value(voxel_size: int, rotation_bins: int = ROTATION_BINS, grip_classes: int = 2,
                        collide_classes: int = 2) -> float:
     """The loss of uniform logits: log(N^3) + 3 log(bins) + log(grip) + log(collide)."""
     return (3 * math.log(voxel_size) + 3 * math.log(rotation_bins) + math.log(grip_classes)

@@ -36,6 +36,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 
 from peract_data.errors import ArtifactError, MotionError, option_int
+from peract_data.observation import EPISODE_LENGTH
 from peract_data.parallel import Executor, check_backend, open_executor, progress_bar
 from peract_data.seeds import SPLIT_SEED_RANGES, VARIATION_MODES, balanced_variation, check_split
 from peract_data.storage import (canonical_json, check_no_overlap, check_writable, make_dirs, write_atomic, write_error,
@@ -158,7 +159,7 @@ class Recording(Protocol):
 
 def episode_length_of(config: EvalConfig, contract: dict) -> int:
     """Actions per episode: the config's, else the checkpoint's data contract's."""
-    return int(config.episode_length or contract.get("episode_length", 25))
+    return int(config.episode_length or contract.get("episode_length", EPISODE_LENGTH))
 
 
 def load_policy(checkpoint: str | os.PathLike, no_language: bool = False, device: str = "cpu"):
@@ -181,7 +182,7 @@ def run_episode(policy, task: str, episode: int, seed: int, config: EvalConfig,
     its data contract); deterministic given the checkpoint, the seed and (balanced variations) the
     episode index."""
     from peract_data.sim.cameras import CameraRig
-    from peract_data.sim.recorder import seeded_episode
+    from peract_data.episodes import seeded_episode
     from peract_data.sim.world import HAND_LINK, sim_config_of
 
     start = time.perf_counter()
@@ -247,7 +248,7 @@ def encode_goals(jobs: list[dict], encoder_name: str) -> None:
     """Adds each job's goal and its language features (tokens, mask), encoded once here for all
     jobs, so that worker processes need not load the encoder."""
     from peract_data.language import encode_unique, get_encoder
-    from peract_data.sim.recorder import make_task, variation_for_seed
+    from peract_data.episodes import make_task, variation_for_seed
 
     if not jobs:
         return

@@ -45,6 +45,7 @@ from peract_data.storage import (atomic_file, check_no_overlap, check_writable, 
 from peract_model.checkpoint import (RUN_CONFIG, load_optimizer_state, load_state, read_checkpoint_meta,
                                      resolve_checkpoint, save_checkpoint, step_of, training_settings, upgrade_meta)
 from peract_model.device import bf16_native, check_device, resolve_device
+from peract_model.peract.config import DEFAULT_PRESET
 from peract_model.registry import METHODS, get_method
 
 LOGGERS = ("jsonl", "tensorboard")
@@ -59,7 +60,7 @@ class TrainConfig:
 
     method: str = "peract"
     """The agent (``peract_model.registry``): peract (on voxels) or a baseline, image_bc_cnn, image_bc_vit or c2farm_bc (on frames)."""
-    model: str = "cpu"
+    model: str = DEFAULT_PRESET
     """Model preset of the method (its ``config.py``): network, targets and optimiser; PerAct's voxel size must equal the shards'."""
     iterations: int = 2000
     """Optimiser steps in total (a resumed run continues up to this)."""

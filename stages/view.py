@@ -211,7 +211,7 @@ def _log_episode(rec, viz, reader: DemoReader, episode: int, meta: dict, kf, con
     import rerun as rr  # noqa: PLC0415
 
     from peract_data.sim.cameras import DEFAULT_CAMERAS  # noqa: PLC0415
-    from peract_data.sim.world import SCENE_BOUNDS  # noqa: PLC0415
+    from peract_data.scene import SCENE_BOUNDS  # noqa: PLC0415
 
     far = {s.name: s.far for s in DEFAULT_CAMERAS}
     cams = reader.cameras
@@ -355,7 +355,7 @@ def view_sample(shards: str | os.PathLike, sample: int = 0, *, augmented: bool =
 def _log_sample(rec, viz, ds, sample: int, augmented: bool, seed: int, model=None, top_k: int = 1000) -> dict:
     import rerun as rr  # noqa: PLC0415
 
-    from peract_data.actions import ActionSpace, DiscreteAction, continuous  # noqa: PLC0415
+    from peract_data.actions import ROTATION_BINS, ActionSpace, DiscreteAction, continuous  # noqa: PLC0415
     from peract_data.augmentation import AugmentConfig  # noqa: PLC0415
     from peract_data.voxels import CH_OCC, CH_RGB  # noqa: PLC0415
 
@@ -371,7 +371,7 @@ def _log_sample(rec, viz, ds, sample: int, augmented: bool, seed: int, model=Non
     r = b["rotation"][0].numpy()
     pose = b["target_pose"][0].numpy()
     g_open, ignore = int(b["gripper_open"][0]), int(b["ignore_collisions"][0])
-    space = ActionSpace(bounds=tuple(bounds), voxel_size=V, rotation_bins=int(ds.attrs.get("rotation_bins", 72)))
+    space = ActionSpace(bounds=tuple(bounds), voxel_size=V, rotation_bins=int(ds.attrs.get("rotation_bins", ROTATION_BINS)))
     d_pos, d_quat = continuous(DiscreteAction(tuple(int(x) for x in t), tuple(int(x) for x in r), g_open, ignore), space)
     ids = {k: int(b[k][0]) for k in ("task", "variation", "episode", "frame", "target_frame", "kind", "copy")}
     task, goal = ds.tasks[ids["task"]], ds.goals[int(b["lang_index"][0])]

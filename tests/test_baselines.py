@@ -105,7 +105,7 @@ def test_wrong_inputs_are_refused_with_the_fix(frames, small_demos, small_keyfra
 
 
 def test_image_bc_targets_decode_back_to_the_pose():
-    from peract_data.sim.world import SCENE_BOUNDS
+    from peract_data.scene import SCENE_BOUNDS
     from peract_model.image_bc.modeling import action_targets, decode_action
 
     # a top-down grasp with w slightly negative, one with w slightly positive: one target quaternion

@@ -51,7 +51,7 @@ class OraclePolicy:
 
     def __init__(self, voxel_size):
         from peract_data.actions import ActionSpace
-        from peract_data.sim.world import SCENE_BOUNDS
+        from peract_data.scene import SCENE_BOUNDS
 
         self.space = ActionSpace(bounds=SCENE_BOUNDS, voxel_size=voxel_size)
         self.contract = {"image_size": 32, "cameras": [], "scene_bounds": list(SCENE_BOUNDS), "voxel_size": voxel_size}
@@ -74,7 +74,7 @@ class OraclePolicy:
 
 
 def test_loop_succeeds_with_a_policy_that_acts_right():
-    from peract_data.sim.recorder import make_task, variation_for_seed
+    from peract_data.episodes import make_task, variation_for_seed
     from peract_data.sim.world import World
 
     seed = 1_000_007

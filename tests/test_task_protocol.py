@@ -23,8 +23,10 @@ import pybullet as p
 import pytest
 
 from peract_data.keyframes import discover_keyframes
-from peract_data.sim.recorder import FrameRecorder, record_demo, seeded_episode, variation_for_seed
-from peract_data.sim.world import SCENE_BOUNDS, SimConfig, World
+from peract_data.episodes import record_demo, seeded_episode, variation_for_seed
+from peract_data.sim.recorder import FrameRecorder
+from peract_data.scene import SCENE_BOUNDS
+from peract_data.sim.world import SimConfig, World
 from peract_data.tasks import TASKS
 from peract_data.tasks.base import Task, fill_template
 

@@ -7,8 +7,8 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from peract_data.sim.recorder import record_demo, variation_for_seed
-from peract_data.sim.world import SCENE_BOUNDS
+from peract_data.episodes import record_demo, variation_for_seed
+from peract_data.scene import SCENE_BOUNDS
 from peract_data.tasks import TASKS
 from peract_data.tasks.assets import buttons, tap
 from peract_data.tasks.push_buttons import PushButtons, sequence

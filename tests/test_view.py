@@ -11,7 +11,7 @@ rr = pytest.importorskip("rerun")
 from peract_cli.main import cli  # noqa: E402
 from peract_data import visualize as viz  # noqa: E402
 from peract_data.demo_store import DemoReader  # noqa: E402
-from peract_data.sim.cameras import depth_to_points  # noqa: E402
+from peract_data.geometry import depth_to_points  # noqa: E402
 from peract_data.voxels import flat_index, voxel_center, voxel_sizes  # noqa: E402
 from peract_data.keyframes import open_keyframes
 from stages.keyframe import extract_keyframes  # noqa: E402
@@ -251,8 +251,8 @@ def shards(small_demos, keyframes, tmp_path_factory):
     from stages.voxelize import VoxelizeConfig, voxelize_demos
 
     out = tmp_path_factory.mktemp("view_vox") / "vox"
-    voxelize_demos(small_demos, keyframes, out, VoxelizeConfig(voxel_size=50, augment_copies=1, language_encoder="hash"),
-                   progress=False)
+    config = VoxelizeConfig(voxel_size=50, patch_size=5, augment_copies=1, language_encoder="hash")
+    voxelize_demos(small_demos, keyframes, out, config, progress=False)
     return out
 
 

@@ -29,7 +29,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def _record(task: str, seed: int, image_size: int, meshes: str):
-    from peract_data.sim.recorder import record_demo
+    from peract_data.episodes import record_demo
     from peract_data.sim.world import SimConfig
 
     return record_demo(task, seed, image_size, sim_config=SimConfig(image_size=image_size, robot_visual_meshes=meshes))
@@ -58,7 +58,7 @@ def heldout_voxels(out: Path, contract: dict, demos: int, workers: int) -> Path:
         extract_keyframes(folder / "demos", folder / "keyframes", KeyframeStageConfig(every_n=0), overwrite=True)
         voxelize_demos(folder / "demos", folder / "keyframes", folder / "voxels",
                        VoxelizeConfig(voxel_size=int(contract["voxel_size"]), language_encoder=contract["language_encoder"],
-                                      episode_length=int(contract.get("episode_length", 25)), workers=workers), overwrite=True)
+                                      episode_length=int(contract["episode_length"]), workers=workers), overwrite=True)
     return folder / "voxels"
 
 

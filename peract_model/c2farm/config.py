@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from peract_data.actions import ROTATION_BINS
 from peract_model.losses import Targets
 from peract_model.method import MethodConfig, check_ints
 from peract_model.optim import Optimizer
@@ -36,7 +37,7 @@ class C2FARMConfig(MethodConfig):
     """Proprioception: gripper open, two finger positions, normalised time."""
     lang_dim: int = 512
     """Width of the language features (set from the data: 512 CLIP, 384 MiniLM)."""
-    rotation_bins: int = 72
+    rotation_bins: int = ROTATION_BINS
     """Bins per Euler axis (72 = 5 degrees)."""
     lang_dropout: float = 0.0
     """Dropout after the language products (the reference's lingunet_dropout)."""

@@ -26,7 +26,7 @@ from torch import nn
 from peract_data.actions import ActionSpace, quaternion_to_rotation_bins
 from peract_data.errors import ArtifactError
 from peract_data.frames import FrameSamples, frames_contract
-from peract_data.observation import image_observation, proprio_vector
+from peract_data.observation import EPISODE_LENGTH, image_observation, proprio_vector
 from peract_model.attention import Block
 from peract_model.image_bc.config import CNN_PRESETS, VIT_PRESETS, ImageBCCNNConfig, ImageBCViTConfig
 from peract_model.layers import film, masked_mean
@@ -194,7 +194,7 @@ class ImageBCPolicy(GoalPolicy):
         im = images[self.cfg.camera]
         obs = image_observation(im.rgb[None], im.depth[None], im.intrinsics[None], im.extrinsics[None],
                                 self.contract["scene_bounds"])
-        proprio = proprio_vector(gripper_open, finger_positions, step, int(self.contract.get("episode_length", 25)))
+        proprio = proprio_vector(gripper_open, finger_positions, step, int(self.contract.get("episode_length", EPISODE_LENGTH)))
         return obs, torch.from_numpy(proprio)[None], None
 
     @torch.no_grad()

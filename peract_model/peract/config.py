@@ -20,6 +20,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from peract_data.actions import ROTATION_BINS
+from peract_data.observation import EPISODE_LENGTH
 from peract_model.losses import Targets
 from peract_model.method import MethodConfig
 from peract_model.optim import Optimizer
@@ -78,7 +80,7 @@ class PerceiverConfig(MethodConfig):
     """Width of the language token features (set from the data: 512 CLIP, 384 MiniLM)."""
     lang_tokens: int = 77
     """Maximum number of language tokens (size of the language positional embedding)."""
-    rotation_bins: int = 72
+    rotation_bins: int = ROTATION_BINS
     """Bins per Euler axis (72 = 5 degrees)."""
     grip_classes: int = 2
     """Gripper classes (closed, open)."""
@@ -94,7 +96,7 @@ class PerceiverConfig(MethodConfig):
     """Kernel of the conv fusing [skip, decoded] 2C -> C (paper 1, reference 3)."""
     trans_kernel: int = 1
     """Kernel of the translation head C -> 1 (paper 1, reference 3)."""
-    episode_length: int = 25
+    episode_length: int = EPISODE_LENGTH
     """Actions per episode, which the proprio time is normalised by (set from the data contract)."""
     extensions: Extensions = field(default_factory=Extensions)
     """Deviations from the paper's network (:class:`Extensions`)."""

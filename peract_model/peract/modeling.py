@@ -40,7 +40,7 @@ from torch import nn
 from peract_data.actions import ActionSpace, DiscreteAction, continuous
 from peract_data.dataset import VoxelShards, loss_targets, voxels_contract
 from peract_data.errors import ArtifactError
-from peract_data.observation import observe_cameras, proprio_vector
+from peract_data.observation import EPISODE_LENGTH, observe_cameras, proprio_vector
 from peract_data.voxels import VoxelGridBuffer, voxel_center
 from peract_model.attention import Block
 from peract_model.fast_ops import ConcatConv3d, SingleOutputConv3d, pixel_shuffle_3d, upsample_trilinear
@@ -369,7 +369,7 @@ class PerActPolicy(GoalPolicy):
         if self._grid is None:   # on the model's device: the torch path builds the grid on a GPU
             self._grid = VoxelGridBuffer(1, V, bounds, device=self.device)
         voxels = self._grid.densify([sparse])  # the buffer is reused: act before the next observe
-        proprio = proprio_vector(gripper_open, finger_positions, step, int(c.get("episode_length", 25)))
+        proprio = proprio_vector(gripper_open, finger_positions, step, int(c.get("episode_length", EPISODE_LENGTH)))
         return voxels, torch.from_numpy(proprio)[None], sparse
 
     def act_on_goal(self, voxels, proprio, goal: str) -> dict:

@@ -151,9 +151,4 @@ def _recipe_path(text: str, relative_to: Path | None = None) -> Path:
     return RECIPE_DIR / f"{text}.json"
 
 
-def with_options(config, options: dict):
-    """``config`` with the explicit command-line ``options`` applied."""
-    return dataclasses.replace(config, **options) if options else config
-
-
-__all__ = ["Recipe", "load_recipe", "recipe_names", "with_options", "DEFAULT_RECIPE", "SECTIONS"]
+__all__ = ["Recipe", "load_recipe", "recipe_names", "DEFAULT_RECIPE", "SECTIONS"]
