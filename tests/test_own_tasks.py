@@ -140,7 +140,7 @@ class TouchTheBlock(Task):
 
 
 def test_a_task_with_its_own_goal_and_reset_records_demos(tmp_path):
-    from peract_data.sim.recorder import record_demo
+    from peract_data.episodes import record_demo
     from peract_data.tasks import load_task_module
 
     (tmp_path / "overriding.py").write_text(OVERRIDING_TASK)
