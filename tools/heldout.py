@@ -25,13 +25,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from peract_data.actions import ActionSpace, half_turn_rotation_bins
+from peract_data.dataset import VoxelShards
+from peract_data.episodes import record_demo
+from peract_data.sim.world import SimConfig, sim_config_of
+from peract_data.voxels import voxel_center
+from peract_model.checkpoint import read_checkpoint_meta
+from peract_model.registry import load_policy
+from stages.generate import GenerateConfig, generate_demos
+from stages.keyframe import KeyframeStageConfig, extract_keyframes
+from stages.voxelize import VoxelizeConfig, voxelize_demos
+
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def _record(task: str, seed: int, image_size: int, meshes: str):
-    from peract_data.episodes import record_demo
-    from peract_data.sim.world import SimConfig
-
     return record_demo(task, seed, image_size, sim_config=SimConfig(image_size=image_size, robot_visual_meshes=meshes))
 
 
@@ -44,11 +52,6 @@ def record_visual(task: str, seed: int, image_size: int):
 
 
 def heldout_voxels(out: Path, contract: dict, demos: int, workers: int) -> Path:
-    from peract_data.sim.world import sim_config_of
-    from stages.generate import GenerateConfig, generate_demos
-    from stages.keyframe import KeyframeStageConfig, extract_keyframes
-    from stages.voxelize import VoxelizeConfig, voxelize_demos
-
     meshes = sim_config_of(contract).robot_visual_meshes
     folder = out / f"{meshes}-{contract['voxel_size']}-{contract['language_encoder']}-{demos}"
     if not (folder / "voxels").exists():
@@ -74,11 +77,6 @@ def _circular_bin_distance(a: np.ndarray, b: np.ndarray, bins: int) -> np.ndarra
 
 
 def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[str, dict]:
-    from peract_data.actions import ActionSpace, half_turn_rotation_bins
-    from peract_data.dataset import VoxelShards
-    from peract_data.voxels import voxel_center
-    from peract_model.registry import load_policy
-
     agent = load_policy(checkpoint, method="peract")
     ds = VoxelShards(voxels)
     n = int(ds.attrs["voxel_size"])
@@ -122,8 +120,6 @@ def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[st
 
 
 def main() -> None:
-    from peract_model.checkpoint import read_checkpoint_meta
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", help="RUN folders (each with checkpoints/)")
     ap.add_argument("--demos", type=int, default=8, help="held-out demos per task")

@@ -16,12 +16,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from peract_data.dataset import VoxelShards, loss_targets
+from peract_model.losses import peract_loss
+from peract_model.peract.config import PRESETS
+from peract_model.registry import load_model
+from stages.generate import GenerateConfig, generate_demos
+from stages.keyframe import extract_keyframes
+from stages.train import TrainConfig, train
+from stages.voxelize import VoxelizeConfig, voxelize_demos
+
 
 def heldout_metrics(checkpoint: Path, shards_path: Path, batch: int = 8) -> dict:
-    from peract_data.dataset import VoxelShards, loss_targets
-    from peract_model.registry import load_model
-    from peract_model.losses import peract_loss
-
     model, _ = load_model(checkpoint)
     ds = VoxelShards(shards_path)
     keyframe_pairs = np.flatnonzero(ds.columns["kind"] == 0)
@@ -40,12 +45,6 @@ def heldout_metrics(checkpoint: Path, shards_path: Path, batch: int = 8) -> dict
 
 
 def main() -> None:
-    from peract_model.peract.config import PRESETS
-    from stages.generate import GenerateConfig, generate_demos
-    from stages.keyframe import extract_keyframes
-    from stages.train import TrainConfig, train
-    from stages.voxelize import VoxelizeConfig, voxelize_demos
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default="open_drawer")
     ap.add_argument("--train-demos", type=int, default=10)
