@@ -3,6 +3,7 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 
@@ -221,7 +222,10 @@ def test_ddp_two_cpu_processes_keep_replicas_equal(shards, tmp_path):
     run = tmp_path / "ddp"
     run.mkdir()
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29517",
+    with socket.socket() as s:       # a free port: another run on the machine may hold a fixed one
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(port),
                     "--no-python", sys.executable, "-c", _DDP_SCRIPT, str(shards), str(run)],
                    check=True, env=env, capture_output=True, timeout=240)
     rows = [json.loads((run / f"rank{r}.json").read_text()) for r in (0, 1)]
