@@ -19,10 +19,11 @@ each clock read; the allocator variants are then moot, so glibc only) and report
 memory and the inference rate (calls per second at batch 1 = frames per second of the agent's
 network). The paper reports 2.23 fps inference on a Titan X, RVT re-measured 4.9 fps.
 
-The baselines (``--methods``, ``peract_model.registry``) get the same train step (forward + their
-loss + backward + LAMB) and inference (eval forward) on synthetic inputs shaped as the ``default``
-recipe's data, at ``--method-preset`` (cpu), and a table of ratios against PerAct's ``cpu`` preset
-measured in the same run (on ``--device`` too).
+The other methods (``--methods``, ``peract_model.registry``: the baselines and RVT) get the same
+train step (forward + their loss + backward + LAMB) and inference (eval forward) on synthetic inputs
+shaped as the ``default`` recipe's data, at ``--method-preset`` (cpu), and a table of ratios against
+PerAct's ``cpu`` preset measured in the same run (on ``--device`` too), with the training samples per
+second; RVT's per-batch rendering of its views is timed too and counted in its samples per second.
 
 Variants: fp32 vs bf16 autocast (``torch.autocast(device type, torch.bfloat16)``), contiguous vs
 ``channels_last_3d`` (model and voxel grid), glibc malloc vs tcmalloc (``LD_PRELOAD`` of
@@ -202,11 +203,15 @@ def _method_batch(method: str, cfg, batch: int, g) -> dict:
     lang = torch.randn(batch, 77, BENCH_CONTRACT["language_dim"], generator=g)
     mask = torch.zeros(batch, 77, dtype=torch.bool)
     mask[:, :12] = True
-    out = {"proprio": torch.rand(batch, 4, generator=g), "lang_tokens": lang, "lang_mask": mask}
+    out = {"proprio": torch.rand(batch, 4, generator=g), "lang_tokens": lang, "lang_mask": mask,
+           "rot_bins": torch.randint(0, 72, (batch, 3), generator=g), "grip": torch.randint(0, 2, (batch,), generator=g),
+           "collide": torch.randint(0, 2, (batch,), generator=g)}
     if method.startswith("image_bc"):
         n = cfg.image_size
         return {**out, "image": torch.randn(batch, 6, n, n, generator=g), "target": torch.rand(batch, 9, generator=g),
                 "bounds": SCENE_BOUNDS}
+    if method == "rvt":
+        return {**out, **_rvt_batch(cfg, batch, g)}
     for i, n in enumerate(cfg.voxel_sizes):                # ~4 % occupied grids, as the scenes
         grid = torch.zeros(batch, 10, n, n, n)
         occ = torch.rand(batch, 1, n, n, n, generator=g) < 0.04
@@ -216,8 +221,23 @@ def _method_batch(method: str, cfg, batch: int, g) -> dict:
         out.setdefault("grids", []).append(grid)
         out[f"trans_index{i}"] = torch.randint(0, n, (batch, 3), generator=g)
         out[f"trans_coord{i}"] = out[f"trans_index{i}"].float()
-    return {**out, "rot_bins": torch.randint(0, 72, (batch, 3), generator=g),
-            "grip": torch.randint(0, 2, (batch,), generator=g), "collide": torch.randint(0, 2, (batch,), generator=g)}
+    return out
+
+
+def _rvt_batch(cfg, batch: int, g) -> dict:
+    """RVT's inputs: the fused clouds of the default recipe's cameras (4 x 128^2 points, 70 % in the
+    scene bounds) rendered to its views, and its targets."""
+    import torch
+    from peract_data.scene import SCENE_BOUNDS
+    from peract_model.rvt.modeling import render_views
+
+    cams, side = len(BENCH_CONTRACT["cameras"]), BENCH_CONTRACT["image_size"]
+    lo, hi = torch.tensor(SCENE_BOUNDS[:3]), torch.tensor(SCENE_BOUNDS[3:])
+    points = lo + (torch.rand(batch, cams * side * side, 3, generator=g) * 1.2 - 0.1) * (hi - lo)
+    rgb = torch.randint(0, 256, points.shape, generator=g, dtype=torch.uint8)
+    coord = torch.rand(batch, 3, generator=g) * (cfg.image_size - 1)
+    return {"cloud": (points, rgb, SCENE_BOUNDS, cfg.image_size), "views": render_views(points, rgb, SCENE_BOUNDS, cfg.image_size),
+            "trans_coord": coord, "trans_index": coord.round().long()}
 
 
 def run_method_worker(spec: dict) -> dict:
@@ -239,8 +259,8 @@ def run_method_worker(spec: dict) -> dict:
     def autocast():
         return torch.autocast(dev.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
 
-    inputs = ([[g.to(dev) for g in batch["grids"]]] if "grids" in batch else [batch["image"].to(dev)]) + \
-        [batch["proprio"].to(dev), batch["lang_tokens"].to(dev), batch["lang_mask"].to(dev)]
+    first = [g.to(dev) for g in batch["grids"]] if "grids" in batch else batch.get("views", batch.get("image")).to(dev)
+    inputs = [first, batch["proprio"].to(dev), batch["lang_tokens"].to(dev), batch["lang_mask"].to(dev)]
     model.eval()
 
     def infer_call():
@@ -251,7 +271,13 @@ def run_method_worker(spec: dict) -> dict:
     rss_infer = _rss_mb()
     train, train_cpu, losses = _time_training(   # channels_last grids for C2F-ARM, as training
         model, lambda: method.losses(model, batch, cfg, dev, autocast, True)["loss"], spec, device)
-    return {**spec, "params": count_parameters(model), "train_all": train, "infer_all": infer,
+    render = None
+    if "cloud" in batch:                         # RVT renders every sample's views: timed on its own
+        from peract_model.rvt.modeling import render_views
+
+        points, rgb, bounds, n = batch["cloud"]
+        render = _time_calls(lambda: render_views(points.to(dev), rgb.to(dev), bounds, n), spec, device)[0]
+    return {**spec, "params": count_parameters(model), "train_all": train, "infer_all": infer, "render_all": render,
             "train_cpu_all": train_cpu, "infer_cpu_all": infer_cpu, "rss_infer_mb": rss_infer,
             "rss_peak_mb": _rss_mb(), "loss_first": losses[0], "loss_last": losses[-1],
             "gpu_peak_mb": torch.cuda.max_memory_allocated(device) / 2**20 if dev.type == "cuda" else None,
@@ -272,7 +298,7 @@ def print_methods(rows: list[dict]) -> None:
     if not ms:
         return
     hdr = (f"\n{'method (preset)':<26}{'B':>3} {'alloc':<9}{'dtype':<6}{'params':>10}{'train min':>10}{'cpu':>7}"
-           f"{'x cpu':>7}{'infer min':>10}{'x cpu':>7}{'RSS peak':>9}")
+           f"{'x cpu':>7}{'infer min':>10}{'x cpu':>7}{'render':>8}{'samples/s':>10}{'x cpu':>7}{'RSS peak':>9}")
     print(hdr)
     print("-" * len(hdr))
     for r in ms:
@@ -283,9 +309,14 @@ def print_methods(rows: list[dict]) -> None:
         b = base.get((r["batch"], r["dtype"], r["alloc"]))
         xt = f"{b['train_min_s'] / r['train_min_s']:7.2f}" if b else f"{'-':>7}"
         xi = f"{b['infer_min_s'] / r['infer_min_s']:7.2f}" if b else f"{'-':>7}"
+        render = min(r["render_all"]) if r.get("render_all") else 0.0
+        rate = r["batch"] / (r["train_min_s"] + render)
+        xs = f"{rate / (b['batch'] / b['train_min_s']):7.2f}" if b else f"{'-':>7}"
         print(head + f"{r['params']:>10,}{r['train_min_s']:10.3f}{r['train_cpu_min_s']:7.3f}{xt}"
-              f"{r['infer_min_s']:10.3f}{xi}{r['rss_peak_mb']:9.0f}")
-    print("x cpu = PerAct cpu preset's time / the method's (wall minima, same run; > 1 = the method is faster)")
+              f"{r['infer_min_s']:10.3f}{xi}{render:8.3f}{rate:10.1f}{xs}{r['rss_peak_mb']:9.0f}")
+    print("x cpu = PerAct cpu preset's time / the method's (wall minima, same run; > 1 = the method is faster);\n"
+          "render = RVT's views of one batch (min); samples/s = batch / (train step + render), its x cpu against\n"
+          "PerAct's cpu batch / train step (PerAct's voxelization is not timed: the ratio is RVT's lower bound)")
 
 
 def aggregate(results: list[dict]) -> dict:
@@ -301,6 +332,7 @@ def aggregate(results: list[dict]) -> dict:
     for k in ("train_cpu", "infer_cpu"):
         r[f"{k}_all"] = [t for x in ok for t in x[f"{k}_all"]]
         r[f"{k}_min_s"] = min(r[f"{k}_all"])
+    r["render_all"] = [t for x in ok for t in (x.get("render_all") or [])]
     r["rss_infer_mb"] = max(x["rss_infer_mb"] for x in ok)
     r["rss_peak_mb"] = max(x["rss_peak_mb"] for x in ok)
     r["rounds"] = len(ok)
@@ -491,7 +523,7 @@ def _arguments(argv):
     ap.add_argument("--split-layout", default="channels_last", choices=("contiguous", "channels_last"))
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a PerceiverConfig field of every preset (repeatable), e.g. voxel_size=50")
-    ap.add_argument("--methods", default="image_bc_cnn,image_bc_vit,c2farm_bc",
+    ap.add_argument("--methods", default="image_bc_cnn,image_bc_vit,c2farm_bc,rvt",
                     help="baselines (peract_model.registry) measured against PerAct's cpu preset; '' = none")
     ap.add_argument("--method-preset", default="cpu", help="the baselines' preset")
     ap.add_argument("--json", default="", help="also write all results to this file")

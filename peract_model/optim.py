@@ -7,9 +7,13 @@ from dataclasses import dataclass
 
 from peract_data.errors import ArtifactError
 
-LR_SCHEDULES = ("constant", "wsd")
+LR_SCHEDULES = ("constant", "wsd", "warmup_cosine")
 WSD_DECAY_FRACTION = 0.25
 """Share of the iterations over which the "wsd" schedule decays linearly to 0."""
+WARMUP_FRACTION = 0.05
+"""Share of the iterations over which the "warmup_cosine" schedule ramps linearly up to lr (RVT's warm-up)."""
+COSINE_FINAL_FRACTION = 0.01
+"""Where the "warmup_cosine" schedule ends, as a fraction of lr (RVT's cosine decay to lr / 100)."""
 
 
 @dataclass(frozen=True)
@@ -19,7 +23,8 @@ class Optimizer:
     lr: float = 5e-4
     """LAMB learning rate (the reference's)."""
     lr_schedule: str = "constant"
-    """"constant" (the reference's) or "wsd": constant, then linear to 0 over the last quarter."""
+    """"constant" (the reference's); "wsd": constant, then linear to 0 over the last quarter;
+    "warmup_cosine": linear warm-up, then cosine decay to lr / 100 (RVT's)."""
     weight_decay: float = 1e-6
     """LAMB weight decay (the reference's)."""
 
@@ -40,6 +45,13 @@ class Optimizer:
         if self.lr_schedule == "wsd":
             decay_steps = max(1, round(WSD_DECAY_FRACTION * iterations))
             return self.lr * min(1.0, (iterations - step) / decay_steps)
+        if self.lr_schedule == "warmup_cosine":
+            warmup = max(1, round(WARMUP_FRACTION * iterations))
+            if step < warmup:
+                return self.lr * (step + 1) / warmup
+            done = (step - warmup) / max(1, iterations - warmup - 1)
+            low = self.lr * COSINE_FINAL_FRACTION
+            return low + (self.lr - low) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, done)))
         return self.lr
 
     def build(self, parameters):
@@ -55,4 +67,4 @@ def check_finite(value, name: str) -> None:
         raise ArtifactError(f"--{name.replace('_', '-')} must be a finite number, got {value!r}")
 
 
-__all__ = ["Optimizer", "LR_SCHEDULES", "WSD_DECAY_FRACTION", "check_finite"]
+__all__ = ["Optimizer", "LR_SCHEDULES", "WSD_DECAY_FRACTION", "WARMUP_FRACTION", "COSINE_FINAL_FRACTION", "check_finite"]

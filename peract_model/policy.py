@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from peract_data.language import get_encoder
+from peract_data.observation import EPISODE_LENGTH, fused_point_cloud, proprio_vector
 
 
 class GoalPolicy:
@@ -42,6 +43,15 @@ class GoalPolicy:
                 mask[:, 0] = True
             self._lang[goal] = (tokens, mask)
         return self._lang[goal]
+
+    def observe_point_cloud(self, images: dict, gripper_open: bool, finger_positions, step: int):
+        """The ``observe`` of the point-cloud methods: ((points (P, 3), RGB (P, 3)) fused from the
+        contract's cameras, proprio (1, 4), None), as their training samples are built."""
+        cams = self.contract["cameras"]
+        cloud = fused_point_cloud(*([getattr(images[c], n) for c in cams] for n in ("depth", "intrinsics",
+                                                                                 "extrinsics", "rgb")))
+        length = int(self.contract.get("episode_length", EPISODE_LENGTH))
+        return cloud, torch.from_numpy(proprio_vector(gripper_open, finger_positions, step, length))[None], None
 
 
 __all__ = ["GoalPolicy"]

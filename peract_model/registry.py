@@ -22,12 +22,14 @@ from peract_model.device import resolve_device
 from peract_model.image_bc.modeling import ImageBCMethod
 from peract_model.method import Method
 from peract_model.peract.modeling import PerActMethod
+from peract_model.rvt.modeling import RVTMethod
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     ImageBCMethod("image_bc_cnn", "Image-BC (CNN)", vit=False),
     ImageBCMethod("image_bc_vit", "Image-BC (ViT)", vit=True),
     C2FARMMethod(),
     PerActMethod(),
+    RVTMethod(),
 )}
 PAPER_ORDER = tuple(METHODS)
 """Table 1's rows (PerAct w/o Lang is PerAct evaluated with ``--no-language``, before PerAct)."""

@@ -21,7 +21,7 @@ from torch import nn
 from peract_data.actions import ActionSpace, quaternion_to_rotation_bins, rotation_bins_to_quaternion
 from peract_data.augmentation import augment_sample
 from peract_data.frames import FrameSamples, frames_contract
-from peract_data.observation import EPISODE_LENGTH, crop_bounds, fused_point_cloud, proprio_vector
+from peract_data.observation import crop_bounds
 from peract_data.voxels import (point_to_voxel_coordinate, point_to_voxel_index, points_from_cameras, voxel_center,
                                 voxelize_points)
 from peract_model import losses as L
@@ -174,11 +174,7 @@ class C2FARMPolicy(GoalPolicy):
         self.subvoxel_sigma = float(subvoxel_sigma)
 
     def observe(self, images: dict, gripper_open: bool, finger_positions, step: int):
-        cams = self.contract["cameras"]
-        pts, rgb = fused_point_cloud(*([getattr(images[c], n) for c in cams]
-                                       for n in ("depth", "intrinsics", "extrinsics", "rgb")))
-        proprio = proprio_vector(gripper_open, finger_positions, step, int(self.contract.get("episode_length", EPISODE_LENGTH)))
-        return (pts, rgb), torch.from_numpy(proprio)[None], None
+        return self.observe_point_cloud(images, gripper_open, finger_positions, step)
 
     @torch.no_grad()
     def act_on_goal(self, cloud, proprio, goal: str) -> dict:

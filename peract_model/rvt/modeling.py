@@ -1,0 +1,333 @@
+"""RVT (Goyal et al. 2023) with RVT-2's action heads (Goyal et al. 2024): the point cloud rendered
+into three orthographic views, a multi-view transformer, per-view translation heatmaps read back
+in 3D, and rotation / gripper / collision read from the features at the target's projections.
+
+Data: the frames artifact (C2F-ARM's), not the voxels one: the cameras' own points render views
+without the holes one mean point per voxel leaves, and the closed loop renders the cloud it sees.
+
+Data flow (``n = image_size``, ``p = patch_size``, ``g = n / p``, ``D = dim``)::
+
+    fused cloud (B, P, 3) + RGB, after the sample's SE(3) augmentation
+        --z-buffer (render_views)--> views (B, 3, 9, n, n): top, front, side
+    views --p x p patches--> (B, 3, g^2, D) + learned positions + proprio features (tiled)
+        --view_layers x self-attention within each view-->
+        [language tokens (masked) ; all views' tokens] --joint_layers x self-attention-->
+    heatmaps: tokens --linear, pixel shuffle x p--> + 1x1 conv of the views --ReLU, 1x1--> (B, 3, n, n)
+    heads: the tokens bilinearly sampled at the point's 3 projections + each view's max-pool
+        --MLP--> gripper, collision; roll -> pitch (| roll) -> yaw (| roll, pitch), 72 bins each
+
+The point is the target in training and the readout when acting: the n^3 lattice of voxel
+centres over the scene bounds, scored by the sum of the views' softmax probabilities at its
+three projections (:func:`lattice_readout`). Deviations from RVT / RVT-2: docs/stages.md.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from peract_data.actions import ActionSpace, quaternion_to_rotation_bins, rotation_bins_to_quaternion
+from peract_data.augmentation import augment_sample
+from peract_data.frames import FrameSamples, frames_contract
+from peract_data.observation import fused_point_cloud
+from peract_data.voxels import normalize_rgb, point_to_voxel_coordinate, point_to_voxel_index, voxel_center
+from peract_model.attention import Block
+from peract_model.losses import rotation_loss, unflatten_voxel_index
+from peract_model.method import Method, fit_config
+from peract_model.policy import GoalPolicy
+from peract_model.rvt.config import PRESETS, VIEW_CHANNELS, RVTConfig
+
+VIEWS = (("top", (0, 1), 2), ("front", (1, 2), 0), ("side", (0, 2), 1))
+"""Each view: its name, the workspace axes along its rows and columns (row axis first) and the axis
+it looks along, from that axis's upper bound (top: from above; front: from +x; side: from +y)."""
+DEPTH_LEVELS = 1 << 20
+"""Depth quantisation of the z-buffer keys (about 1 um over a 1 m cube)."""
+_EMPTY = torch.iinfo(torch.int64).max
+
+
+# ----------------------------------------------------------------------------------------------
+# Rendering and projection (pure tensor functions)
+# ----------------------------------------------------------------------------------------------
+
+def render_views(points: torch.Tensor, rgb: torch.Tensor, bounds, n: int) -> torch.Tensor:
+    """(B, P, 3) world points (NaN or outside ``bounds``: dropped) and their uint8 RGB (B, P, 3) ->
+    (B, 3, 9, n, n) orthographic views (:data:`VIEWS`), each pixel the point nearest its camera:
+    RGB in [-1, 1], workspace xyz in [-1, 1] over ``bounds``, depth from the view's face as a
+    fraction of the cube (-1 where the pixel saw nothing; RGB and xyz 0 there) and the pixel's
+    (row, column) centre in [-1, 1]. One ``scatter_reduce(amin)`` over (depth, point) keys."""
+    b, p, _ = points.shape
+    dev = points.device
+    lo = torch.tensor(bounds[:3], dtype=torch.float32, device=dev)
+    hi = torch.tensor(bounds[3:], dtype=torch.float32, device=dev)
+    u = (points.float() - lo) / (hi - lo)                                   # [0, 1] inside the cube
+    inside = ((u >= 0) & (u <= 1)).all(-1)                                  # NaN -> False
+    u = torch.where(inside[..., None], u, torch.zeros((), device=dev))
+    cell = (u * n).long().clamp_(0, n - 1)
+    ids = torch.arange(p, device=dev)
+    keys, buckets = [], []
+    for v, (_, (ra, ca), da) in enumerate(VIEWS):
+        depth = ((1.0 - u[..., da]) * (DEPTH_LEVELS - 1)).round().long()
+        keys.append(depth * p + ids)
+        frame = torch.arange(b, device=dev)[:, None] * len(VIEWS) + v
+        buckets.append((frame * n + cell[..., ra]) * n + cell[..., ca])
+    size = b * len(VIEWS) * n * n                                           # one extra bucket takes the dropped points
+    bucket = torch.where(inside[:, None, :], torch.stack(buckets, 1), size)  # (B, 3, P)
+    zbuf = torch.full((size + 1,), _EMPTY, dtype=torch.int64, device=dev)
+    zbuf.scatter_reduce_(0, bucket.reshape(-1), torch.stack(keys, 1).reshape(-1), "amin")
+    zbuf = zbuf[:size].view(b, len(VIEWS) * n * n)
+    hit = zbuf != _EMPTY
+    winner = torch.where(hit, zbuf % max(p, 1), 0)[..., None].expand(-1, -1, 3)
+    px = torch.cat([normalize_rgb(rgb.to(dev).gather(1, winner)), u.gather(1, winner) * 2 - 1], -1)  # (B, 3 n^2, 6)
+    px = torch.where(hit[..., None], px, torch.zeros((), device=dev))
+    depth = torch.where(hit, (zbuf // max(p, 1)).float() / (DEPTH_LEVELS - 1), torch.full((), -1.0, device=dev))
+    centres = (torch.arange(n, dtype=torch.float32, device=dev) + 0.5) / n * 2 - 1
+    loc = torch.stack(torch.meshgrid(centres, centres, indexing="ij"), -1).reshape(1, n * n, 2)
+    loc = loc.expand(b * len(VIEWS), -1, -1).reshape(b, len(VIEWS) * n * n, 2)
+    out = torch.cat([px, depth[..., None], loc], -1).view(b, len(VIEWS), n, n, VIEW_CHANNELS)
+    return out.permute(0, 1, 4, 2, 3).contiguous()
+
+
+def view_coordinates(coord: torch.Tensor) -> torch.Tensor:
+    """(..., 3) continuous lattice coordinates (cell i's centre at i; ``point_to_voxel_coordinate``)
+    -> (..., 3, 2): the (row, column) pixel coordinates of the point in each view."""
+    return torch.stack([coord[..., list(axes)] for _, axes, _ in VIEWS], -2)
+
+
+def heatmap_target(coords: torch.Tensor, n: int, sigma: float, truncate: float) -> torch.Tensor:
+    """(B, 3, 2) pixel coordinates -> (B, 3, n, n) Gaussian targets of std ``sigma`` pixels, zero
+    beyond ``truncate`` sigmas, each view normalised to sum 1."""
+    r = torch.arange(n, dtype=torch.float32, device=coords.device)
+    c = coords.float()
+    d2 = (r[:, None] - c[..., 0, None, None]) ** 2 + (r[None, :] - c[..., 1, None, None]) ** 2
+    w = torch.exp(-d2 / (2 * sigma ** 2)) * (d2 <= (truncate * sigma) ** 2)
+    return w / w.sum((-2, -1), keepdim=True).clamp(min=1e-12)
+
+
+def heatmap_loss(heatmaps: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Softmax cross-entropy of each view's (B, 3, n, n) logits against its target, mean over views and batch."""
+    logp = heatmaps.float().flatten(2).log_softmax(-1)
+    return -(target.flatten(2) * logp).sum(-1).mean()
+
+
+def lattice_readout(heatmaps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, 3, n, n) logits -> (index (B, 3) long of the best n^3 lattice cell, scores (B, n, n, n)):
+    each cell scored by the sum of the views' softmax probabilities at its projections."""
+    b, v, n, _ = heatmaps.shape
+    prob = heatmaps.float().flatten(2).softmax(-1).view(b, v, n, n)
+    scores = heatmaps.new_zeros((b, n, n, n), dtype=torch.float32)
+    for i, (_, (ra, ca), _) in enumerate(VIEWS):
+        shape = [b, 1, 1, 1]
+        shape[1 + ra], shape[1 + ca] = n, n
+        scores = scores + prob[:, i].reshape(shape)
+    return unflatten_voxel_index(scores.view(b, -1).argmax(1), n), scores
+
+
+# ----------------------------------------------------------------------------------------------
+# The network
+# ----------------------------------------------------------------------------------------------
+
+def trim_language(tokens: torch.Tensor, mask: torch.Tensor | None):
+    """(B, L, D) tokens and (B, L) mask cut after the batch's last valid token: the padding is
+    masked out of attention, so only its cost goes (the view tokens' outputs are the same)."""
+    if mask is None:
+        return tokens, None
+    mask = mask.to(torch.bool)
+    valid = mask.any(0).nonzero()
+    keep = int(valid[-1]) + 1 if len(valid) else 1
+    return tokens[:, :keep], mask[:, :keep]
+
+
+class MultiViewTransformer(nn.Module):
+    """RVT's network. ``forward(views, proprio, lang_tokens, lang_mask, point=None, rot_teacher=None)``
+    returns ``heatmaps`` (B, 3, n, n) logits, ``rot`` (B, 3, bins), ``grip`` and ``collide`` (B, 2),
+    the heads read at ``point`` (B, 3) lattice coordinates (training: the target's) or, when it is
+    None, at the readout, returned as ``trans_index`` (B, 3) with its ``scores`` (B, n, n, n).
+    ``rot_teacher`` (B, 3) bins: the roll and pitch the later rotation heads are conditioned on
+    (teacher forcing); None: their own argmax."""
+
+    def __init__(self, cfg: RVTConfig):
+        super().__init__()
+        self.cfg = cfg.validate()
+        d, g, p, h = cfg.dim, cfg.grid_size, cfg.patch_size, cfg.decoder_channels
+        views = len(VIEWS)
+        self.patchify = nn.Conv2d(VIEW_CHANNELS, d, p, stride=p)
+        self.view_pos = nn.Parameter(torch.randn(views, g * g, d) * 0.02)
+        self.proprio = nn.Linear(cfg.proprio_dim, d) if cfg.proprio_dim else None
+        self.lang_proj = nn.Linear(cfg.lang_dim, d)
+        self.lang_pos = nn.Parameter(torch.randn(cfg.lang_tokens, d) * 0.02)
+        heads = (d, None, cfg.heads, d // cfg.heads, cfg.ff_mult, 0.0)
+        self.view_blocks = nn.ModuleList([Block(*heads) for _ in range(cfg.view_layers)])
+        self.joint_blocks = nn.ModuleList([Block(*heads) for _ in range(cfg.joint_layers)])
+        self.norm = nn.LayerNorm(d)
+        self.upsample = nn.Linear(d, p * p * h)
+        self.view_conv = nn.Conv2d(VIEW_CHANNELS, h, 1)
+        self.heatmap = nn.Conv2d(h, 1, 1)
+        bins, hid = cfg.rotation_bins, cfg.head_hidden
+        self.head_mlp = nn.Sequential(nn.Linear(2 * views * d, hid), nn.ReLU(), nn.Linear(hid, hid), nn.ReLU())
+        self.rot_heads = nn.ModuleList([nn.Linear(hid + i * bins, bins) for i in range(3)])
+        self.grip = nn.Linear(hid, 2)
+        self.collide = nn.Linear(hid, 2)
+
+    def forward(self, views, proprio, lang_tokens, lang_mask=None, point=None, rot_teacher=None):
+        features, heatmaps = self.encode(views, proprio, lang_tokens, lang_mask)
+        out = {"heatmaps": heatmaps}
+        if point is None:
+            with torch.no_grad():
+                point, out["scores"] = lattice_readout(heatmaps)
+            out["trans_index"] = point
+        out.update(self.action_heads(features, view_coordinates(point.float()), rot_teacher))
+        return out
+
+    def encode(self, views, proprio, lang_tokens, lang_mask):
+        """(token features (B, 3, D, g, g), heatmap logits (B, 3, n, n))."""
+        cfg = self.cfg
+        b, v, n, g, d = views.shape[0], len(VIEWS), cfg.image_size, cfg.grid_size, cfg.dim
+        flat_views = views.flatten(0, 1)                                     # (B 3, 9, n, n)
+        tok = self.patchify(flat_views).flatten(2).transpose(1, 2).reshape(b, v, g * g, d) + self.view_pos
+        if self.proprio is not None:
+            tok = tok + self.proprio(proprio.to(tok.dtype))[:, None, None, :]
+        tok = tok.reshape(b * v, g * g, d)
+        for block in self.view_blocks:
+            tok = block(tok)
+        lang_tokens, lang_mask = trim_language(lang_tokens, lang_mask)
+        n_lang = lang_tokens.shape[1]
+        lang = self.lang_proj(lang_tokens) + self.lang_pos[:n_lang]
+        seq = torch.cat([lang.to(tok.dtype), tok.reshape(b, v * g * g, d)], 1)
+        mask = None
+        if lang_mask is not None:
+            mask = torch.cat([lang_mask, lang_mask.new_ones(b, v * g * g)], 1)
+        for block in self.joint_blocks:
+            seq = block(seq, mask=mask)
+        tok = self.norm(seq[:, n_lang:]).reshape(b * v, g * g, d)
+        up = self.upsample(tok).transpose(1, 2).reshape(b * v, -1, g, g)
+        up = F.pixel_shuffle(up, cfg.patch_size)                              # (B 3, h, n, n)
+        fine = F.relu(up + self.view_conv(flat_views).to(up.dtype))
+        heatmaps = self.heatmap(fine).view(b, v, n, n)
+        features = tok.transpose(1, 2).reshape(b, v, d, g, g)
+        return features, heatmaps
+
+    def action_heads(self, features, coords, rot_teacher=None):
+        """``rot``, ``grip``, ``collide`` from the (B, 3, D, g, g) features sampled at the point's
+        (B, 3, 2) pixel coordinates (bilinear, on the token grid) and each view's max-pool."""
+        b, v, d, g, _ = features.shape
+        n = self.cfg.image_size
+        grid = ((coords.flip(-1).float() + 0.5) / n * 2 - 1).reshape(b * v, 1, 1, 2)   # (x = column, y = row)
+        flat = features.flatten(0, 1)
+        local = F.grid_sample(flat, grid.to(flat.dtype), mode="bilinear", padding_mode="border", align_corners=False)
+        pooled = features.amax(dim=(3, 4))
+        h = self.head_mlp(torch.cat([local.reshape(b, v * d), pooled.reshape(b, v * d)], -1))
+        bins = self.cfg.rotation_bins
+        logits, given = [], []
+        for axis, head in enumerate(self.rot_heads):
+            logits.append(head(torch.cat([h, *given], -1)))
+            chosen = rot_teacher[:, axis] if rot_teacher is not None else logits[-1].argmax(-1)
+            given.append(F.one_hot(chosen.long(), bins).to(h.dtype))
+        return {"rot": torch.stack(logits, 1), "grip": self.grip(h), "collide": self.collide(h)}
+
+
+# ----------------------------------------------------------------------------------------------
+# The policy
+# ----------------------------------------------------------------------------------------------
+
+class RVTPolicy(GoalPolicy):
+    """RVT in the closed loop: render the observed cloud, read the lattice point, then its heads."""
+
+    def __init__(self, model: MultiViewTransformer, *, contract: dict, no_language: bool = False):
+        super().__init__(contract, no_language)
+        self.model, self.cfg = model, model.cfg
+
+    def observe(self, images: dict, gripper_open: bool, finger_positions, step: int):
+        return self.observe_point_cloud(images, gripper_open, finger_positions, step)
+
+    @torch.no_grad()
+    def act_on_goal(self, cloud, proprio, goal: str) -> dict:
+        pts, rgb = cloud
+        tokens, mask = self.language(goal)
+        self.model.eval()
+        dev = next(self.model.parameters()).device
+        bounds = tuple(float(x) for x in self.contract["scene_bounds"])
+        views = render_views(pts[None].to(dev), rgb[None].to(dev), bounds, self.cfg.image_size)
+        out = self.model(views, proprio.to(dev), tokens.to(dev), mask.to(dev))
+        index, rot = out["trans_index"].cpu(), out["rot"].argmax(-1).cpu()
+        grip, coll = out["grip"].argmax(-1).cpu(), out["collide"].argmax(-1).cpu()
+        quat = rotation_bins_to_quaternion(rot[0].numpy(), ActionSpace(rotation_bins=self.cfg.rotation_bins))
+        return {"position": voxel_center(index.numpy(), bounds, self.cfg.image_size), "quaternion": quat[None],
+                "gripper_open": grip.numpy(), "ignore_collisions": coll.numpy(), "trans_index": index,
+                "rot_bins": rot, "q_trans": out["scores"].cpu()}
+
+
+# ----------------------------------------------------------------------------------------------
+# The method: trained on frames, each batch rendered after its augmentation
+# ----------------------------------------------------------------------------------------------
+
+class RVTMethod(Method):
+    name, title, data_kind, data_stage = "rvt", "RVT", "frames", "frames"
+    config_class, presets = RVTConfig, PRESETS
+
+    def build(self, cfg):
+        return MultiViewTransformer(cfg)
+
+    def open_data(self, path, device=None):
+        return FrameSamples(path)
+
+    def contract(self, data):
+        return frames_contract(data)
+
+    def model_config(self, preset, contract):
+        return fit_config(self.preset(preset), lang_dim=contract["language_dim"],
+                         rotation_bins=contract["rotation_bins"])
+
+    def batch(self, data, indices, cfg, augment, rng):
+        """The samples' fused clouds, each moved with its target by one SE(3) draw, rendered; the
+        target in lattice coordinates and its rotation bins."""
+        b = data.batch(indices)
+        cams = data.cameras
+        poses = b["target_pose"].numpy()
+        clouds, colours = [], []
+        positions, quats = np.zeros((len(poses), 3)), np.zeros((len(poses), 4))
+        for s, pose in enumerate(poses):
+            p, rgb = fused_point_cloud(*([b[f"{c}_{k}"][s] for c in cams] for k in ("depth", "intrinsics",
+                                                                                    "extrinsics", "rgb")))
+            pos, quat = pose[:3], pose[3:]
+            if augment is not None:
+                p, pos, quat, _ = augment_sample(p, pos, quat, rng, augment, data.bounds)
+            clouds.append(p.float())
+            colours.append(rgb)
+            positions[s], quats[s] = pos, quat
+        n = cfg.image_size
+        bins = quaternion_to_rotation_bins(quats, ActionSpace(rotation_bins=cfg.rotation_bins))
+        return {"views": render_views(torch.stack(clouds), torch.stack(colours), data.bounds, n),
+                "proprio": b["proprio"], "lang_tokens": b["lang_tokens"], "lang_mask": b["lang_mask"],
+                "trans_coord": torch.from_numpy(point_to_voxel_coordinate(positions, data.bounds, n).astype(np.float32)),
+                "trans_index": torch.from_numpy(point_to_voxel_index(positions, data.bounds, n)),
+                "rot_bins": torch.from_numpy(bins), "grip": b["gripper_open"], "collide": b["ignore_collisions"],
+                "index": b["index"]}
+
+    def losses(self, net, batch, cfg, device, autocast, channels_last):
+        coord, rot_bins = batch["trans_coord"].to(device), batch["rot_bins"].to(device)
+        with autocast():
+            out = net(batch["views"].to(device), batch["proprio"].to(device), batch["lang_tokens"].to(device),
+                      batch["lang_mask"].to(device), point=coord, rot_teacher=rot_bins)
+        target = heatmap_target(view_coordinates(coord), cfg.image_size, cfg.heatmap_sigma, cfg.heatmap_truncate)
+        grip, collide = batch["grip"].to(device).long(), batch["collide"].to(device).long()
+        res = {"loss_trans": heatmap_loss(out["heatmaps"], target), "loss_rot": rotation_loss(out["rot"], rot_bins),
+               "loss_grip": F.cross_entropy(out["grip"].float(), grip),
+               "loss_collide": F.cross_entropy(out["collide"].float(), collide)}
+        res["loss"] = res["loss_trans"] + res["loss_rot"] + res["loss_grip"] + res["loss_collide"]
+        with torch.no_grad():
+            index, _ = lattice_readout(out["heatmaps"])
+            err = (index - batch["trans_index"].to(device)).abs()
+            res["acc_trans_1vox"] = (err.amax(-1) <= 1).float().mean()
+            res["trans_err_vox"] = err.float().norm(dim=-1).mean()
+            res["acc_rot"] = (out["rot"].argmax(-1) == rot_bins).all(-1).float().mean()
+            res["acc_grip"] = (out["grip"].argmax(-1) == grip).float().mean()
+            res["acc_collide"] = (out["collide"].argmax(-1) == collide).float().mean()
+        return res
+
+    def policy(self, model, meta, no_language):
+        return RVTPolicy(model, contract=meta["data_contract"], no_language=no_language)
+
+
+__all__ = ["MultiViewTransformer", "RVTPolicy", "RVTMethod", "VIEWS", "render_views", "view_coordinates",
+           "heatmap_target", "heatmap_loss", "lattice_readout"]
