@@ -76,8 +76,8 @@ def upgrade_meta(meta: dict) -> dict:
         model = _upgrade_perceiver_config(model)
     for group, names in _MOVED_TO_MODEL_CONFIG.items():
         moved = {k: train.pop(k) for k in names if k in train}
-        if group == "targets" and train["method"] in _WITHOUT_TARGETS:
-            continue
+        if (group == "targets" and train["method"] in _WITHOUT_TARGETS) or not (moved or group in model):
+            continue          # nothing to move: the method's own defaults (a method without the group has none)
         model[group] = {**moved, **model.get(group, {})}
     meta["train_config"], meta["model_config"] = train, model
     return meta

@@ -1,0 +1,184 @@
+"""RVT (``--method rvt``): the z-buffer renderer against a plain per-point computation, the heatmap
+readout, and the method trained, resumed bit for bit and evaluated through the CLI."""
+import hashlib
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from safetensors.torch import load_file
+
+from peract_cli.main import cli
+from peract_data.voxels import point_to_voxel_coordinate, point_to_voxel_index, voxel_center
+from peract_model.optim import Optimizer
+from peract_model.rvt.config import PRESETS
+from peract_model.rvt.modeling import VIEWS, heatmap_target, lattice_readout, render_views, view_coordinates
+from stages.frames import FramesConfig, extract_frames
+from stages.train import read_metrics
+
+TASK = "slide_block_to_color_target"
+BOUNDS = (-0.3, -0.5, 0.6, 0.7, 0.5, 1.6)
+
+
+def _render_by_hand(points: np.ndarray, rgb: np.ndarray, n: int) -> np.ndarray:
+    """(3, 9, n, n) views of one cloud, point by point: the nearest to each view's camera wins
+    (ties: the earlier point)."""
+    lo, hi = np.array(BOUNDS[:3]), np.array(BOUNDS[3:])
+    out = np.zeros((3, 9, n, n))
+    out[:, 6] = -1.0
+    best = np.full((3, n, n), np.inf)
+    centres = (np.arange(n) + 0.5) / n * 2 - 1
+    out[:, 7] = centres[None, :, None]
+    out[:, 8] = centres[None, None, :]
+    for p, c in zip(points, rgb):
+        if not (np.all(p >= lo) and np.all(p <= hi)):
+            continue
+        u = (p - lo) / (hi - lo)
+        cell = np.minimum((u * n).astype(int), n - 1)
+        for v, (_, (ra, ca), da) in enumerate(VIEWS):
+            depth = 1.0 - u[da]
+            r, k = cell[ra], cell[ca]
+            if depth < best[v, r, k] - 1e-6:
+                best[v, r, k] = depth
+                out[v, :3, r, k] = c / 127.5 - 1
+                out[v, 3:6, r, k] = u * 2 - 1
+                out[v, 6, r, k] = depth
+    return out
+
+
+def test_known_points_land_on_known_pixels_and_the_nearest_wins():
+    n = 4
+    lo, size = np.array(BOUNDS[:3]), (np.array(BOUNDS[3:]) - np.array(BOUNDS[:3]))
+    # a, then b above it (same top pixel: b wins the top view), c in front of a along x (wins the front view)
+    u = np.array([[0.1, 0.2, 0.3], [0.1, 0.2, 0.9], [0.6, 0.2, 0.3], [0.9, 0.9, 0.05], [1.5, 0.5, 0.5]])
+    points = lo + u * size
+    rgb = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255], [10, 20, 30], [1, 2, 3]], np.uint8)
+    views = render_views(torch.from_numpy(points)[None].float(), torch.from_numpy(rgb)[None], BOUNDS, n)[0].numpy()
+    assert views.shape == (3, 9, n, n)
+    top, front, side = views
+    np.testing.assert_allclose(top[:3, 0, 0], [-1, 1, -1])                 # b (green) seen from above
+    np.testing.assert_allclose(front[:3, 0, 1], [-1, -1, 1], atol=1e-6)    # c (blue) nearer the +x camera than a
+    np.testing.assert_allclose(side[:3, 0, 1], [1, -1, -1])                # a (red): side pixel (x 0, z 1)
+    np.testing.assert_allclose(side[:3, 2, 1], [-1, -1, 1], atol=1e-6)     # c: side pixel (x 2, z 1)
+    assert top[6, 0, 0] == pytest.approx(0.1, abs=1e-5) and top[6, 1, 1] == -1   # depth from the top; empty
+    # the whole images, and a random cloud with NaN and far points, against the per-point loop
+    np.testing.assert_allclose(views, _render_by_hand(points, rgb, n), atol=1e-5)
+    g = np.random.default_rng(0)
+    cloud = lo + (g.uniform(-0.1, 1.1, (400, 3))) * size
+    cloud[::17] = np.nan
+    colours = g.integers(0, 256, (400, 3), dtype=np.uint8)
+    got = render_views(torch.from_numpy(cloud)[None].float(), torch.from_numpy(colours)[None], BOUNDS, 8)[0]
+    np.testing.assert_allclose(got.numpy(), _render_by_hand(cloud.astype(np.float32).astype(np.float64), colours, 8),
+                               atol=1e-5)
+
+
+def test_heatmap_readout_returns_the_point_it_was_given():
+    n = 16
+    g = np.random.default_rng(1)
+    points = np.array(BOUNDS[:3]) + g.uniform(0, 1, (5, 3)) * (np.array(BOUNDS[3:]) - np.array(BOUNDS[:3]))
+    coord = torch.from_numpy(point_to_voxel_coordinate(points, BOUNDS, n)).float()
+    target = heatmap_target(view_coordinates(coord), n, sigma=1.5, truncate=3.0)
+    assert target.shape == (5, 3, n, n)
+    torch.testing.assert_close(target.sum((-2, -1)), torch.ones(5, 3))
+    pix = view_coordinates(coord)[0, 0]                                   # sample 0, top view
+    far = (torch.arange(n)[:, None] - pix[0]) ** 2 + (torch.arange(n)[None, :] - pix[1]) ** 2 > (3 * 1.5) ** 2
+    assert float(target[0, 0][far].abs().max()) == 0.0                     # truncated at 3 sigma
+    index, scores = lattice_readout(torch.log(target + 1e-12))
+    np.testing.assert_array_equal(index.numpy(), point_to_voxel_index(points, BOUNDS, n))
+    half_cell = (np.array(BOUNDS[3:]) - np.array(BOUNDS[:3])) / n / 2
+    assert np.all(np.abs(voxel_center(index.numpy(), BOUNDS, n) - points) <= half_cell + 1e-9)
+    assert scores.shape == (5, n, n, n)
+
+
+def test_warmup_cosine_ramps_up_then_decays_to_a_hundredth():
+    opt = Optimizer(lr=2e-3, lr_schedule="warmup_cosine")
+    lrs = np.array([opt.learning_rate(s, 1000) for s in range(1000)])
+    np.testing.assert_allclose(lrs[[0, 24, 49]], [2e-3 / 50, 2e-3 / 2, 2e-3])     # 5 % warm-up, linear
+    assert lrs[50] == pytest.approx(2e-3) and lrs[-1] == pytest.approx(2e-5)
+    assert np.all(np.diff(lrs[:50]) > 0) and np.all(np.diff(lrs[50:]) < 0)
+    assert lrs[50 + 475] == pytest.approx((2e-3 + 2e-5) / 2, rel=1e-2)          # the cosine's midpoint
+
+
+@pytest.fixture(scope="module")
+def frames(small_demos, small_keyframes, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rvt") / "frames"
+    extract_frames(small_demos, small_keyframes, out, FramesConfig(language_encoder="hash"))
+    return out
+
+
+def _digest(ckpt) -> str:
+    w = load_file(str(ckpt / "model.safetensors"))
+    h = hashlib.sha256()
+    for k in sorted(w):
+        h.update(k.encode() + w[k].numpy().tobytes())
+    return h.hexdigest()
+
+
+def _train(frames, run, *extra):
+    r = CliRunner().invoke(cli, ["train", str(frames), "--out", str(run), "--recipe", "smoke", "--method", "rvt",
+                                 "--model", "smoke", "--iterations", "4", "--batch-size", "2", "--checkpoint-every", "2",
+                                 "--no-bf16", "--threads", "1", "--no-progress", *extra])
+    assert r.exit_code == 0, r.output
+    return r
+
+
+def test_rvt_trains_resumes_bit_for_bit_and_is_evaluated(frames, tmp_path):
+    r = _train(frames, tmp_path / "straight")
+    assert "translation within 1 voxel" in r.output
+    rows = read_metrics(tmp_path / "straight/metrics.jsonl")
+    assert len(rows) == 4 and all(np.isfinite([x["loss"] for x in rows]))
+    schedule = PRESETS["smoke"].optimizer
+    assert schedule.lr_schedule == "warmup_cosine"
+    assert [x["lr"] for x in rows] == [schedule.learning_rate(s, 4) for s in range(4)] and rows[-1]["lr"] < rows[0]["lr"]
+    # a crash after step 2: its checkpoint and metrics are left; --resume ends where the straight run did
+    shutil.copytree(tmp_path / "straight", tmp_path / "resumed", symlinks=True)
+    ckpts = tmp_path / "resumed/checkpoints"
+    shutil.rmtree(ckpts / "step-0000004")
+    (ckpts / "last").unlink()
+    os.symlink("step-0000002", ckpts / "last")
+    metrics = tmp_path / "resumed/metrics.jsonl"
+    metrics.write_text("".join(metrics.read_text().splitlines(keepends=True)[:2]))
+    r = CliRunner().invoke(cli, ["train", "--out", str(tmp_path / "resumed"), "--resume", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    a, b = (tmp_path / name / "checkpoints/step-0000004" for name in ("straight", "resumed"))
+    assert _digest(a) == _digest(b)
+    assert [x["loss"] for x in read_metrics(metrics)] == [x["loss"] for x in rows]
+    meta = json.loads((a / "checkpoint.json").read_text())
+    assert meta["train_config"]["method"] == "rvt" and meta["data_contract"]["tasks"] == [TASK]
+
+    r = CliRunner().invoke(cli, ["eval", "--checkpoint", str(a), "--recipe", "smoke", "--split", "test",
+                                 "--episodes", "1", "--episode-length", "2", "--out", str(tmp_path / "eval"),
+                                 "--no-progress"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "eval/results.json").read_text())
+    assert res["method"] == "rvt" and res["per_task"][TASK]["episodes"] == 1
+    step = res["per_episode"][0]["actions"][0]
+    assert len(step["position"]) == 3 and abs(np.linalg.norm(step["quaternion"]) - 1) < 1e-3
+    scene = np.array(meta["data_contract"]["scene_bounds"])
+    lo, hi = scene[:3], scene[3:]
+    assert np.all(np.array(step["position"]) >= lo) and np.all(np.array(step["position"]) <= hi)
+    assert len(step["translation_index"]) == 3 and len(step["rotation_bins"]) == 3
+    assert "| RVT |" in (tmp_path / "eval/results.md").read_text()
+
+
+def test_a_batch_renders_the_augmented_cloud_with_its_target(frames):
+    from peract_data.augmentation import AugmentConfig
+    from peract_data.frames import FrameSamples
+    from peract_model.registry import get_method
+
+    m = get_method("rvt")
+    fs = FrameSamples(frames)
+    cfg = m.model_config("smoke", m.contract(fs))
+    plain = m.batch(fs, np.array([0, 1]), cfg, None, np.random.default_rng(0))
+    moved = m.batch(fs, np.array([0, 1]), cfg, AugmentConfig(), np.random.default_rng(0))
+    n = cfg.image_size
+    assert plain["views"].shape == (2, 3, 9, n, n) and plain["rot_bins"].shape == (2, 3)
+    np.testing.assert_array_equal(plain["trans_index"].numpy(),
+                                  point_to_voxel_index(fs.columns["target_pose"][[0, 1], :3], fs.bounds, n))
+    assert not torch.equal(plain["views"], moved["views"])
+    assert not torch.equal(plain["trans_coord"], moved["trans_coord"])
+    again = m.batch(fs, np.array([0, 1]), cfg, AugmentConfig(), np.random.default_rng(0))
+    assert torch.equal(again["views"], moved["views"])                       # deterministic from the rng
