@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from peract_data.errors import ArtifactError
+from peract_data.frames import FrameSamples, frames_contract
 
 
 class MethodConfig:
@@ -112,6 +113,23 @@ class Method:
         raise NotImplementedError
 
 
+class FramesMethod(Method):
+    """A method trained on the frames artifact (the cameras' images; C2F-ARM-BC, RVT): its data, its
+    contract and its preset fitted to the data's language width and rotation bins."""
+
+    data_kind = data_stage = "frames"
+
+    def open_data(self, path, device=None):
+        return FrameSamples(path)
+
+    def contract(self, data):
+        return frames_contract(data)
+
+    def model_config(self, preset, contract):
+        return fit_config(self.preset(preset), lang_dim=contract["language_dim"],
+                          rotation_bins=contract["rotation_bins"])
+
+
 def fit_config(cfg, **changes):
     """``cfg`` with ``changes``, validated; a ValueError becomes the command's one-line ArtifactError."""
     try:
@@ -120,4 +138,4 @@ def fit_config(cfg, **changes):
         raise ArtifactError(str(e)) from None
 
 
-__all__ = ["Method", "MethodConfig", "check_ints", "fit_config"]
+__all__ = ["Method", "FramesMethod", "MethodConfig", "check_ints", "fit_config"]

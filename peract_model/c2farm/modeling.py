@@ -20,7 +20,6 @@ from torch import nn
 
 from peract_data.actions import ActionSpace, quaternion_to_rotation_bins, rotation_bins_to_quaternion
 from peract_data.augmentation import augment_sample
-from peract_data.frames import FrameSamples, frames_contract
 from peract_data.observation import crop_bounds
 from peract_data.voxels import (point_to_voxel_coordinate, point_to_voxel_index, points_from_cameras, voxel_center,
                                 voxelize_points)
@@ -28,7 +27,7 @@ from peract_model import losses as L
 from peract_model.c2farm.config import PRESETS, C2FARMConfig
 from peract_model.fast_ops import upsample_trilinear
 from peract_model.layers import grid_coordinates, masked_mean, spatial_softmax_keypoints
-from peract_model.method import Method, fit_config
+from peract_model.method import FramesMethod
 from peract_model.policy import GoalPolicy
 
 
@@ -205,22 +204,12 @@ class C2FARMPolicy(GoalPolicy):
 # The method: trained on frames, each batch voxelized level by level
 # ----------------------------------------------------------------------------------------------
 
-class C2FARMMethod(Method):
-    name, title, data_kind, data_stage = "c2farm_bc", "C2F-ARM-BC", "frames", "frames"
+class C2FARMMethod(FramesMethod):
+    name, title = "c2farm_bc", "C2F-ARM-BC"
     config_class, presets = C2FARMConfig, PRESETS
 
     def build(self, cfg):
         return C2FARMBC(cfg)
-
-    def open_data(self, path, device=None):
-        return FrameSamples(path)
-
-    def contract(self, data):
-        return frames_contract(data)
-
-    def model_config(self, preset, contract):
-        return fit_config(self.preset(preset), lang_dim=contract["language_dim"],
-                         rotation_bins=contract["rotation_bins"])
 
     def batch(self, data, indices, cfg, augment, rng):
         """Every level's grid, centred (after the first) on the previous level's voxel holding the

@@ -29,12 +29,11 @@ from torch import nn
 
 from peract_data.actions import ActionSpace, quaternion_to_rotation_bins, rotation_bins_to_quaternion
 from peract_data.augmentation import augment_sample
-from peract_data.frames import FrameSamples, frames_contract
 from peract_data.observation import fused_point_cloud
 from peract_data.voxels import normalize_rgb, point_to_voxel_coordinate, point_to_voxel_index, voxel_center
 from peract_model.attention import Block
 from peract_model.losses import rotation_loss, unflatten_voxel_index
-from peract_model.method import Method, fit_config
+from peract_model.method import FramesMethod
 from peract_model.policy import GoalPolicy
 from peract_model.rvt.config import PRESETS, VIEW_CHANNELS, RVTConfig
 
@@ -261,22 +260,12 @@ class RVTPolicy(GoalPolicy):
 # The method: trained on frames, each batch rendered after its augmentation
 # ----------------------------------------------------------------------------------------------
 
-class RVTMethod(Method):
-    name, title, data_kind, data_stage = "rvt", "RVT", "frames", "frames"
+class RVTMethod(FramesMethod):
+    name, title = "rvt", "RVT"
     config_class, presets = RVTConfig, PRESETS
 
     def build(self, cfg):
         return MultiViewTransformer(cfg)
-
-    def open_data(self, path, device=None):
-        return FrameSamples(path)
-
-    def contract(self, data):
-        return frames_contract(data)
-
-    def model_config(self, preset, contract):
-        return fit_config(self.preset(preset), lang_dim=contract["language_dim"],
-                         rotation_bins=contract["rotation_bins"])
 
     def batch(self, data, indices, cfg, augment, rng):
         """The samples' fused clouds, each moved with its target by one SE(3) draw, rendered; the
