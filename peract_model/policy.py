@@ -44,9 +44,17 @@ class GoalPolicy:
             self._lang[goal] = (tokens, mask)
         return self._lang[goal]
 
-    def observe_point_cloud(self, images: dict, gripper_open: bool, finger_positions, step: int):
-        """The ``observe`` of the point-cloud methods: ((points (P, 3), RGB (P, 3)) fused from the
-        contract's cameras, proprio (1, 4), None), as their training samples are built."""
+
+class PointCloudPolicy(GoalPolicy):
+    """A policy that observes the fused point cloud of the contract's cameras (C2F-ARM-BC, RVT),
+    as their training samples are built; ``model.cfg``: its network's config."""
+
+    def __init__(self, model, contract: dict, no_language: bool):
+        super().__init__(contract, no_language)
+        self.model, self.cfg = model, model.cfg
+
+    def observe(self, images: dict, gripper_open: bool, finger_positions, step: int):
+        """((points (P, 3), RGB (P, 3)), proprio (1, 4), None)."""
         cams = self.contract["cameras"]
         cloud = fused_point_cloud(*([getattr(images[c], n) for c in cams] for n in ("depth", "intrinsics",
                                                                                  "extrinsics", "rgb")))
@@ -54,4 +62,4 @@ class GoalPolicy:
         return cloud, torch.from_numpy(proprio_vector(gripper_open, finger_positions, step, length))[None], None
 
 
-__all__ = ["GoalPolicy"]
+__all__ = ["GoalPolicy", "PointCloudPolicy"]

@@ -28,7 +28,7 @@ from peract_model.c2farm.config import PRESETS, C2FARMConfig
 from peract_model.fast_ops import upsample_trilinear
 from peract_model.layers import grid_coordinates, masked_mean, spatial_softmax_keypoints
 from peract_model.method import FramesMethod
-from peract_model.policy import GoalPolicy
+from peract_model.policy import PointCloudPolicy
 
 
 def _conv(cin: int, cout: int, k: int) -> nn.Conv3d:
@@ -164,16 +164,12 @@ def next_centre(index, bounds, n: int) -> np.ndarray:
     return voxel_center(np.asarray(index), bounds, n)
 
 
-class C2FARMPolicy(GoalPolicy):
+class C2FARMPolicy(PointCloudPolicy):
     """C2F-ARM-BC in the closed loop: level by level, each zooming in on the previous argmax."""
 
     def __init__(self, model: C2FARMBC, *, contract: dict, no_language: bool = False, subvoxel_sigma: float = 0.0):
-        super().__init__(contract, no_language)
-        self.model, self.cfg = model, model.cfg
+        super().__init__(model, contract, no_language)
         self.subvoxel_sigma = float(subvoxel_sigma)
-
-    def observe(self, images: dict, gripper_open: bool, finger_positions, step: int):
-        return self.observe_point_cloud(images, gripper_open, finger_positions, step)
 
     @torch.no_grad()
     def act_on_goal(self, cloud, proprio, goal: str) -> dict:

@@ -34,7 +34,7 @@ from peract_data.voxels import normalize_rgb, point_to_voxel_coordinate, point_t
 from peract_model.attention import Block
 from peract_model.losses import rotation_loss, unflatten_voxel_index
 from peract_model.method import FramesMethod
-from peract_model.policy import GoalPolicy
+from peract_model.policy import PointCloudPolicy
 from peract_model.rvt.config import PRESETS, VIEW_CHANNELS, RVTConfig
 
 VIEWS = (("top", (0, 1), 2), ("front", (1, 2), 0), ("side", (0, 2), 1))
@@ -229,15 +229,8 @@ class MultiViewTransformer(nn.Module):
 # The policy
 # ----------------------------------------------------------------------------------------------
 
-class RVTPolicy(GoalPolicy):
+class RVTPolicy(PointCloudPolicy):
     """RVT in the closed loop: render the observed cloud, read the lattice point, then its heads."""
-
-    def __init__(self, model: MultiViewTransformer, *, contract: dict, no_language: bool = False):
-        super().__init__(contract, no_language)
-        self.model, self.cfg = model, model.cfg
-
-    def observe(self, images: dict, gripper_open: bool, finger_positions, step: int):
-        return self.observe_point_cloud(images, gripper_open, finger_positions, step)
 
     @torch.no_grad()
     def act_on_goal(self, cloud, proprio, goal: str) -> dict:
@@ -315,7 +308,7 @@ class RVTMethod(FramesMethod):
         return res
 
     def policy(self, model, meta, no_language):
-        return RVTPolicy(model, contract=meta["data_contract"], no_language=no_language)
+        return RVTPolicy(model, meta["data_contract"], no_language)
 
 
 __all__ = ["MultiViewTransformer", "RVTPolicy", "RVTMethod", "VIEWS", "render_views", "view_coordinates",
