@@ -3,8 +3,8 @@
 ``paper``  RVT-2's scale: 224 px views, 14 px patches, a 512-wide ViT of 4 per-view and 4 joint
            layers; LAMB with warm-up then cosine decay.
 ``cpu``    64 px views, 8 px patches (64 tokens a view), a 128-wide ViT of 1 per-view and 2 joint
-           layers with 2x MLPs (the lean end: >= 5x PerAct ``cpu``'s samples per second), trained the
-           same way at a 2-core CPU's batch.
+           layers with 2x MLPs (sized for the budget of 5x the samples per second of PerAct's ``cpu``),
+           trained the same way at a 2-core CPU's batch.
 ``smoke``  toy size for tests.
 """
 from __future__ import annotations
