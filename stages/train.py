@@ -123,7 +123,7 @@ def with_method_overrides(cfg, overrides: dict | None):
             continue
         if not hasattr(cfg, group):
             raise ArtifactError(f"--{next(iter(values)).replace('_', '-')}: {type(cfg).__name__} has no {group} "
-                                "(the method regresses its action); drop the option")
+                                "(its loss has no such settings); drop the option")
         cfg = cfg.replace(**{group: dataclasses.replace(getattr(cfg, group), **values)})
     return cfg
 
