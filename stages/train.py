@@ -59,7 +59,7 @@ class TrainConfig:
     preset. Augmentation defaults to the paper's; the model, steps and batch to a 2-core CPU's."""
 
     method: str = "peract"
-    """The agent (``peract_model.registry``): peract (on voxels) or a baseline, image_bc_cnn, image_bc_vit or c2farm_bc (on frames)."""
+    """The agent (``peract_model.registry``): peract (on voxels), a baseline (image_bc_cnn, image_bc_vit, c2farm_bc) or rvt (on frames)."""
     model: str = DEFAULT_PRESET
     """Model preset of the method (its ``config.py``): network, targets and optimiser; PerAct's voxel size must equal the shards'."""
     iterations: int = 2000
