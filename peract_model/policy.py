@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from peract_data.language import get_encoder
+from peract_data.observation import EPISODE_LENGTH, fused_point_cloud, proprio_vector
 
 
 class GoalPolicy:
@@ -44,4 +45,21 @@ class GoalPolicy:
         return self._lang[goal]
 
 
-__all__ = ["GoalPolicy"]
+class PointCloudPolicy(GoalPolicy):
+    """A policy that observes the fused point cloud of the contract's cameras (C2F-ARM-BC, RVT),
+    as their training samples are built; ``model.cfg``: its network's config."""
+
+    def __init__(self, model, contract: dict, no_language: bool):
+        super().__init__(contract, no_language)
+        self.model, self.cfg = model, model.cfg
+
+    def observe(self, images: dict, gripper_open: bool, finger_positions, step: int):
+        """((points (P, 3), RGB (P, 3)), proprio (1, 4), None)."""
+        cams = self.contract["cameras"]
+        cloud = fused_point_cloud(*([getattr(images[c], n) for c in cams] for n in ("depth", "intrinsics",
+                                                                                 "extrinsics", "rgb")))
+        length = int(self.contract.get("episode_length", EPISODE_LENGTH))
+        return cloud, torch.from_numpy(proprio_vector(gripper_open, finger_positions, step, length))[None], None
+
+
+__all__ = ["GoalPolicy", "PointCloudPolicy"]

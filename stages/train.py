@@ -59,7 +59,7 @@ class TrainConfig:
     preset. Augmentation defaults to the paper's; the model, steps and batch to a 2-core CPU's."""
 
     method: str = "peract"
-    """The agent (``peract_model.registry``): peract (on voxels) or a baseline, image_bc_cnn, image_bc_vit or c2farm_bc (on frames)."""
+    """The agent (``peract_model.registry``): peract (on voxels), a baseline (image_bc_cnn, image_bc_vit, c2farm_bc) or rvt (on frames)."""
     model: str = DEFAULT_PRESET
     """Model preset of the method (its ``config.py``): network, targets and optimiser; PerAct's voxel size must equal the shards'."""
     iterations: int = 2000
@@ -123,7 +123,7 @@ def with_method_overrides(cfg, overrides: dict | None):
             continue
         if not hasattr(cfg, group):
             raise ArtifactError(f"--{next(iter(values)).replace('_', '-')}: {type(cfg).__name__} has no {group} "
-                                "(the method regresses its action); drop the option")
+                                "(its loss has no such settings); drop the option")
         cfg = cfg.replace(**{group: dataclasses.replace(getattr(cfg, group), **values)})
     return cfg
 

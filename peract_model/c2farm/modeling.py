@@ -20,16 +20,15 @@ from torch import nn
 
 from peract_data.actions import ActionSpace, quaternion_to_rotation_bins, rotation_bins_to_quaternion
 from peract_data.augmentation import augment_sample
-from peract_data.frames import FrameSamples, frames_contract
-from peract_data.observation import EPISODE_LENGTH, crop_bounds, fused_point_cloud, proprio_vector
+from peract_data.observation import crop_bounds
 from peract_data.voxels import (point_to_voxel_coordinate, point_to_voxel_index, points_from_cameras, voxel_center,
                                 voxelize_points)
 from peract_model import losses as L
 from peract_model.c2farm.config import PRESETS, C2FARMConfig
 from peract_model.fast_ops import upsample_trilinear
 from peract_model.layers import grid_coordinates, masked_mean, spatial_softmax_keypoints
-from peract_model.method import Method, fit_config
-from peract_model.policy import GoalPolicy
+from peract_model.method import FramesMethod
+from peract_model.policy import PointCloudPolicy
 
 
 def _conv(cin: int, cout: int, k: int) -> nn.Conv3d:
@@ -165,20 +164,12 @@ def next_centre(index, bounds, n: int) -> np.ndarray:
     return voxel_center(np.asarray(index), bounds, n)
 
 
-class C2FARMPolicy(GoalPolicy):
+class C2FARMPolicy(PointCloudPolicy):
     """C2F-ARM-BC in the closed loop: level by level, each zooming in on the previous argmax."""
 
     def __init__(self, model: C2FARMBC, *, contract: dict, no_language: bool = False, subvoxel_sigma: float = 0.0):
-        super().__init__(contract, no_language)
-        self.model, self.cfg = model, model.cfg
+        super().__init__(model, contract, no_language)
         self.subvoxel_sigma = float(subvoxel_sigma)
-
-    def observe(self, images: dict, gripper_open: bool, finger_positions, step: int):
-        cams = self.contract["cameras"]
-        pts, rgb = fused_point_cloud(*([getattr(images[c], n) for c in cams]
-                                       for n in ("depth", "intrinsics", "extrinsics", "rgb")))
-        proprio = proprio_vector(gripper_open, finger_positions, step, int(self.contract.get("episode_length", EPISODE_LENGTH)))
-        return (pts, rgb), torch.from_numpy(proprio)[None], None
 
     @torch.no_grad()
     def act_on_goal(self, cloud, proprio, goal: str) -> dict:
@@ -209,22 +200,12 @@ class C2FARMPolicy(GoalPolicy):
 # The method: trained on frames, each batch voxelized level by level
 # ----------------------------------------------------------------------------------------------
 
-class C2FARMMethod(Method):
-    name, title, data_kind, data_stage = "c2farm_bc", "C2F-ARM-BC", "frames", "frames"
+class C2FARMMethod(FramesMethod):
+    name, title = "c2farm_bc", "C2F-ARM-BC"
     config_class, presets = C2FARMConfig, PRESETS
 
     def build(self, cfg):
         return C2FARMBC(cfg)
-
-    def open_data(self, path, device=None):
-        return FrameSamples(path)
-
-    def contract(self, data):
-        return frames_contract(data)
-
-    def model_config(self, preset, contract):
-        return fit_config(self.preset(preset), lang_dim=contract["language_dim"],
-                         rotation_bins=contract["rotation_bins"])
 
     def batch(self, data, indices, cfg, augment, rng):
         """Every level's grid, centred (after the first) on the previous level's voxel holding the
