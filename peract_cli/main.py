@@ -22,7 +22,7 @@ from stages.keyframe import KeyframeStageConfig, extract_keyframes
 from stages.recipes import DEFAULT_RECIPE, load_recipe
 from peract_model.losses import Targets
 from peract_model.optim import Optimizer
-from stages.train import TrainConfig
+from stages.train import RESUME_CHANGEABLE, TrainConfig
 from stages.voxelize import VoxelizeConfig, format_voxelize_summary, voxelize_demos
 
 
@@ -210,7 +210,9 @@ def keyframe(demos, recipe, out, overwrite, **options) -> None:
 @click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Run folder.")
 @click.option("--resume", is_flag=True,
               help="Continue from RUN/checkpoints/last, bit for bit, with the run's saved settings "
-                   "(RUN/train_config.json; SHARDS may be left out); options given override them.")
+                   "(RUN/train_config.json; SHARDS may be left out). Options may change "
+                   f"{', '.join('--' + f.replace('_', '-') for f in RESUME_CHANGEABLE)} (recorded in the run's "
+                   "lineage); any other is refused: start a new run with --recipe RUN/train_config.json and the option.")
 @click.option("--overwrite", is_flag=True, help="Discard the run's checkpoints and metrics and start over "
               "(with --resume: discard the checkpoints after the resumed one).")
 @click.option("--new-data", "new_data", is_flag=True,
@@ -219,6 +221,8 @@ def keyframe(demos, recipe, out, overwrite, **options) -> None:
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
 def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **options) -> None:
     """Train PerAct on a voxels artifact, or a baseline (--method) on a frames artifact (DDP: torchrun)."""
+    import time  # noqa: PLC0415
+
     from click.core import ParameterSource  # noqa: PLC0415
 
     from stages.train import run_shards, run_train_config, train  # noqa: PLC0415
@@ -229,9 +233,11 @@ def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **
         overrides = {"optimizer": given_options(Optimizer, options), "targets": given_options(Targets, options)}
         recipe_given = click.get_current_context().get_parameter_source("recipe") == ParameterSource.COMMANDLINE
         if resume and not recipe_given:
-            base = run_train_config(out)      # the run's own settings: nothing to retype
+            base = run_train_config(out)      # the run's own settings (their overrides in the checkpoint)
         else:
-            base = load_recipe(recipe).train
+            r = load_recipe(recipe)
+            base = r.train
+            overrides = {g: {**r.method_overrides.get(g, {}), **v} for g, v in overrides.items()}
         if shards is None:
             if not resume:
                 raise ArtifactError("missing SHARDS: pass the voxels artifact (a frames artifact for a baseline) "
@@ -239,6 +245,7 @@ def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **
             shards = run_shards(out)
             if shards is None:
                 raise ArtifactError(f"{out} does not say which data it was trained on; pass SHARDS")
+        start = time.perf_counter()
         row = train(shards, out, apply_options(base, given), method_overrides=overrides, resume=resume,
                     overwrite=overwrite, new_data=new_data, progress=progress)
     except ArtifactError as e:
@@ -247,6 +254,7 @@ def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **
         extra = (f", translation within 1 voxel {row['acc_trans_1vox']:.2f}" if "acc_trans_1vox" in row else
                  f", position error {row['pos_err_cm']:.1f} cm" if "pos_err_cm" in row else "")
         click.echo(f"step {row['step']}: loss {row['loss']:.4f}{extra}")
+    click.echo(f"wrote {os.path.join(out, 'checkpoints', 'last')} in {time.perf_counter() - start:.1f} s")
 
 
 @cli.command("eval")

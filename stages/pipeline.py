@@ -38,7 +38,7 @@ from stages.generate import generate_demos
 from stages.keyframe import extract_keyframes
 from stages.recipes import Recipe
 from stages.report import results_table, variation_table
-from stages.train import train
+from stages.train import train, with_method_overrides
 from stages.voxelize import voxelize_demos
 
 
@@ -97,10 +97,10 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
     tag = "" if train_config.method == "peract" else f"-{train_config.method}"
     run = out / ("run" + tag)
     # where it runs and what it logs to do not change what is trained: not part of the key
-    train_key = _key(training_settings(asdict(train_config), method.preset(train_config.model).to_dict()),
-                     read_manifest(data)["content_id"])
-    stages.timed("train", train_key, lambda: _train_once(stages, run, data, train_config, train_key, tag, progress),
-                 "train" + tag)
+    model_config = with_method_overrides(method.preset(train_config.model), recipe.method_overrides)
+    train_key = _key(training_settings(asdict(train_config), model_config.to_dict()), read_manifest(data)["content_id"])
+    stages.timed("train", train_key, lambda: _train_once(stages, run, data, train_config, recipe.method_overrides,
+                                                         train_key, tag, progress), "train" + tag)
     results = _evaluate(stages, recipe, run, train_key, tag, progress)
     report = {"timings": stages.timings, "test": results["eval_test"], "test_no_language": results["eval_test_no_language"]}
     write_report(recipe, report, out / report_name(train_config.method))
@@ -146,7 +146,8 @@ class _Stages:
         self.timed(stage, key, run)
 
 
-def _train_once(stages: _Stages, run: Path, data: Path, train_config, train_key: str, tag: str, progress: bool) -> None:
+def _train_once(stages: _Stages, run: Path, data: Path, train_config, overrides: dict, train_key: str, tag: str,
+                progress: bool) -> None:
     """Train into ``run`` unless done for ``train_key``; resume a run of the same key mid-way."""
     if stages.done("train" + tag, train_key):
         return
@@ -155,7 +156,8 @@ def _train_once(stages: _Stages, run: Path, data: Path, train_config, train_key:
     if not resumable:
         run.mkdir(parents=True, exist_ok=True)
         (run / ".pipeline_key").write_text(train_key)
-    train(data, run, train_config, resume=resumable, overwrite=not resumable, progress=progress)
+    train(data, run, train_config, method_overrides=overrides, resume=resumable, overwrite=not resumable,
+          progress=progress)
     stages.mark("train" + tag, train_key)
 
 

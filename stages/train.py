@@ -16,7 +16,9 @@ optimiser) come with its model preset (``peract_model/<method>/config.py``); thi
 - ``device``: auto (CUDA when torch sees it), cpu, cuda[:i]; the model, the batches (densified and
   augmented there) and bf16 autocast follow it. Checkpoints are device-independent.
 - ``RUN/train_config.json`` holds the run's resolved settings: ``peract train --out RUN --resume``
-  starts from them (:func:`run_train_config`), so no option has to be retyped.
+  starts from them (:func:`run_train_config`), so no option has to be retyped. A resume may change
+  the :data:`RESUME_CHANGEABLE` settings (recorded in the run's ``data_lineage``); ``--recipe
+  RUN/train_config.json`` starts a new run like it (``stages.recipes``).
 - DDP: ``torchrun --nproc-per-node N -m peract_cli.main train ...``; only rank 0 writes.
 """
 from __future__ import annotations
@@ -42,8 +44,9 @@ from peract_data.actions import check_rotation_convention
 from peract_data.errors import ArtifactError, option_int
 from peract_data.storage import (atomic_file, check_no_overlap, check_writable, locked_folder, make_dirs,
                                  read_manifest, remove_stale, write_atomic, write_error)
-from peract_model.checkpoint import (RUN_CONFIG, load_optimizer_state, load_state, read_checkpoint_meta,
-                                     resolve_checkpoint, save_checkpoint, step_of, training_settings, upgrade_meta)
+from peract_model.checkpoint import (RESUME_FREE_FIELDS, RUN_CONFIG, load_optimizer_state, load_state,
+                                     read_checkpoint_meta, resolve_checkpoint, save_checkpoint, step_of,
+                                     training_settings, upgrade_meta)
 from peract_model.device import bf16_native, check_device, resolve_device
 from peract_model.peract.config import DEFAULT_PRESET
 from peract_model.registry import METHODS, get_method
@@ -51,6 +54,11 @@ from peract_model.registry import METHODS, get_method
 LOGGERS = ("jsonl", "tensorboard")
 TENSORBOARD_DIR = "tensorboard"
 FLOAT_FIELDS = ("augment_translation", "augment_yaw_degrees")
+RESUME_CHANGEABLE = ("iterations", "checkpoint_every", "threads", "device", "log", "lr", "lr_schedule")
+"""Settings ``--resume`` may change (as LeRobot's resume allows): how long and where the run goes on,
+what it logs and its learning rate from the resumed step on; the run's lineage records each change.
+The rest (data, network, batch, seed, augmentation, targets, weight decay) would make its checkpoints
+mean something else: a new run."""
 
 
 @dataclass(frozen=True)
@@ -255,16 +263,21 @@ def _plan_start(method, shards_path, shards, contract: dict, model_cfg, override
     check_contract(meta["data_contract"], contract, f"{method.data_kind} {shards_path}")
     # the run keeps the network it was started with, even if its preset has changed since
     model_cfg = with_method_overrides(method.config_from_dict(meta["model_config"]), overrides)
-    _check_same_settings(meta, config, model_cfg)
+    changed = _check_same_settings(meta, config, model_cfg)
     start_step = int(meta["step"])
     trained_on = meta.get("shards", {}).get("content_id")
     lineage = meta.get("data_lineage") or [{"shards": trained_on, "from_step": 0}]
+    if changed:
+        lineage = [*lineage, {"shards": trained_on, "from_step": start_step, "changed": changed}]
     if trained_on != shards.content_id:
         if not mode.new_data:
             raise ArtifactError(f"--resume on other voxels: the run trained on shards {trained_on}, {shards_path} "
                                 f"is {shards.content_id}; resume with the run's voxels, or pass --new-data to "
                                 "continue on these (e.g. fine-tuning; the run records it)")
-        lineage = [*lineage, {"shards": shards.content_id, "from_step": start_step}]
+        if changed:
+            lineage[-1]["shards"] = shards.content_id
+        else:
+            lineage = [*lineage, {"shards": shards.content_id, "from_step": start_step}]
     later = sorted(p for p in ckpt_dir.glob("step-*") if (step_of(p) or 0) > start_step)
     if later and not mode.overwrite:
         raise ArtifactError(f"{ckpt_dir / 'last'} is step {start_step} but the run holds later checkpoints "
@@ -279,16 +292,24 @@ def _plan_start(method, shards_path, shards, contract: dict, model_cfg, override
     return _Start(start_step, meta.get("run_id") or secrets.token_hex(8), lineage, model_cfg, last)
 
 
-def _check_same_settings(meta: dict, config: TrainConfig, model_cfg) -> None:
-    """Refuse a resume that would compute something else than the run did (fields added since the
-    checkpoint was written count as their defaults); a constant lr may run longer."""
-    saved_train = {**asdict(TrainConfig()), **meta["train_config"]}
-    free = ("iterations",) if model_cfg.optimizer.lr_schedule == "constant" else ()
-    saved = {k: v for k, v in training_settings(saved_train, meta["model_config"]).items() if k not in free}
-    now = {k: v for k, v in training_settings(asdict(config), model_cfg.to_dict()).items() if k not in free}
-    if saved != now:
-        diff = sorted(k for k in now if saved.get(k) != now[k])
-        raise ArtifactError(f"--resume with a different config ({', '.join(diff)}); use the original options")
+def _check_same_settings(meta: dict, config: TrainConfig, model_cfg) -> dict:
+    """The settings a resume changes, ``{field: [saved, now]}``: only RESUME_CHANGEABLE ones (fields
+    added since the checkpoint was written count as their defaults); any other is refused."""
+    def settings(train_config: dict, model_config: dict) -> dict:  # the resume-free fields included
+        return {**training_settings(train_config, model_config), **{k: train_config[k] for k in RESUME_FREE_FIELDS}}
+
+    saved = settings({**asdict(TrainConfig()), **meta["train_config"]}, meta["model_config"])
+    now = settings(asdict(config), model_cfg.to_dict())
+    changed = {k: [saved.get(k), now[k]] for k in sorted(now) if saved.get(k) != now[k]}
+    fixed = [k for k in changed if k not in RESUME_CHANGEABLE]
+    if fixed:
+        k = fixed[0]
+        raise ArtifactError(
+            f"--resume cannot change {', '.join(fixed)} ({k} was {changed[k][0]!r}, now {changed[k][1]!r}): it changes "
+            f"what the checkpoints mean; resume with the run's value, or start a new run like this one with "
+            f"peract train SHARDS --recipe RUN/train_config.json --{k.replace('_', '-')} ... --out NEW_RUN "
+            f"(a resume may change {', '.join(RESUME_CHANGEABLE)})")
+    return changed
 
 
 def _clear_for_new_run(run: Path, ckpt_dir: Path, overwrite: bool) -> None:

@@ -119,7 +119,7 @@ def test_augmentation_ranges_are_config_and_old_checkpoints_resume(shards, tmp_p
     ckpt.write_text(json.dumps(meta))
     train(shards, tmp_path / "a", TrainConfig(iterations=4, **SMOKE), resume=True, progress=False)
     assert len(read_metrics(tmp_path / "a/metrics.jsonl")) == 4
-    with pytest.raises(ArtifactError, match="different config \\(augment_yaw_degrees\\)"):
+    with pytest.raises(ArtifactError, match="--resume cannot change augment_yaw_degrees"):
         train(shards, tmp_path / "a", TrainConfig(iterations=5, augment_yaw_degrees=10.0, **SMOKE), resume=True,
               progress=False)
 
@@ -152,10 +152,12 @@ def test_wsd_run_resumes_bit_for_bit_and_is_tied_to_its_length(shards, tmp_path)
     train(shards, tmp_path / "resumed", cfg, method_overrides=WSD_OVERRIDES, resume=True, progress=False)
     assert _weights_digest(ckpts / "step-0000008") == _weights_digest(tmp_path / "straight/checkpoints/step-0000008")
     assert [r["lr"] for r in read_metrics(metrics)] == lrs
-    # a wsd run is tied to its length: a longer resume would change the schedule
-    with pytest.raises(ArtifactError, match="different config \\(iterations\\)"):
-        train(shards, tmp_path / "straight", TrainConfig(iterations=12, **SMOKE), method_overrides=WSD_OVERRIDES,
-              resume=True, progress=False)
+    assert "changed" not in read_checkpoint_meta(tmp_path / "resumed")["data_lineage"][-1]   # nothing changed
+    # a longer resume stretches the schedule from the resumed step on, and the lineage says so
+    train(shards, tmp_path / "resumed", TrainConfig(iterations=12, **SMOKE), method_overrides=WSD_OVERRIDES,
+          resume=True, progress=False)
+    assert [r["lr"] for r in read_metrics(metrics)][8:] == [WSD.learning_rate(s, 12) for s in range(8, 12)]
+    assert read_checkpoint_meta(tmp_path / "resumed")["data_lineage"][-1]["changed"] == {"iterations": [8, 12]}
     r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "z"), "--model", "smoke",
                                  "--lr-schedule", "linear"])
     assert r.exit_code != 0 and "--lr-schedule must be one of constant, wsd" in r.output
@@ -331,9 +333,27 @@ def test_recipe_from_a_path_and_resume_from_the_runs_saved_config(shards, tmp_pa
     assert r.exit_code == 0, r.output
     meta = read_checkpoint_meta(run)
     assert meta["step"] == 4 and meta["model_config"]["optimizer"]["lr"] == 1e-3 and meta["train_config"]["seed"] == 3
+    assert meta["data_lineage"][-1]["changed"] == {"iterations": [2, 4]}    # a longer run, recorded
+    # the learning rate, the length, the threads may change (recorded); a batch size may not
     r = CliRunner().invoke(cli, ["train", "--out", str(run), "--resume", "--lr", "2e-3", "--iterations", "5",
-                                 "--no-progress"])
-    assert r.exit_code != 0 and "different config (lr)" in r.output and len(r.output.strip().splitlines()) == 1
+                                 "--threads", "1", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert f"wrote {run / 'checkpoints' / 'last'} in " in r.output
+    meta = read_checkpoint_meta(run)
+    assert meta["model_config"]["optimizer"]["lr"] == 2e-3 and read_metrics(run / "metrics.jsonl")[-1]["lr"] == 2e-3
+    assert meta["data_lineage"][-1] == {"shards": meta["shards"]["content_id"], "from_step": 4,
+                                        "changed": {"iterations": [4, 5], "lr": [1e-3, 2e-3], "threads": [0, 1]}}
+    r = CliRunner().invoke(cli, ["train", "--out", str(run), "--resume", "--batch-size", "3", "--iterations", "6"])
+    assert r.exit_code != 0 and len(r.output.strip().splitlines()) == 1, r.output
+    assert "--resume cannot change batch_size (batch_size was 2, now 3)" in r.output
+    assert "--recipe RUN/train_config.json --batch-size" in r.output
+    # the run's train_config.json is a recipe: a new run like it, one setting changed
+    r = CliRunner().invoke(cli, ["train", str(shards), "--recipe", str(run / "train_config.json"), "--seed", "4",
+                                 "--iterations", "2", "--out", str(tmp_path / "like"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    like = read_checkpoint_meta(tmp_path / "like")
+    assert (like["model_config"]["optimizer"]["lr"], like["train_config"]["seed"], like["train_config"]["batch_size"],
+            like["train_config"]["threads"]) == (2e-3, 4, 2, 1)
     r = CliRunner().invoke(cli, ["train", "--out", str(tmp_path / "new")])
     assert r.exit_code != 0 and "missing SHARDS" in r.output
     # a method setting in a recipe's train section is refused, naming where it lives

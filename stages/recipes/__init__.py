@@ -12,8 +12,17 @@ setting once with its default and doc; ``base`` names a recipe whose fields this
      "val_episodes": 5, "test_episodes": 25}
 
 The voxel grid follows the train section's model preset unless the voxelize section sets it; the
-method's own settings (network, targets, optimiser) are its model preset's, not a recipe's.
+method's own settings (network, targets, optimiser) are its model preset's; the train section may
+override the preset's training groups as ``"optimizer": {...}`` and ``"targets": {...}``.
 Every stage command takes ``--recipe`` (default ``default``); an explicit option overrides the field.
+
+Saved configurations are recipes too, so "a new run like that one, but with X" is one command:
+
+- ``peract pipeline``'s ``OUT/recipe.json`` (the resolved recipe, all sections);
+- a run's ``RUN/train_config.json`` (or a checkpoint's ``checkpoint.json``): its train section is
+  the run's loop settings, with the optimiser/targets values that differ from the model preset's;
+  its tasks, image size, language encoder, episode length and task modules are those of the run's
+  data contract; every other setting is the ``default`` recipe's.
 """
 from __future__ import annotations
 
@@ -29,9 +38,11 @@ from stages.frames import FramesConfig
 from stages.generate import GenerateConfig
 from stages.keyframe import KeyframeStageConfig
 from stages.train import TrainConfig
+from peract_model.checkpoint import TRAINING_GROUPS, upgrade_meta
 from peract_model.losses import Targets
 from peract_model.optim import Optimizer
 from peract_model.peract.config import PRESETS as PERACT_PRESETS
+from peract_model.registry import METHODS
 from stages.evaluate import EvalConfig
 from stages.voxelize import VoxelizeConfig
 
@@ -39,6 +50,8 @@ RECIPE_DIR = Path(__file__).parent
 DEFAULT_RECIPE = "default"
 SECTIONS = {"generate": GenerateConfig, "keyframe": KeyframeStageConfig, "voxelize": VoxelizeConfig,
             "frames": FramesConfig, "train": TrainConfig, "eval": EvalConfig}
+METHOD_GROUPS = {"optimizer": Optimizer, "targets": Targets}
+"""The train section's nested overrides of the model preset's training groups."""
 
 
 @dataclass(frozen=True)
@@ -64,9 +77,16 @@ class Recipe:
     """Validation episodes per task for every checkpoint."""
     test_episodes: int = 25
     """Test episodes per task for the best checkpoint (and the w/o-language ablation)."""
+    method_overrides: dict = dataclasses.field(default_factory=dict)
+    """The train section's ``optimizer`` / ``targets`` groups: overrides of the model preset's
+    (``stages.train.with_method_overrides``); empty = the preset's own."""
 
     def to_dict(self) -> dict[str, Any]:
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        """The recipe as a file holds it (``load_recipe`` reads it back): the overrides nested in train."""
+        d = json.loads(json.dumps(dataclasses.asdict(self)))
+        overrides = d.pop("method_overrides")
+        d["train"].update({group: values for group, values in overrides.items() if values})
+        return d
 
 
 def recipe_names() -> list[str]:
@@ -84,10 +104,34 @@ def _section(cls, values: dict, where: str, **defaults):
     if unknown:
         raise ArtifactError(f"{where} has unknown fields {unknown}; known: {sorted(known)}")
     kw = {**defaults, **values}
+    if isinstance(kw.get("task_module"), str):   # one file: "task_module": "my_tasks.py"
+        kw["task_module"] = (kw["task_module"],)
     for name in ("tasks", "shard", "cameras", "task_module"):
         if isinstance(kw.get(name), list):
             kw[name] = tuple(kw[name])
+    for f in dataclasses.fields(cls):   # a nested group saved as an object (a pipeline's recipe.json)
+        group = f.default_factory
+        if isinstance(kw.get(f.name), dict) and dataclasses.is_dataclass(group):
+            known = sorted(g.name for g in dataclasses.fields(group))
+            if set(kw[f.name]) - set(known):
+                raise ArtifactError(f"{where}.{f.name} has unknown fields {sorted(set(kw[f.name]) - set(known))}; "
+                                    f"known: {known}")
+            kw[f.name] = group(**kw[f.name])
     return cls(**kw)
+
+
+def _method_overrides(train: dict, where: str) -> dict:
+    """Pop the train section's nested ``optimizer`` / ``targets`` groups (checked field by field)."""
+    overrides = {}
+    for group, cls in METHOD_GROUPS.items():
+        values = train.pop(group, None)
+        if values is None:
+            continue
+        known = {f.name for f in dataclasses.fields(cls)}
+        if not isinstance(values, dict) or set(values) - known:
+            raise ArtifactError(f"{where}.{group} must be an object of {sorted(known)}, got {values!r}")
+        overrides[group] = dict(values)
+    return overrides
 
 
 def load_recipe(name_or_path: str | os.PathLike = DEFAULT_RECIPE) -> Recipe:
@@ -97,7 +141,7 @@ def load_recipe(name_or_path: str | os.PathLike = DEFAULT_RECIPE) -> Recipe:
     if not path.is_file():
         raise ArtifactError(f"unknown recipe {text!r}; available: {', '.join(recipe_names())}, or a path to a .json")
     data = _read_with_base(path, ())
-    top = {"description", "tasks", *SECTIONS, "val_episodes", "test_episodes"}
+    top = {"name", "description", "tasks", *SECTIONS, "val_episodes", "test_episodes"}
     unknown = sorted(set(data) - top)
     if unknown:
         raise ArtifactError(f"recipe {path} has unknown fields {unknown}; known: {sorted(top)}")
@@ -108,12 +152,13 @@ def load_recipe(name_or_path: str | os.PathLike = DEFAULT_RECIPE) -> Recipe:
         tasks = tuple(TASKS)
     tasks = tuple(tasks)
     sec = {k: dict(data.get(k, {})) for k in SECTIONS}
+    overrides = _method_overrides(sec["train"], f"recipe {path} section train")
     train = _section(TrainConfig, sec["train"], f"recipe {path} section train")
     model = PERACT_PRESETS.get(train.model)
     grid = {} if model is None else {"voxel_size": model.voxel_size, "patch_size": model.patch_size}
     voxelize = _section(VoxelizeConfig, sec["voxelize"], f"recipe {path} section voxelize", **grid)
     return Recipe(
-        name=path.stem, description=data.get("description", ""), tasks=tasks,
+        name=data.get("name", path.stem), description=data.get("description", ""), tasks=tasks,
         generate=_section(GenerateConfig, sec["generate"], f"recipe {path} section generate",
                           tasks=tasks, episodes=10, split="train"),
         keyframe=_section(KeyframeStageConfig, sec["keyframe"], f"recipe {path} section keyframe"),
@@ -122,7 +167,8 @@ def load_recipe(name_or_path: str | os.PathLike = DEFAULT_RECIPE) -> Recipe:
                         language_encoder=voxelize.language_encoder, episode_length=voxelize.episode_length),
         train=train,
         eval=_section(EvalConfig, sec["eval"], f"recipe {path} section eval"),
-        val_episodes=int(data.get("val_episodes", 5)), test_episodes=int(data.get("test_episodes", 25)))
+        val_episodes=int(data.get("val_episodes", 5)), test_episodes=int(data.get("test_episodes", 25)),
+        method_overrides=overrides)
 
 
 def _read_with_base(path: Path, seen: tuple) -> dict:
@@ -131,6 +177,10 @@ def _read_with_base(path: Path, seen: tuple) -> dict:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ArtifactError(f"recipe {path} is not valid JSON: {e}") from None
+    if not isinstance(data, dict):
+        raise ArtifactError(f"recipe {path} must hold a JSON object of recipe sections")
+    if "train_config" in data and "model_config" in data:   # a run's train_config.json, a checkpoint.json
+        data = recipe_of_run_config(data, path)
     base = data.pop("base", None)
     if base is None:
         return data
@@ -143,6 +193,31 @@ def _read_with_base(path: Path, seen: tuple) -> dict:
     return merged
 
 
+def recipe_of_run_config(meta: dict, path: Path) -> dict:
+    """A recipe's fields from a run's saved settings (``RUN/train_config.json``): see the module doc."""
+    meta = upgrade_meta(meta)
+    train = {k: v for k, v in meta["train_config"].items() if k in {f.name for f in dataclasses.fields(TrainConfig)}}
+    method = METHODS.get(train.get("method", TrainConfig.method))
+    if method is None:
+        raise ArtifactError(f"{path} was trained with method {train.get('method')!r}, which is not registered here")
+    preset = method.preset(train.get("model", TrainConfig.model)).to_dict()
+    for group in TRAINING_GROUPS:
+        saved = meta["model_config"].get(group) or {}
+        changed = {k: v for k, v in saved.items() if preset.get(group, {}).get(k) != v}
+        if changed:
+            train[group] = changed
+    contract = meta.get("data_contract", {})
+    data_fields = {k: contract[k] for k in ("language_encoder", "episode_length") if k in contract}
+    generate = {k: contract[k] for k in ("image_size",) if k in contract}
+    if contract.get("task_modules"):
+        generate["task_module"] = [m["path"] for m in contract["task_modules"]]
+    recipe = {"name": path.parent.name, "description": f"the settings of the run {path.parent}", "base": DEFAULT_RECIPE,
+              "generate": generate, "voxelize": dict(data_fields), "frames": dict(data_fields), "train": train}
+    if contract.get("tasks"):
+        recipe["tasks"] = list(contract["tasks"])
+    return recipe
+
+
 def _recipe_path(text: str, relative_to: Path | None = None) -> Path:
     """The file of a recipe name (``stages/recipes/NAME.json``) or path (relative to ``relative_to``)."""
     if text.endswith(".json") or os.sep in text:
@@ -151,4 +226,5 @@ def _recipe_path(text: str, relative_to: Path | None = None) -> Path:
     return RECIPE_DIR / f"{text}.json"
 
 
-__all__ = ["Recipe", "load_recipe", "recipe_names", "DEFAULT_RECIPE", "SECTIONS"]
+__all__ = ["Recipe", "load_recipe", "recipe_names", "recipe_of_run_config", "DEFAULT_RECIPE", "SECTIONS",
+           "METHOD_GROUPS"]
