@@ -53,6 +53,7 @@ from .voxels import (SparseVoxels, _bounds_np, densify_batch, point_to_voxel_coo
                      voxelize_points)
 
 __all__ = ["VoxelShards", "TaskUniformSampler", "loss_targets", "RaggedArrayWriter", "SAMPLE_COLUMNS", "CONTRACT_FIELDS",
+           "task_modules_contract",
            "voxels_contract", "check_contract"]
 
 KIND = "voxels"
@@ -547,7 +548,14 @@ def voxels_contract(shards: "VoxelShards") -> dict:
             "image_size": int(a.get("image_size", 128)), "episode_length": int(a.get("episode_length", EPISODE_LENGTH)),
             "robot_visual_meshes": a.get("robot_visual_meshes", LEGACY_ROBOT_VISUAL_MESHES),
             "language_encoder": a["language_encoder"], "language_dim": int(a["language_dim"]),
-            "tasks": list(a["tasks"])}
+            "tasks": list(a["tasks"]), **task_modules_contract(a)}
+
+
+def task_modules_contract(attrs) -> dict:
+    """``{"task_modules": [...]}`` where the data was made with the user's own task modules (path and
+    sha256 of each file: evaluation and view load them from the checkpoint), else empty."""
+    modules = attrs.get("task_modules")
+    return {"task_modules": [dict(m) for m in modules]} if modules else {}
 
 
 def check_contract(expected: dict, actual: dict, what: str) -> None:

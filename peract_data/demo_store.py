@@ -622,3 +622,11 @@ def robot_visual_meshes_of(demos_manifest: dict) -> str:
     """How the demos' cameras drew the robot (``SimConfig.robot_visual_meshes``): evaluation must
     render it the same way. Demos made before the field existed drew the detailed meshes."""
     return demos_manifest["config"].get("sim", {}).get("robot_visual_meshes", LEGACY_ROBOT_VISUAL_MESHES)
+
+
+def task_modules_of(demos_manifest: dict) -> list[dict]:
+    """The user's task modules the demos were generated with (``[{"module", "path", "sha256"}]``,
+    ``peract_data.tasks.task_module_files``); empty for the suite's own tasks. The data contract
+    carries them, so evaluation loads the same code."""
+    return list(demos_manifest["config"].get("task_modules", []))
+

@@ -17,6 +17,10 @@ class ArtifactError(ValueError):
     """A user-facing problem with an artifact, a configuration or an output path."""
 
 
+class TaskCodeError(ArtifactError):
+    """A user's task module raised while recording: no demo of it can be kept (the code must change)."""
+
+
 class DemoFailure(RuntimeError):
     """One demonstration attempt failed in an expected, retryable way."""
 

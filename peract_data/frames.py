@@ -22,7 +22,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .dataset import check_sample_indices, sample_columns
+from .dataset import check_sample_indices, sample_columns, task_modules_contract
 from .errors import ArtifactError
 from .storage import check_attributes, open_group, read_manifest, verify_store
 
@@ -154,4 +154,4 @@ def frames_contract(frames: FrameSamples) -> dict:
             "rotation_convention": a["rotation_convention"], "cameras": list(a["cameras"]),
             "image_size": int(a["image_size"]), "episode_length": int(a["episode_length"]),
             "robot_visual_meshes": a["robot_visual_meshes"], "language_encoder": a["language_encoder"],
-            "language_dim": int(a["language_dim"]), "tasks": list(a["tasks"])}
+            "language_dim": int(a["language_dim"]), "tasks": list(a["tasks"]), **task_modules_contract(a)}

@@ -72,6 +72,8 @@ class EvalConfig:
     backend: str = "local"
     """``local`` (worker processes on this machine) or ``ray``: ``workers`` Ray tasks on the cluster
     RAY_ADDRESS names. Same results."""
+    task_module: tuple[str, ...] = ()
+    """Your own task files (my_tasks.py) or module names, comma-separated; unset = those the checkpoint's data contract records (checked against their sha256)."""
 
     def validated(self) -> "EvalConfig":
         """``self``, after checking every number (one-line ArtifactError naming the option) before
@@ -97,6 +99,7 @@ class EvalConfig:
         d.pop("workers")
         d.pop("device")
         d.pop("backend")
+        d.pop("task_module")   # the code is the data contract's (its sha256 checked)
         return d
 
 
@@ -234,6 +237,10 @@ _POLICY: dict = {}
 def _episode_job(job: dict) -> dict:
     """One episode of an evaluation map (``asdict(EpisodeResult)``), in a worker or in this process."""
     device = job["config"].get("device", "cpu")
+    if job["config"].get("task_module"):   # a worker process: the user's tasks join its registry
+        from peract_data.tasks import load_task_modules  # noqa: PLC0415 - imports the simulator
+
+        load_task_modules(job["config"]["task_module"])
     key = f"{job['checkpoint']}\0{job['config']['no_language']}\0{device}"
     if key not in _POLICY:
         _POLICY.clear()
@@ -262,23 +269,26 @@ def encode_goals(jobs: list[dict], encoder_name: str) -> None:
 
 
 def _checked_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig,
-                        recording: Recording | None) -> tuple[Path, dict, tuple[str, ...]]:
-    """(the verified checkpoint, its metadata, the tasks to evaluate), after every check that can
-    fail before an episode runs (one-line ArtifactErrors)."""
+                        recording: Recording | None) -> tuple[Path, dict, tuple[str, ...], tuple[str, ...]]:
+    """(the verified checkpoint, its metadata, the tasks to evaluate, the user's task modules loaded
+    for them), after every check that can fail before an episode runs (one-line ArtifactErrors)."""
     from peract_data.tasks import TASKS  # noqa: PLC0415 - imports the simulator
     from peract_data.actions import check_rotation_convention
     from peract_data.dataset import check_contract
+    from peract_data.tasks import load_recorded_task_modules  # noqa: PLC0415 - imports the simulator
     from peract_model.checkpoint import read_checkpoint_meta, verify_checkpoint  # noqa: PLC0415 - torch
 
     ckpt = verify_checkpoint(checkpoint)  # links, lineage, sha256 of the files: before any episode
     meta = read_checkpoint_meta(ckpt)
     contract = meta["data_contract"]
+    modules = load_recorded_task_modules(contract.get("task_modules"), config.task_module, f"checkpoint {ckpt}")
     check_rotation_convention(contract.get("rotation_convention"), f"checkpoint {ckpt}",
                               "retrain it on voxels from this peract")
     tasks = tuple(config.tasks) or tuple(contract["tasks"])
     unknown = [t for t in tasks if t not in TASKS]
     if unknown:
-        raise ArtifactError(f"unknown tasks {unknown}; the suite has: {', '.join(TASKS)}")
+        raise ArtifactError(f"unknown tasks {unknown}; the suite has: {', '.join(TASKS)} (a task of your own: "
+                            "--task-module my_tasks.py)")
     check_contract(contract, {**contract, "tasks": list(tasks)}, "the evaluation's task list")
     method = meta.get("train_config", {}).get("method", "peract")
     if recording is not None and method != "peract":
@@ -287,7 +297,7 @@ def _checked_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig,
         raise ArtifactError(f"--record runs the episodes in this process: use --workers 1 (got --workers {config.workers})")
     if recording is not None and config.backend != "local":
         raise ArtifactError("--record runs the episodes in this process: use --backend local")
-    return ckpt, meta, tasks
+    return ckpt, meta, tasks, modules
 
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, progress: bool = True,
@@ -302,13 +312,15 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, pr
     from peract_model.device import resolve_device  # noqa: PLC0415 - imports torch
 
     config = config.validated()
-    ckpt, meta, tasks = _checked_checkpoint(checkpoint, config, recording)
+    ckpt, meta, tasks, modules = _checked_checkpoint(checkpoint, config, recording)
     i, n = config.shard
     seeds = episode_seeds(config)
     device = resolve_device(config.device)   # a one-line error before any worker starts
     # The backend only says where the episodes run: results.json is the same either way.
-    cfg_dict = {k: v for k, v in asdict(config).items() if k != "backend"}
+    cfg_dict = {k: v for k, v in asdict(config).items() if k not in ("backend", "task_module")}
     cfg_dict.update({"tasks": list(tasks), "shard": list(config.shard), "device": str(device)})
+    if modules:   # worker processes load them too
+        cfg_dict["task_module"] = list(modules)
     jobs = [{"checkpoint": str(ckpt), "config": cfg_dict, "task": t, "episode": e, "seed": s,
              "variation": episode_variation(config, t, e)} for t in tasks for e, s in enumerate(seeds) if e % n == i]
     desc = f"eval {ckpt.name} {config.split}"

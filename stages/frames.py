@@ -20,7 +20,7 @@ import numpy as np
 
 from peract_data.actions import ROTATION_BINS, ROTATION_CONVENTION, ActionSpace, quaternion_to_rotation_bins
 from peract_data.dataset import RaggedArrayWriter
-from peract_data.demo_store import robot_visual_meshes_of
+from peract_data.demo_store import robot_visual_meshes_of, task_modules_of
 from peract_data.errors import ArtifactError, option_int
 from peract_data.frames import FORMAT, IMAGE_ARRAYS, IMAGE_SHARD, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, STORE
 from peract_data.geometry import quat_normalize
@@ -100,6 +100,9 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
                 "robot_visual_meshes": robot_meshes, "rotation_bins": ROTATION_BINS,
                 "rotation_convention": ROTATION_CONVENTION, "language_dim": int(encoder.dim),
                 "proprio": list(PROPRIO_FIELDS)}
+    task_modules = task_modules_of(demos_manifest)
+    if task_modules:   # only then: the suite's own data keeps its config (and content id)
+        resolved["task_modules"] = task_modules
     inputs = {"demos": demos_manifest["content_id"], "keyframes": kf_manifest["content_id"]}
     ep = np.asarray(kf.samples["episode"], np.int64)
     H = reader.image_size
@@ -148,6 +151,7 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
             "language_dim": int(encoder.dim), "max_tokens": int(encoder.max_tokens), "rotation_bins": ROTATION_BINS,
             "rotation_convention": ROTATION_CONVENTION, "proprio": list(PROPRIO_FIELDS),
             "episode_length": config.episode_length, "num_samples": S, "num_frames": n_rows,
+            **({"task_modules": task_modules} if task_modules else {}),
         })
         verify_store(Path(tmp) / STORE)
         per_task = {t: {"samples": int((columns["task"] == i).sum()),

@@ -37,7 +37,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from peract_data.demo_store import DEMOS_KIND, SCHEMA_VERSION, ZARR_NAME, DemoReader, DemoWriter, demos_summary
 from peract_data.demos import CAMERA_NAMES, EpisodeRecord
-from peract_data.errors import ArtifactError, DemoFailure, option_int
+from peract_data.errors import ArtifactError, DemoFailure, TaskCodeError, option_int
 from peract_data.parallel import BACKENDS, Executor, open_executor
 from peract_data.seeds import VARIATION_MODES, balanced_variation, check_split, episode_seed, last_seed
 from peract_data.storage import NON_IDENTITY_FIELDS, atomic_artifact, check_no_overlap, check_output, code_version
@@ -323,6 +323,14 @@ def _attempt_episode(job: dict, recorder: Recorder | None = None) -> tuple[Episo
             failures.append({"attempt": attempt, "seed": seed, "reason": str(getattr(e, "reason", "") or type(e).__name__),
                              "message": f"{type(e).__name__}: {e}"[:200]})
             continue
+        except Exception as e:
+            if job.get("task_module"):   # the user's task code: one line naming its file and method
+                from peract_data.tasks import task_code_error  # noqa: PLC0415 - loaded above with the module
+
+                error = task_code_error(task, e)
+                if error is not None:
+                    raise error from None
+            raise
         if not getattr(ep, "success", False):
             failures.append({"attempt": attempt, "seed": seed, "reason": "success=False"})
             continue
@@ -384,6 +392,10 @@ def _resolved(config: GenerateConfig, recorder_ref: str) -> tuple[dict, dict]:
         from peract_data.sim.world import SimConfig
 
         resolved["sim"] = asdict(SimConfig(image_size=config.image_size))
+    if config.task_module:   # the task code is part of what a demo is (the suite's own: the code version)
+        from peract_data.tasks import task_module_files  # noqa: PLC0415 - the modules are loaded by now
+
+        resolved["task_modules"] = task_module_files(config.task_module)
     return resolved, identity_of(resolved)
 
 
@@ -443,13 +455,24 @@ def _generate(plan: _Plan, out: str | os.PathLike, executor: Executor, *, overwr
         if existing.get("content_id") == cid:
             shutil.rmtree(partial, ignore_errors=True)
             return existing
+        _check_task_code_unchanged(existing.get("config"), plan.resolved, out)
         raise ArtifactError(f"output {out} already exists with different content (content id {existing.get('content_id')} "
                             f"vs {cid}); pass --overwrite to replace it or choose another --out")
     check_output(out, overwrite=overwrite)
     if partial.exists():
-        _settle_partial(partial, cid, resume=resume, overwrite=overwrite)
+        _settle_partial(partial, plan, resume=resume, overwrite=overwrite)
     make_dirs(partial, for_out=out)
     remove_stale_siblings(out)
+    try:
+        return _record(plan, out, partial, executor, overwrite=overwrite, progress=progress)
+    except TaskCodeError:   # the task must change, and with it the content id: nothing here can be resumed
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+
+
+def _record(plan: _Plan, out: Path, partial: Path, executor: Executor, *, overwrite: bool, progress: bool) -> dict:
+    """Record the missing episodes into ``partial`` (locked) and commit the artifact to ``out``."""
+    cid = plan.content_id
     with locked_folder(partial):
         try:
             if not (partial / PARTIAL_STATE).exists():
@@ -471,12 +494,25 @@ def _generate(plan: _Plan, out: str | os.PathLike, executor: Executor, *, overwr
     return manifest
 
 
-def _settle_partial(partial: Path, cid: str, *, resume: bool, overwrite: bool) -> None:
+def _check_task_code_unchanged(before: dict | None, resolved: dict, where: Path) -> None:
+    """Refuse, naming the file, a resume whose task module's code differs from the one ``where`` was made with."""
+    old = {m["path"]: m["sha256"] for m in (before or {}).get("task_modules", [])}
+    for m in resolved.get("task_modules", []):
+        if m["path"] in old and old[m["path"]] != m["sha256"]:
+            raise ArtifactError(f"task module {m['path']} has changed since {where} was started (sha256 "
+                                f"{old[m['path']][:12]} -> {m['sha256'][:12]}), and its demos would mix both versions; "
+                                "restore the file and rerun with --resume, or pass --overwrite to start over")
+
+
+def _settle_partial(partial: Path, plan: _Plan, *, resume: bool, overwrite: bool) -> None:
     """Keep the ``<out>.partial`` an earlier run left (``resume``, same content id), delete it (it
     holds nothing yet, or ``overwrite``), or refuse with the option that continues or discards it."""
     prev = _read_partial_state(partial)
+    cid = plan.content_id
     if resume and prev is not None and prev.get("content_id") == cid:
         return
+    if resume and prev is not None and not overwrite:
+        _check_task_code_unchanged(prev.get("config"), plan.resolved, partial)
     if prev is None or overwrite:  # None: killed before its state file was written, it holds no episodes yet
         with locked_folder(partial):
             pass

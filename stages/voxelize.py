@@ -38,7 +38,7 @@ from peract_data.actions import ROTATION_BINS, ROTATION_CONVENTION, ActionSpace,
 from peract_data.augmentation import AugmentConfig, augment_sample
 from peract_data.dataset import (FORMAT, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, STORE, VOXEL_CHUNK, VOXEL_SHARD_CHUNKS,
                                   RaggedArrayWriter)
-from peract_data.demo_store import DemoReader, robot_visual_meshes_of
+from peract_data.demo_store import DemoReader, robot_visual_meshes_of, task_modules_of
 from peract_data.errors import ArtifactError, option_int
 from peract_data.keyframes import open_samples
 from peract_data.language import encode_unique
@@ -346,6 +346,9 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
                      "rotation_bins": ROTATION_BINS, "rotation_convention": ROTATION_CONVENTION,
                      "language_dim": int(encoder.dim),
                      "proprio": list(PROPRIO_FIELDS)})
+    task_modules = task_modules_of(demos_manifest)
+    if task_modules:   # only then: the suite's own data keeps its config (and content id)
+        resolved["task_modules"] = task_modules
     identity = {k: v for k, v in resolved.items() if k != "workers"}
     version = code_version()
     inputs = {"demos": demos_manifest["content_id"], "keyframes": kf_manifest["content_id"]}
@@ -379,7 +382,7 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
             "proprio": list(PROPRIO_FIELDS), "episode_length": config.episode_length,
             "num_samples": S, "num_voxels": total, "voxel_chunk": VOXEL_CHUNK,
             "voxel_shard": VOXEL_CHUNK * VOXEL_SHARD_CHUNKS, "shard_size": config.shard_size,
-            "augment_copies": config.augment_copies,
+            "augment_copies": config.augment_copies, **({"task_modules": task_modules} if task_modules else {}),
         })
         verify_store(store)
         summary = _summary(columns, counts, reader, config, disk_bytes(store), tries, gave_up, clipped)

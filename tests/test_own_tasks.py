@@ -3,6 +3,7 @@ task") generates demos through `peract generate --task-module`, and the same reg
 through the `peract.tasks` entry points and PERACT_TASK_MODULES."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -14,6 +15,7 @@ import pytest
 from click.testing import CliRunner
 
 from peract_cli.main import cli
+from peract_data.errors import ArtifactError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -140,10 +142,100 @@ class TouchTheBlock(Task):
 
 
 def test_a_task_with_its_own_goal_and_reset_records_demos(tmp_path):
-    from peract_data.sim.recorder import record_demo
+    from peract_data.episodes import record_demo
     from peract_data.tasks import load_task_module
 
     (tmp_path / "overriding.py").write_text(OVERRIDING_TASK)
     assert load_task_module(str(tmp_path / "overriding.py")) == ("touch_the_block",)
     ep = record_demo("touch_the_block", 0, render=False)  # raises DemoFailure unless success() holds
     assert ep.success and ep.goal == ("touch the near block", "touch the far block")[ep.variation]
+
+
+def test_a_task_without_oracle_or_with_a_broken_one_is_one_line_and_leaves_nothing(tmp_path):
+    """The missing method is named at load time; an oracle that raises names the file, line and method,
+    and neither leaves an output nor a .partial folder behind."""
+    code = example_code().replace('"touch_block"', '"touch_block_b"')
+    (tmp_path / "no_oracle.py").write_text(code.replace("def oracle(", "def expert("))
+    (tmp_path / "broken.py").write_text(code.replace("        block, _ = world.body_pose(list(COLORS)[self.variation])\n"
+                                                     "        down =", "        down = undefined_name +", 1))
+    for module, message in ((tmp_path / "no_oracle.py", f"'touch_block_b' of task module {tmp_path / 'no_oracle.py'} "
+                                                        "has no oracle() method"),
+                            (tmp_path / "broken.py", f"task 'touch_block_b' of {tmp_path / 'broken.py'} line 29, in "
+                                                     "oracle(): NameError: name 'undefined_name' is not defined")):
+        out = tmp_path / module.stem
+        r = CliRunner().invoke(cli, ["generate", "--task-module", str(module), "--tasks", "touch_block_b",
+                                     "--episodes", "1", "--image-size", "16", "--out", str(out), "--no-progress"])
+        assert r.exit_code != 0 and message in r.output and len(r.output.strip().splitlines()) == 1, r.output
+        assert not out.exists() and not out.with_name(out.name + ".partial").exists()
+
+
+def test_task_code_is_part_of_the_content_id_and_of_the_resume_check(tmp_path):
+    """Editing one's task file makes other demos (another content id), and a --resume of demos started
+    with the old code is refused naming the file."""
+    from stages.generate import PARTIAL_STATE, GenerateConfig, generate_demos, partial_path
+
+    path = tmp_path / "my_tasks.py"
+    path.write_text(example_code().replace('"touch_block"', '"touch_block_c"'))
+    cfg = GenerateConfig(tasks=("touch_block_c",), episodes=1, split="train", image_size=16, task_module=(str(path),))
+    first = generate_demos(cfg, tmp_path / "a", progress=False)
+    recorded = first["config"]["task_modules"]
+    assert recorded == [{"module": str(path), "path": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}]
+    # a run killed mid-way with the old code, then the file is edited
+    partial = partial_path(tmp_path / "b")
+    partial.mkdir()
+    (partial / PARTIAL_STATE).write_text(json.dumps({"content_id": first["content_id"], "config": first["config"]}))
+    path.write_text(path.read_text() + "\n# edited\n")
+    with pytest.raises(ArtifactError, match=f"task module {path} has changed since {partial} was started"):
+        generate_demos(cfg, tmp_path / "b", resume=True, progress=False)
+    assert generate_demos(cfg, tmp_path / "c", progress=False)["content_id"] != first["content_id"]
+
+
+@pytest.mark.slow
+def test_own_task_travels_with_the_checkpoint_to_eval(tmp_path):
+    """generate -> keyframe -> voxelize -> train with a task file; `peract eval` in a fresh process (no
+    PERACT_TASK_MODULES) finds it from the checkpoint's data contract; edited, it is refused naming the
+    file unless --task-module says to use it as it is."""
+    path = tmp_path / "my_tasks.py"
+    path.write_text(example_code().replace('"touch_block"', '"touch_block_d"'))
+
+    def ok(*args):
+        r = CliRunner().invoke(cli, [str(a) for a in args])
+        assert r.exit_code == 0, r.output
+        return r.output
+
+    ok("generate", "--task-module", path, "--tasks", "touch_block_d", "--episodes", "2", "--recipe", "smoke",
+       "--out", tmp_path / "demos", "--no-progress")
+    ok("keyframe", tmp_path / "demos", "--out", tmp_path / "kf")
+    ok("voxelize", tmp_path / "demos", tmp_path / "kf", "--recipe", "smoke", "--out", tmp_path / "vox", "--no-progress")
+    ok("train", tmp_path / "vox", "--recipe", "smoke", "--iterations", "2", "--out", tmp_path / "run", "--no-progress")
+    contract = json.loads((tmp_path / "run/train_config.json").read_text())["data_contract"]
+    assert [m["path"] for m in contract["task_modules"]] == [str(path)]
+    env = {k: v for k, v in os.environ.items() if k != "PERACT_TASK_MODULES"}
+    env["PYTHONPATH"] = str(REPO)
+    p = subprocess.run([sys.executable, "-m", "peract_cli.main", "eval", "--checkpoint", str(tmp_path / "run"),
+                        "--split", "test", "--episodes", "1", "--recipe", "smoke", "--no-progress"],
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert json.loads((tmp_path / "run/eval/test/results.json").read_text())["per_task"]["touch_block_d"]["episodes"] == 1
+    path.write_text(path.read_text() + "\n# edited\n")
+    args = ["eval", "--checkpoint", str(tmp_path / "run"), "--split", "test", "--episodes", "1", "--recipe", "smoke",
+            "--out", str(tmp_path / "e2"), "--no-progress"]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code != 0 and f"task module {path} has changed since the data of checkpoint" in r.output
+    assert f"pass --task-module {path}" in r.output and len(r.output.strip().splitlines()) == 1
+    ok(*args, "--task-module", path)
+
+
+def test_a_recipe_names_its_task_module_as_a_string_or_a_list(tmp_path, monkeypatch):
+    from stages.recipes import load_recipe
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "my_tasks.py").write_text(example_code().replace('"touch_block"', '"touch_block_e"'))
+    for value in ("my_tasks.py", ["my_tasks.py"]):
+        (tmp_path / "mine.json").write_text(json.dumps({"tasks": ["touch_block_e"], "generate": {
+            "task_module": value, "episodes": 1, "image_size": 16}}))
+        assert load_recipe("./mine.json").generate.task_module == ("my_tasks.py",)
+    r = CliRunner().invoke(cli, ["generate", "--recipe", "./mine.json", "--out", "demos", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "demos/manifest.json").read_text())["config"]["task_module"] == [
+        str(tmp_path / "my_tasks.py")]

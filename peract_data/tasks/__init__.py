@@ -18,11 +18,12 @@ import importlib.util
 import os
 import pkgutil
 import sys
+import traceback
 import warnings
 from pathlib import Path
 from types import ModuleType
 
-from peract_data.errors import ArtifactError
+from peract_data.errors import ArtifactError, TaskCodeError
 from peract_data.tasks.base import Task
 
 ENTRY_POINT_GROUP = "peract.tasks"
@@ -64,6 +65,10 @@ def register_tasks(tasks: dict[str, type[Task]], where: str) -> tuple[str, ...]:
         for attr in ("num_variations", "template"):
             if not hasattr(cls, attr):
                 raise ArtifactError(f"task {name!r} of {where} has no {attr}; see docs/tasks.md, 'Write your own task'")
+        for methods in (("oracle",), ("success",), ("build_scene", "reset")):
+            if all(getattr(cls, m) is getattr(Task, m) for m in methods):
+                raise ArtifactError(f"task {name!r} of {where} has no {' or '.join(m + '()' for m in methods)} method; "
+                                    "see docs/tasks.md, 'Write your own task'")
         TASKS[name] = cls
     return tuple(tasks)
 
@@ -92,6 +97,67 @@ def _is_path(ref: str) -> bool:
 def task_module_ref(ref: str) -> str:
     """``ref`` as it is recorded: a file path made absolute, a module name as given."""
     return os.path.abspath(ref) if _is_path(ref) else ref
+
+
+def task_module_files(refs) -> list[dict]:
+    """``[{"module": ref, "path": file, "sha256": of its bytes}]`` of the user's task modules: what
+    the demos' content id and the data contract record, so that edited task code is new data."""
+    files = []
+    for ref in refs:
+        ref = str(ref)
+        if _is_path(ref):
+            path = Path(ref).expanduser().resolve()
+        else:
+            spec = importlib.util.find_spec(ref)
+            if spec is None or not spec.origin or not os.path.isfile(spec.origin):
+                raise ArtifactError(f"task module {ref!r} has no source file to record; pass the path of a .py file")
+            path = Path(spec.origin).resolve()
+        try:
+            digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        except OSError as e:
+            raise ArtifactError(f"cannot read task module {path} ({e.strerror}); pass the path of a .py file") from None
+        files.append({"module": ref, "path": str(path), "sha256": digest})
+    return files
+
+
+def load_recorded_task_modules(recorded, given=(), where: str = "the checkpoint") -> tuple[str, ...]:
+    """Load the user's task modules that data (or a checkpoint's data contract) ``recorded``
+    (:func:`task_module_files`), each file checked against its sha256, or ``given`` instead (files or
+    module names, loaded as they are); returns the references loaded, for worker processes."""
+    if given:
+        refs = tuple(task_module_ref(str(g)) for g in given)
+        load_task_modules(refs)
+        return refs
+    refs = []
+    for m in recorded or ():
+        path = Path(m["path"])
+        if not path.is_file():
+            raise ArtifactError(f"{where} was trained on the tasks of {path}, which does not exist here; "
+                                f"pass --task-module FILE with that task code")
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        if digest != m["sha256"]:
+            raise ArtifactError(f"task module {path} has changed since the data of {where} was generated (sha256 "
+                                f"{m['sha256'][:12]} -> {digest[:12]}); restore it, or pass --task-module {path} "
+                                "to use it as it is now")
+        refs.append(str(path))
+    load_task_modules(refs)
+    return tuple(refs)
+
+
+def task_code_error(task: str, error: BaseException) -> TaskCodeError | None:
+    """A one-line error naming the file, line and method of a user's task ``task`` where ``error``
+    was raised (its traceback passes through the task's own file), else None (not the user's code)."""
+    cls = TASKS.get(task)
+    module = sys.modules.get(cls.__module__) if cls is not None else None
+    file = getattr(module, "__file__", None)
+    if file is None or cls.__module__.startswith(__name__ + "."):
+        return None
+    frames = [f for f in traceback.extract_tb(error.__traceback__) if os.path.abspath(f.filename) == os.path.abspath(file)]
+    if not frames:
+        return None
+    where = frames[-1]
+    return TaskCodeError(f"task {task!r} of {file} line {where.lineno}, in {where.name}(): {type(error).__name__}: "
+                         f"{str(error).splitlines()[0] if str(error) else ''}; fix the task and rerun")
 
 
 def _import_file(path: Path) -> ModuleType:
@@ -161,4 +227,5 @@ _load_entry_points()
 load_task_modules(r for r in os.environ.get(TASK_MODULES_ENV, "").split(os.pathsep) if r)
 
 __all__ = ["TASKS", "Task", "load_task_module", "load_task_modules", "register_tasks", "task_module_ref",
+           "task_module_files", "task_code_error", "load_recorded_task_modules",
            "ENTRY_POINT_GROUP", "TASK_MODULES_ENV", "PAPER_TASK_ORDER", "paper_success_row", "paper_keyframes_row"]
