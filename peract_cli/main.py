@@ -198,7 +198,7 @@ def keyframe(demos, recipe, out, overwrite, **options) -> None:
         manifest = extract_keyframes(demos, out, config, overwrite=overwrite)
     except ArtifactError as e:
         raise _fail(e) from None
-    click.echo(format_keyframe_summary(manifest))
+    click.echo(format_keyframe_summary(manifest, out))
 
 
 @cli.command("train")

@@ -144,6 +144,8 @@ class VoxelShards:
         self.bounds: tuple[float, ...] = tuple(float(b) for b in attrs["scene_bounds"])
         self.tasks: tuple[str, ...] = tuple(attrs["tasks"])
         self.goals: tuple[str, ...] = tuple(attrs["goals"])
+        self.paraphrase_rows: list[list[int]] | None = attrs.get("paraphrase_rows")
+        """Per language row, the rows of its episode's wordings (RLBench's paraphrases); None: one each."""
         self.language_encoder: str = attrs["language_encoder"]
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.cache_chunks = int(cache_chunks)
@@ -335,7 +337,11 @@ class VoxelShards:
             voxels, translation, rotation, pose = self._augment(sparse, pose, translation, rotation, augment, rng)
         else:
             voxels = densify_batch(sparse, self.voxel_size, self.bounds, device=self.device)
-        li = torch.from_numpy(cols["lang_index"][idx].astype(np.int64))
+        li = cols["lang_index"][idx].astype(np.int64)
+        if self.paraphrase_rows is not None and rng is not None:   # one wording of each goal, drawn per sample
+            choices = [self.paraphrase_rows[i] for i in li]
+            li = np.asarray([rows[rng.integers(len(rows))] for rows in choices], np.int64)
+        li = torch.from_numpy(li)
         out = {
             "voxels": voxels,
             "proprio": torch.from_numpy(np.ascontiguousarray(cols["proprio"][idx], np.float32)),

@@ -15,7 +15,8 @@ Layout of ``<artifact>/demos.zarr`` (full description in docs/data-format.md)::
     meta/episode_index       (E,)  int64   index of the episode within its task in the full run
     meta/success             (E,)  uint8
     attrs: format, schema_version, image_size, cameras, tasks, goals (one per episode),
-           frame_arrays ({name: [dtype, per-frame shape]}), shard_frames
+           frame_arrays ({name: [dtype, per-frame shape]}), shard_frames; goal_paraphrases (one list
+           per episode, its goal first) only where an episode has more than one (RLBench's)
 
 ``DemoWriter`` appends episodes (buffering frames so every write covers whole shards);
 ``DemoReader`` reads episodes, selected arrays of an episode, per-episode metadata (without
@@ -141,6 +142,7 @@ class DemoWriter:
         self._meta: dict[str, list] = {k: [] for k in META_ARRAYS}
         self._waypoints: list[np.ndarray] = []
         self._goals: list[str] = []
+        self._paraphrases: list[list[str]] = []
         self._per_task_count: dict[str, int] = {}
         self._open_episode: dict | None = None
         self._closed = False
@@ -172,7 +174,8 @@ class DemoWriter:
 
     def begin_episode(self, *, task: str, variation: int, goal: str, seed: int,
                       waypoints: Sequence[Waypoint] | np.ndarray, success: bool = True,
-                      episode_index: int | None = None) -> None:
+                      episode_index: int | None = None, paraphrases: Sequence[str] = ()) -> None:
+        """Start an episode; ``paraphrases``: other wordings of ``goal`` (training samples among them)."""
         self._check_open()
         if self._open_episode is not None:
             raise ArtifactError("internal error: begin_episode called twice without end_episode")
@@ -189,6 +192,7 @@ class DemoWriter:
         if wp.ndim != 2 or wp.shape[1] != 9:
             raise ArtifactError(f"waypoints must be (W, 9) rows of Waypoint.as_array(), got {wp.shape}")
         self._open_episode = dict(task=task, variation=int(variation), goal=str(goal), seed=int(seed),
+                                  paraphrases=[str(goal), *(str(p) for p in paraphrases if str(p) != str(goal))],
                                   success=bool(success), episode_index=int(episode_index),
                                   waypoints=wp.astype(np.float64), start=self.num_frames)
 
@@ -249,6 +253,7 @@ class DemoWriter:
         self._meta["episode_index"].append(ep["episode_index"])
         self._meta["success"].append(int(ep["success"]))
         self._goals.append(ep["goal"])
+        self._paraphrases.append(ep["paraphrases"])
         self._per_task_count[ep["task"]] = max(self._per_task_count.get(ep["task"], 0), ep["episode_index"] + 1)
         self._open_episode = None
 
@@ -324,6 +329,8 @@ class DemoWriter:
             "frame_arrays": {n: [d, list(s)] for n, (d, s) in self.specs.items()},
             "shard_frames": self.shard_frames,
             "layout": "compact" if self.compact else "standard",
+            # only then: demos of one wording per episode keep their attributes (and manifests)
+            **({"goal_paraphrases": self._paraphrases} if any(len(p) > 1 for p in self._paraphrases) else {}),
             **self._extra_attrs,
         })
         self._closed = True
@@ -363,6 +370,9 @@ class DemoReader:
         self.cameras: tuple[str, ...] = tuple(attrs["cameras"])
         self.tasks: tuple[str, ...] = tuple(attrs["tasks"])
         self.goals: tuple[str, ...] = tuple(attrs["goals"])
+        self.goal_paraphrases: tuple[tuple[str, ...], ...] = tuple(
+            tuple(p) for p in attrs.get("goal_paraphrases") or [(g,) for g in self.goals])
+        """Every wording of each episode's goal, its ``goals`` entry first."""
         self.specs = {n: (d, tuple(s)) for n, (d, s) in attrs["frame_arrays"].items()}
         meta = self._group["meta"]
         with chunk_errors(f"{self.path}/meta"):

@@ -120,12 +120,26 @@ def open_keyframes(path: str | os.PathLike) -> KeyframeSet:
     return KeyframeSet(path)
 
 
-def format_keyframe_summary(manifest: dict) -> str:
+def format_keyframe_summary(manifest: dict, out: str | os.PathLike | None = None) -> str:
+    """The keyframes table (match: share of episodes whose keyframes hit the oracle's waypoints;
+    "-" where the demos have no waypoints to compare with, e.g. imported from RLBench), then the line
+    naming what was written when ``out`` is given."""
     lines = [f"{'task':32s} {'episodes':>8s} {'match':>7s} {'kf/ep':>6s} {'paper':>6s} {'samples':>8s}"]
+    unchecked = 0
     for task, t in manifest["summary"]["tasks"].items():
         paper = t.get("paper_avg_keyframes")
-        lines.append(f"{task:32s} {t['episodes']:8d} {t['match_rate']:7.1%} {t['avg_keyframes']:6.1f} "
+        without = t.get("without_waypoints", 0)
+        unchecked += without
+        match = f"{t['match_rate']:7.1%}" if without < t["episodes"] else f"{'-':>7s}"
+        lines.append(f"{task:32s} {t['episodes']:8d} {match} {t['avg_keyframes']:6.1f} "
                      f"{paper if paper is not None else '-':>6} {t['samples']:8d}")
+    if unchecked:
+        lines.append(f"match -: {unchecked} episode(s) have no oracle waypoints (demos imported from another "
+                     "toolkit), so their keyframes come from the heuristic alone, unchecked")
+    s = manifest["summary"]
+    if out is not None:
+        lines.append(f"wrote {out} ({s['keyframes']} keyframes, {s['samples']} samples of {s['episodes']} episodes, "
+                     f"content id {manifest['content_id']})")
     return "\n".join(lines)
 
 

@@ -296,6 +296,22 @@ def encode_unique(goals: Sequence[str], encoder: LanguageEncoder):
     return unique, tokens, mask, pooled, index
 
 
+def encode_with_paraphrases(goals: Sequence[str], paraphrases: Sequence[Sequence[str]], encoder: LanguageEncoder):
+    """:func:`encode_unique` of the episodes' ``goals``, then of their other wordings (so the goals'
+    rows are the same as without them); returns its five values and ``rows``: for each language row
+    g, the rows of its episode's wordings (g first), or None when no episode has another wording."""
+    extra = [p for words in paraphrases for p in words[1:]]
+    unique, tokens, mask, pooled, index = encode_unique([*goals, *extra], encoder)
+    if not extra:
+        return unique, tokens, mask, pooled, index, None
+    row = {g: i for i, g in enumerate(unique)}
+    rows = [[i] for i in range(len(unique))]
+    for words in paraphrases:
+        first = row[words[0]]
+        rows[first] = list(dict.fromkeys([*rows[first], *(row[p] for p in words)]))
+    return unique, tokens, mask, pooled, index[:len(goals)], rows
+
+
 def stage_encoder(name: str) -> LanguageEncoder:
     """:func:`get_encoder` for a stage: an unavailable or unknown encoder is a one-line ArtifactError."""
     from peract_data.errors import ArtifactError

@@ -18,7 +18,8 @@ RLBench demos"). Per frame:
 Every world position (``gripper_pose``, camera positions) is moved by ``world_offset``, which by
 default maps PerAct's RLBench scene bounds ``[-0.3, -0.5, 0.6, 0.7, 0.5, 1.6]`` onto peract's
 ``SCENE_BOUNDS``, so the voxel grid covers the same workspace. Episodes are stored by task, then
-variation, then episode number; the goal is the variation's first description; ``seed`` is -1
+variation, then episode number; the goal is the variation's first description, and every other
+description is kept as a paraphrase (training draws one wording per sample); ``seed`` is -1
 (RLBench keeps an RNG state, not a seed); there are no oracle waypoints. The content id hashes the
 configuration and every byte read, so the same files give the same id.
 """
@@ -229,12 +230,16 @@ def import_rlbench(path: str | os.PathLike, out: str | os.PathLike,
     offset = np.asarray(config.world_offset, np.float64)
     src = _Source(episodes[0]["variation_dir"].parent.parent)  # paths hashed as <task>/...: PATH may be a task folder
     size = None
+    unlabelled = 0
+    paraphrased = False
     with atomic_artifact(out, overwrite=overwrite) as tmp:
         writer = None
         for ep in tqdm(episodes, desc="import", unit="episode", disable=not progress):
             f = ep["path"] / LOW_DIM_PICKLE
             observations = _observations(load_pickle(f, src.read(f)), f)
-            goal = _descriptions(src, ep)[0]
+            goal, *paraphrases = _descriptions(src, ep)
+            paraphrased = paraphrased or any(p != goal for p in paraphrases)
+            unlabelled += all(getattr(o, "ignore_collisions", None) is None for o in observations)
             variation = _variation(src, ep)
             _check_files(ep, config.cameras, len(observations))
             low = _low_dim(observations, f, offset)
@@ -243,7 +248,8 @@ def import_rlbench(path: str | os.PathLike, out: str | os.PathLike,
             if writer is None:
                 writer = DemoWriter(tmp / ZARR_NAME, size, config.cameras, tasks=tasks,
                                     attrs={"split": config.split, "source": "rlbench"})
-            writer.begin_episode(task=ep["task"], variation=variation, goal=goal, seed=-1, waypoints=np.zeros((0, 9)))
+            writer.begin_episode(task=ep["task"], variation=variation, goal=goal, seed=-1, waypoints=np.zeros((0, 9)),
+                                 paraphrases=paraphrases)
             for start in range(0, len(observations), BLOCK):
                 stop = min(start + BLOCK, len(observations))
                 cams = first if start == 0 else _episode_frames(src, ep, observations, config.cameras, offset,
@@ -253,10 +259,12 @@ def import_rlbench(path: str | os.PathLike, out: str | os.PathLike,
         writer.close()
         verify_store(tmp / ZARR_NAME)
         summary = demos_summary(DemoReader(tmp / ZARR_NAME, verify=False))
-        summary.update({"split": config.split, "source": "rlbench"})
+        summary.update({"split": config.split, "source": "rlbench", "without_collision_labels": unlabelled})
         resolved = {**asdict(config), "tasks": list(tasks), "cameras": list(config.cameras),
                     "world_offset": list(config.world_offset), "image_size": size, "source": "rlbench",
                     "source_path": str(root), "source_sha256": src.digest.hexdigest()}
+        if paraphrased:   # only then: demos of one description each keep their content id
+            resolved["goal_paraphrases"] = True
         manifest = make_manifest(DEMOS_KIND, resolved, schema_version=SCHEMA_VERSION, inputs={},
                                  summary=summary)
         write_manifest(tmp, manifest)
@@ -273,4 +281,11 @@ def format_import_summary(manifest: dict, out: str | os.PathLike | None = None) 
     for t, d in s["tasks"].items():
         var = ", ".join(f"{v}:{vd['episodes']}" for v, vd in d["variations"].items())
         lines.append(f"  {t}: {d['episodes']} episodes, {d['frames']} frames, variations (episodes) {var}")
+    unlabelled = s.get("without_collision_labels", 0)
+    if unlabelled:
+        lines.append(f"warning: {unlabelled} of {s['episodes']} episodes have no collision labels (mainline RLBench "
+                     "records none): their ignore_collisions is 0 at every frame, so the agent learns to avoid "
+                     "collisions everywhere; PerAct's RLBench fork records them")
+    lines.append("note: peract evaluates a checkpoint trained on these demos in its own PyBullet re-creation of each "
+                 "task (peract eval), not in RLBench")
     return "\n".join(lines)

@@ -113,10 +113,12 @@ def extract_keyframes(demos: str | os.PathLike, out: str | os.PathLike,
                                                          config.augment_min_gap):
             samples.append((e, frame, target, kind))
         task = reader.tasks[int(reader.meta["task_index"][e])]
-        t = per_task.setdefault(task, {"episodes": 0, "keyframes": 0, "matched": 0, "samples": 0})
+        t = per_task.setdefault(task, {"episodes": 0, "keyframes": 0, "matched": 0, "samples": 0,
+                                       "without_waypoints": 0})
         t["episodes"] += 1
         t["keyframes"] += len(kf)
         t["matched"] += int(ok)
+        t["without_waypoints"] += int(len(reader.waypoint_array(e)) == 0)   # imported demos have none
     sample_arr = np.asarray(samples, np.int64).reshape(-1, 4)
     from peract_data.tasks import paper_keyframes_row  # noqa: PLC0415 - the task registry imports the simulator
 

@@ -41,7 +41,7 @@ from peract_data.dataset import (FORMAT, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, S
 from peract_data.demo_store import DemoReader, robot_visual_meshes_of, task_modules_of
 from peract_data.errors import ArtifactError, option_int
 from peract_data.keyframes import open_samples
-from peract_data.language import encode_unique
+from peract_data.language import encode_with_paraphrases
 from peract_data.language import stage_encoder as _encoder
 from peract_data.observation import EPISODE_LENGTH, PROPRIO_FIELDS, fused_point_cloud, proprio_vector
 from peract_data.parallel import imap_spawn
@@ -337,7 +337,8 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     demos_path = str(Path(os.path.abspath(os.fspath(demos))))
     jobs = _jobs(demos_path, demos_manifest["content_id"], kf, reader, config)
     encoder = _encoder(config.language_encoder)
-    goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals), encoder)
+    goals, tokens, mask, pooled, goal_index, paraphrase_rows = encode_with_paraphrases(
+        reader.goals, reader.goal_paraphrases, encoder)
     V = config.voxel_size
     resolved = config.to_dict()
     robot_meshes = robot_visual_meshes_of(demos_manifest)
@@ -383,6 +384,7 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
             "num_samples": S, "num_voxels": total, "voxel_chunk": VOXEL_CHUNK,
             "voxel_shard": VOXEL_CHUNK * VOXEL_SHARD_CHUNKS, "shard_size": config.shard_size,
             "augment_copies": config.augment_copies, **({"task_modules": task_modules} if task_modules else {}),
+            **({"paraphrase_rows": paraphrase_rows} if paraphrase_rows else {}),
         })
         verify_store(store)
         summary = _summary(columns, counts, reader, config, disk_bytes(store), tries, gave_up, clipped)

@@ -66,8 +66,9 @@ def _mask_png(handles):
     return np.stack([h & 255, (h >> 8) & 255, (h >> 16) & 255], -1).astype(np.uint8)
 
 
-def write_rlbench_layout(demos, root, far):
-    """The episodes of ``demos`` as RLBench would have saved them; returns their folders."""
+def write_rlbench_layout(demos, root, far, collision_labels=True, paraphrases=("another phrasing",)):
+    """The episodes of ``demos`` as RLBench would have saved them; returns their folders. Without
+    ``collision_labels`` the observations have no ignore_collisions, as mainline RLBench's."""
     r = DemoReader(demos)
     mods = _rlbench_classes()
     saved = {k: sys.modules.get(k) for k in mods}
@@ -93,7 +94,8 @@ def write_rlbench_layout(demos, root, far):
                 o.gripper_pose, o.gripper_matrix = pose, np.eye(4)
                 o.gripper_joint_positions = f["finger_positions"][t]
                 o.gripper_touch_forces, o.task_low_dim_state = np.zeros(6), np.zeros(3)
-                o.ignore_collisions = np.float64(f["ignore_collisions"][t])
+                if collision_labels:
+                    o.ignore_collisions = np.float64(f["ignore_collisions"][t])
                 o.misc = {}
                 for c in r.cameras:
                     K = f[f"{c}_intrinsics"][t].copy()
@@ -114,7 +116,7 @@ def write_rlbench_layout(demos, root, far):
             # stepjam's RLBench keeps the descriptions per variation, PerAct's fork per episode
             target = ep_dir if e == 0 else var_dir
             with open(target / "variation_descriptions.pkl", "wb") as fh:
-                pickle.dump([m["goal"], "another phrasing"], fh)
+                pickle.dump([m["goal"], *paraphrases], fh)
             folders.append(ep_dir)
     finally:
         for k, v in saved.items():
@@ -156,6 +158,7 @@ def test_import_matches_the_recorded_demos(rlbench, small_demos):
     assert (b.num_episodes, b.num_frames, b.tasks, b.cameras, b.image_size) == \
         (a.num_episodes, a.num_frames, a.tasks, a.cameras, a.image_size)
     assert b.goals == a.goals and list(b.meta["variation"]) == list(a.meta["variation"])
+    assert b.goal_paraphrases == tuple((g, "another phrasing") for g in a.goals)    # every description kept
     assert list(b.meta["seed"]) == [-1, -1] and b.attrs["source"] == "rlbench"
     m = read_manifest(out)
     assert m["kind"] == "demos" and m["config"]["fps"] == 20 and m["config"]["source"] == "rlbench"
@@ -213,6 +216,19 @@ def test_imported_demos_keyframe_voxelize_and_train(rlbench, small_keyframes, tm
                                                                 checkpoint_every=3), progress=False)
     rows = read_metrics(tmp_path / "run/metrics.jsonl")
     assert [r["step"] for r in rows] == [1, 2, 3] and np.isfinite(row["loss"])
+    # training draws one of the wordings per sample; without a generator (evaluation, view) the first
+    import torch
+
+    from peract_data.dataset import VoxelShards
+
+    shards = VoxelShards(tmp_path / "vox")
+    assert shards.paraphrase_rows is not None and "another phrasing" in shards.goals
+    idx = np.zeros(32, np.int64)
+    first = shards.batch(idx)["lang_tokens"]
+    drawn = shards.batch(idx, rng=np.random.default_rng(0))["lang_tokens"]
+    other = shards.goals.index("another phrasing")
+    assert torch.equal(first[0], shards.lang_tokens[int(shards.columns["lang_index"][0])])
+    assert {bool(torch.equal(t, shards.lang_tokens[other])) for t in drawn} == {True, False}
     assert (tmp_path / "run/checkpoints/step-0000003/model.safetensors").is_file()
 
 
@@ -236,6 +252,26 @@ def test_restricted_unpickler_refuses_code(rlbench, tmp_path):
     r = CliRunner().invoke(cli, ["import", "rlbench", str(bad), "--out", str(tmp_path / "out"), "--no-progress"])
     assert r.exit_code != 0 and "refusing to unpickle" in r.output and len(r.output.strip().splitlines()) == 1
     assert not marker.exists()
+
+
+def test_mainline_rlbench_without_collision_labels_or_paraphrases(small_demos, rlbench, tmp_path):
+    """Demos without collision labels are imported with a warning naming the count; one description
+    per variation keeps the store as it was (no paraphrase attribute, the same configuration)."""
+    _, _, far, _, manifest = rlbench
+    root = tmp_path / "mainline"
+    write_rlbench_layout(small_demos, root, far, collision_labels=False, paraphrases=())
+    r = CliRunner().invoke(cli, ["import", "rlbench", str(root), "--out", str(tmp_path / "d"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert r.output.count("warning: 2 of 2 episodes have no collision labels") == 1
+    assert r.output.count("PyBullet re-creation") == 1
+    m = read_manifest(tmp_path / "d")
+    assert "goal_paraphrases" not in m["config"] and "goal_paraphrases" in manifest["config"]
+    demos = DemoReader(tmp_path / "d")
+    assert "goal_paraphrases" not in demos.attrs and demos.goal_paraphrases == tuple((g,) for g in demos.goals)
+    assert not demos.low_dim(["ignore_collisions"])["ignore_collisions"].any()
+    kf = CliRunner().invoke(cli, ["keyframe", str(tmp_path / "d"), "--out", str(tmp_path / "kf")])
+    assert kf.exit_code == 0 and "0.0%" not in kf.output and "2 episode(s) have no oracle waypoints" in kf.output
+    assert f"wrote {tmp_path / 'kf'} (" in kf.output
 
 
 def test_cli_import_and_layout_errors(rlbench, tmp_path):

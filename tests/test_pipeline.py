@@ -111,6 +111,11 @@ def test_smoke_recipe_pipeline_and_stage_by_stage_agree(tmp_path):
     assert json.loads((run / "eval/test-nolang/results.json").read_text())["config"]["no_language"] is True
     recipe = load_recipe("smoke")
     assert json.loads((out / "recipe.json").read_text()) == recipe.to_dict()
+    # the saved configurations are recipes: the pipeline's recipe.json, the run's train_config.json
+    assert load_recipe(out / "recipe.json") == recipe
+    from_run = load_recipe(run / "train_config.json")
+    assert (from_run.train, from_run.tasks, from_run.generate.image_size, from_run.voxelize.language_encoder) == \
+        (recipe.train, recipe.tasks, recipe.generate.image_size, recipe.voxelize.language_encoder)
     trained = json.loads((run / "train_config.json").read_text())["train_config"]
     assert (trained["augment_yaw_degrees"], trained["model"], trained["iterations"]) == \
         (recipe.train.augment_yaw_degrees, recipe.train.model, recipe.train.iterations)
@@ -120,7 +125,7 @@ def test_smoke_recipe_pipeline_and_stage_by_stage_agree(tmp_path):
 
     # The README's stages, one by one, with the same recipe and no other setting.
     s = tmp_path / "stages"
-    _ok(["generate", "--recipe", "smoke", "--out", s / "demos", "--no-progress"])
+    _ok(["generate", "--recipe", out / "recipe.json", "--out", s / "demos", "--no-progress"])
     _ok(["keyframe", s / "demos", "--recipe", "smoke", "--out", s / "keyframes"])
     _ok(["voxelize", s / "demos", s / "keyframes", "--recipe", "smoke", "--out", s / "voxels", "--no-progress"])
     for a, b in (("demos", "demos_train"), ("keyframes", "keyframes"), ("voxels", "voxels")):
