@@ -3,12 +3,14 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PIPELINE_OUT ?= runs/pipeline
 SUITE_OUT ?= runs/suite
+LEROBOT_VENV ?= .venv-lerobot
+LEROBOT_CHECK_OUT ?= runs/lerobot-check
 # tcmalloc speeds CPU training (with glibc malloc the 3D convs spend long in page faults):
 # preloaded when the library is on the machine (Debian: libtcmalloc-minimal4).
 WITH_TCMALLOC := tc=$$(ls /usr/lib/*-linux-gnu/libtcmalloc_minimal.so.4 2>/dev/null | head -n1); \
 	if [ -n "$$tc" ]; then export LD_PRELOAD=$$tc; fi;
 
-.PHONY: install test pipeline reproduce bench clean
+.PHONY: install test pipeline reproduce bench gpu-check lerobot-check clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -48,5 +50,25 @@ bench: $(STAMP)
 	$(WITH_TCMALLOC) $(PY) bench/loader.py
 	$(WITH_TCMALLOC) $(PY) bench/view.py
 
+# The GPU check of docs/experiments.md (about 8 minutes on one GPU; fails at once without CUDA).
+gpu-check: $(STAMP)
+	VENV=$(VENV) bash bench/gpu_check.sh
+
+# LeRobot in an environment of its own: `lerobot` 0.4.4 with its torch pin (< 2.11) and torchvision
+# loads our export with LeRobotDataset and trains a small ACT a few steps with lerobot-train.
+# PyPI has no CPU wheel of torch < 2.11 for x86_64: this installs its CUDA build (about 8 GB in the
+# venv, a few minutes), which runs on the CPU; on aarch64 the same pins are CPU wheels (about 0.7 GB).
+$(LEROBOT_VENV)/.installed:
+	test -x $(LEROBOT_VENV)/bin/python || python3 -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/python -m pip install --upgrade pip >/dev/null
+	$(LEROBOT_VENV)/bin/python -m pip install torch==2.9.1 torchvision==0.24.1 lerobot==0.4.4
+	touch $@
+
+lerobot-check: $(STAMP) $(LEROBOT_VENV)/.installed
+	rm -rf $(LEROBOT_CHECK_OUT)
+	$(WITH_TCMALLOC) $(PY) -m peract_cli.main generate --recipe smoke --out $(LEROBOT_CHECK_OUT)/demos --no-progress
+	$(PY) -m peract_cli.main export $(LEROBOT_CHECK_OUT)/demos --video --out $(LEROBOT_CHECK_OUT)/lerobot --no-progress
+	$(LEROBOT_VENV)/bin/python tools/lerobot_check.py $(LEROBOT_CHECK_OUT)/lerobot
+
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) $(LEROBOT_VENV) runs

@@ -114,16 +114,20 @@ def _given(**values) -> dict:
                                               "[default: peract/demos]")
 @click.option("--fps", type=int, default=None, help="Frames per second. [default: the demos' recording rate]")
 @click.option("--cameras", default=None, help="Comma-separated cameras to export. [default: all]")
+@click.option("--video/--images", default=False, show_default=True,
+              help="Camera streams as video files (LeRobot's encoder through PyAV, AV1), as LeRobot datasets usually "
+                   "are, or as PNG images in the parquet files.")
 @config_options(KeyframeConfig, from_recipe=False)
 @click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Output dataset folder.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing --out (only once the new one is complete).")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
-def export_command(demos, fmt, repo_id, fps, cameras, out, overwrite, progress, **options) -> None:
+def export_command(demos, fmt, repo_id, fps, cameras, video, out, overwrite, progress, **options) -> None:
     """Export a demos artifact for another toolkit: --format lerobot writes a LeRobot dataset with
-    per-frame is_keyframe, state/action columns, the goals as tasks and per-camera images."""
+    per-frame is_keyframe, state/action columns, the goals as tasks, per-camera images or videos
+    and a dataset card (README.md)."""
     try:
         cams = tuple(c.strip() for c in cameras.split(",") if c.strip()) if cameras else None
-        config = ExportConfig(**_given(format=fmt, repo_id=repo_id, fps=fps, cameras=cams),
+        config = ExportConfig(**_given(format=fmt, repo_id=repo_id, fps=fps, cameras=cams), video=video,
                               keyframes=KeyframeConfig(**given_options(KeyframeConfig, options)))
         manifest = export_demos(demos, out, config, overwrite=overwrite, progress=progress)
     except ArtifactError as e:

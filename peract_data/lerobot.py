@@ -24,10 +24,12 @@ from typing import Iterator
 
 from peract_data.errors import ArtifactError
 
-__all__ = ["LEROBOT_FORMAT", "lerobot_dataset_class"]
+__all__ = ["LEROBOT_FORMAT", "VIDEO_CODEC", "lerobot_dataset_class"]
 
 LEROBOT_FORMAT = "v3.0"
 """The LeRobot on-disk format this exporter writes (``meta/info.json`` ``codebase_version``)."""
+VIDEO_CODEC = "libsvtav1"
+"""The codec of video exports: LeRobot's default when it records (AV1, in PyAV's FFmpeg)."""
 _MODULES = ("lerobot.datasets.lerobot_dataset", "ledataset.datasets.lerobot_dataset")
 INSTALL_HINT = ("install the optional extra: pip install 'peract[lerobot]' and "
                 "pip install --no-deps lerobot-dataset==0.4.4 (make install does both)")

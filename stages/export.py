@@ -17,13 +17,18 @@ tasks are the demos' language goals. Columns (docs/data-format.md, "LeRobot expo
 * ``keyframe_action`` (9 float32): PerAct's target for the frame, the next keyframe's tool pose,
   gripper state and ignore-collisions flag;
 * ``is_keyframe`` (bool): the frame is a keyframe of ``peract_data.keyframes.discover_keyframes``;
-* ``observation.images.<camera>`` (image, S x S x 3 uint8) per camera.
+* ``observation.images.<camera>`` per camera: PNG images in the parquet files (S x S x 3 uint8), or
+  with ``video`` one video stream per camera (``videos/<key>/chunk-*/file-*.mp4``, LeRobot's own
+  encoder through PyAV, AV1 ``libsvtav1`` as LeRobot records; lossy, as every LeRobot video dataset).
 
-The folder also gets a peract ``manifest.json`` (kind ``lerobot-dataset``, input: the demos'
-content id), written last; the dataset is assembled beside ``--out`` and renamed into place.
+The folder also gets a dataset card (``README.md``: the features, the tasks and how the data was
+made, in the Hugging Face Hub's card layout that LeRobot pushes) and a peract ``manifest.json``
+(kind ``lerobot-dataset``, input: the demos' content id), written last; the dataset is assembled
+beside ``--out`` and renamed into place.
 """
 from __future__ import annotations
 
+import json
 import os
 import secrets
 import shutil
@@ -37,7 +42,7 @@ import numpy as np
 from peract_data.demo_store import DemoReader
 from peract_data.errors import ArtifactError, option_int
 from peract_data.keyframes import KeyframeConfig, discover_keyframes
-from peract_data.lerobot import LEROBOT_FORMAT, lerobot_dataset_class
+from peract_data.lerobot import LEROBOT_FORMAT, VIDEO_CODEC, lerobot_dataset_class
 from peract_data.storage import (check_output, commit_folder, flat_config, make_dirs, make_manifest, read_manifest,
                                  write_manifest)
 
@@ -67,6 +72,8 @@ class ExportConfig:
     """The heuristic marking ``is_keyframe``, as in ``peract keyframe`` (the manifest records its fields flat)."""
     image_writer_threads: int = 2
     """Threads writing the camera images while an episode is added (LeRobot's image writer)."""
+    video: bool = False
+    """Camera streams as video files (LeRobot's encoder through PyAV, as LeRobot records) instead of PNG images in the parquet files."""
 
     def validated(self, cameras: tuple[str, ...]) -> "ExportConfig":
         """A normalised copy for demos with ``cameras``; ArtifactError (one line) for a bad value."""
@@ -79,9 +86,12 @@ class ExportConfig:
         unknown = [c for c in chosen if c not in cameras]
         if unknown:
             raise ArtifactError(f"unknown camera(s) {', '.join(unknown)}; the demos have {', '.join(cameras)}")
+        if not isinstance(self.video, bool):
+            raise ArtifactError(f"video must be true or false, got {self.video!r}")
         return ExportConfig(format=self.format, repo_id=self.repo_id.strip(), fps=fps, cameras=chosen,
                             keyframes=self.keyframes.validated(),
-                            image_writer_threads=option_int(self.image_writer_threads, "--image-writer-threads", 0))
+                            image_writer_threads=option_int(self.image_writer_threads, "--image-writer-threads", 0),
+                            video=self.video)
 
 
 def demos_fps(manifest: dict) -> int:
@@ -96,9 +106,21 @@ def demos_fps(manifest: dict) -> int:
     return 10
 
 
-def lerobot_features(image_size: int, cameras: tuple[str, ...]) -> dict[str, dict]:
+FEATURE_DOCS = {
+    "observation.state": "arm joints 0-6 (rad), then the two finger joints (m)",
+    "observation.gripper_pose": "tool point xyz (m) and quaternion xyzw, world frame",
+    "action": "the next frame's arm joints (rad) and commanded gripper state (1 open): an absolute joint target",
+    "keyframe_action": "PerAct's target: the next keyframe's tool pose, gripper state and ignore-collisions flag",
+    "is_keyframe": "the frame is a keyframe of PerAct's heuristic (peract_data.keyframes.discover_keyframes)",
+    "observation.images": "RGB camera image",
+}
+"""One line per exported feature, for the dataset card."""
+
+
+def lerobot_features(image_size: int, cameras: tuple[str, ...], video: bool = False) -> dict[str, dict]:
     """The LeRobot features schema of an export (``meta/info.json`` ``features``, without the
-    default columns LeRobot adds: timestamp, frame_index, episode_index, index, task_index)."""
+    default columns LeRobot adds: timestamp, frame_index, episode_index, index, task_index);
+    ``video``: the cameras as video streams."""
     f: dict[str, dict[str, Any]] = {
         "observation.state": {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": STATE_NAMES},
         "observation.gripper_pose": {"dtype": "float32", "shape": (len(POSE_NAMES),), "names": POSE_NAMES},
@@ -107,7 +129,7 @@ def lerobot_features(image_size: int, cameras: tuple[str, ...]) -> dict[str, dic
         "is_keyframe": {"dtype": "bool", "shape": (1,), "names": None},
     }
     for c in cameras:
-        f[f"observation.images.{c}"] = {"dtype": "image", "shape": (image_size, image_size, 3),
+        f[f"observation.images.{c}"] = {"dtype": "video" if video else "image", "shape": (image_size, image_size, 3),
                                         "names": ["height", "width", "channels"]}
     return f
 
@@ -154,11 +176,12 @@ def export_demos(demos: str | os.PathLike, out: str | os.PathLike, config: Expor
         _quiet_datasets()
     episodes = []
     ds = None
+    _quiet_libav()
     try:
         ds = LeRobotDataset.create(repo_id=config.repo_id, fps=fps, root=tmp, robot_type="panda",
-                                   features=lerobot_features(reader.image_size, config.cameras),
-                                   use_videos=False, image_writer_threads=config.image_writer_threads,
-                                   video_backend="pyav")  # no video here; skips LeRobot's codec probe
+                                   features=lerobot_features(reader.image_size, config.cameras, config.video),
+                                   use_videos=config.video, image_writer_threads=config.image_writer_threads,
+                                   video_backend="pyav", vcodec=VIDEO_CODEC)  # pyav: skips LeRobot's codec probe
         for e in tqdm(range(reader.num_episodes), desc="export", unit="episode", disable=not progress):
             m = reader.episode_meta(e)
             low = reader.episode_frames(e, names=list(_LOW_DIM))
@@ -179,21 +202,84 @@ def export_demos(demos: str | os.PathLike, out: str | os.PathLike, config: Expor
                              "episode_index": m["episode_index"], "frames": m["num_frames"], "keyframes": len(kf)})
         ds.finalize()
         _stop_image_writer(ds)
-        shutil.rmtree(tmp / "images", ignore_errors=True)  # LeRobot's scratch PNGs, now in the parquet files
+        shutil.rmtree(tmp / "images", ignore_errors=True)  # LeRobot's scratch PNGs, now in the parquet files or videos
         resolved = {**flat_config(config), "cameras": list(config.cameras), "fps": fps,
                     "lerobot_format": LEROBOT_FORMAT, "image_size": reader.image_size}
+        if not config.video:   # only then: image exports keep their configuration (and content id)
+            del resolved["video"]
+        else:
+            resolved["video_codec"] = VIDEO_CODEC
         summary = {"episodes": len(episodes), "frames": int(sum(d["frames"] for d in episodes)),
                    "keyframes": int(sum(d["keyframes"] for d in episodes)), "tasks": len(set(reader.goals)),
                    "fps": fps, "per_episode": episodes}
         manifest = make_manifest(EXPORT_KIND, resolved, schema_version=1, inputs={"demos": demos_manifest["content_id"]},
                                  summary=summary)
+        (tmp / "README.md").write_text(dataset_card(json.loads((tmp / "meta" / "info.json").read_text()),
+                                                    demos_manifest, manifest))
         write_manifest(tmp, manifest)
         commit_folder(tmp, out_path, overwrite=overwrite)
     except BaseException:
         _stop_image_writer(ds)
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        _restore_libav()
     return manifest
+
+
+def _quiet_libav() -> None:
+    """FFmpeg's and the AV1 encoder's errors only while LeRobot encodes and joins videos (their
+    configuration notes are no news)."""
+    import av  # noqa: PLC0415 - LeRobot's video dependency, imported with it
+
+    av.logging.set_libav_level(av.logging.ERROR)
+    os.environ.setdefault("SVT_LOG", "1")   # SVT-AV1's own log: errors
+
+
+def _restore_libav() -> None:
+    import av  # noqa: PLC0415 - LeRobot's video dependency, imported with it
+
+    av.logging.set_libav_level(av.logging.INFO)   # FFmpeg's default
+
+
+def dataset_card(info: dict, demos_manifest: dict, manifest: dict) -> str:
+    """The dataset card (``README.md``) of an export: the Hub's card front matter as LeRobot writes it,
+    then how the data was made, its tasks and its features."""
+    cfg, demos_cfg, summary = manifest["config"], demos_manifest.get("config", {}), manifest["summary"]
+    if demos_cfg.get("source") == "rlbench":
+        made = (f"Imported from RLBench's saved demos (`peract import rlbench`, {demos_cfg.get('fps')} fps, files' "
+                f"sha256 {demos_cfg.get('source_sha256', '?')[:16]}), with RLBench's world moved by "
+                f"{demos_cfg.get('world_offset')} m onto peract's workspace.")
+    else:
+        made = ("Oracle demonstrations recorded by `peract generate` in PyBullet (a Franka Panda, planned motions "
+                f"through scripted waypoints), split `{demos_cfg.get('split', '?')}`, seed {demos_cfg.get('seed', '?')}, "
+                f"{demos_cfg.get('image_size', '?')} px cameras.")
+    goals: dict[tuple[str, str], int] = {}
+    for ep in summary["per_episode"]:
+        goals[(ep["task"], ep["goal"])] = goals.get((ep["task"], ep["goal"]), 0) + 1
+    streams = f"video ({cfg['video_codec']}, LeRobot's encoder through PyAV)" if cfg.get("video") else "PNG in the parquet files"
+    lines = [
+        "---", "license: apache-2.0", "tags:", "- LeRobot", "- peract", "task_categories:", "- robotics",
+        "configs:", "- config_name: default", "  data_files: data/*/*.parquet", "---", "",
+        f"# {cfg['repo_id']}", "",
+        "This dataset was created using [LeRobot](https://github.com/huggingface/lerobot)'s dataset writer by "
+        f"`peract export` (LeRobot format {LEROBOT_FORMAT}).", "",
+        "## How the data was made", "",
+        made,
+        f"Demos content id `{demos_manifest.get('content_id')}` (made by {demos_manifest.get('created_by', 'peract')}); "
+        f"{summary['episodes']} episodes, {summary['frames']} frames at {summary['fps']} fps, {summary['keyframes']} "
+        f"keyframes; camera streams as {streams}.", "",
+        "## Tasks", "", "| task | language goal | episodes |", "|---|---|---|",
+        *(f"| {task} | {goal} | {n} |" for (task, goal), n in goals.items()), "",
+        "## Features", "", "| feature | dtype | shape | what it is |", "|---|---|---|---|",
+    ]
+    for name, f in info["features"].items():
+        doc = FEATURE_DOCS.get(name, FEATURE_DOCS["observation.images"] if name.startswith("observation.images.")
+                               else "LeRobot's default column")
+        lines.append(f"| `{name}` | {f['dtype']} | {list(f['shape'])} | {doc} |")
+    lines += ["", "## Dataset structure", "", "[meta/info.json](meta/info.json):", "```json",
+              json.dumps(info, indent=4), "```", ""]
+    return "\n".join(lines)
 
 
 def _stop_image_writer(ds) -> None:
@@ -213,6 +299,7 @@ def _quiet_datasets() -> None:
 def format_export_summary(manifest: dict, out: str | os.PathLike | None = None) -> str:
     s = manifest["summary"]
     where = f" -> {out}" if out is not None else ""
+    images = "video" if manifest["config"].get("video") else "images"
     return (f"exported {s['episodes']} episodes ({s['frames']} frames, {s['keyframes']} keyframes, {s['tasks']} tasks, "
-            f"{s['fps']} fps) as a LeRobot {manifest['config']['lerobot_format']} dataset "
+            f"{s['fps']} fps, cameras as {images}) as a LeRobot {manifest['config']['lerobot_format']} dataset "
             f"{manifest['config']['repo_id']}{where}")

@@ -54,3 +54,18 @@ def test_train_step_benchmark_runs_on_the_device(device):
     assert r["device"] == device and len(r["train_all"]) == len(r["infer_all"]) == 1
     assert (r["gpu_peak_mb"] is None) == (device == "cpu")
     assert r["loss_first"] == r["loss_first"]          # finite, not NaN
+
+
+@pytest.mark.skipif(CUDA, reason="checks the refusal on a machine without CUDA")
+def test_gpu_check_stops_at_once_without_cuda(tmp_path):
+    """bench/gpu_check.sh: one line on stderr naming what is missing, exit 2, nothing written."""
+    import os
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "VENV": str(Path(sys.executable).parent.parent), "GPU_CHECK_OUT": str(tmp_path / "out")}
+    p = subprocess.run(["bash", str(root / "bench" / "gpu_check.sh")], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 2 and p.stdout == "", p.stdout
+    assert len(p.stderr.strip().splitlines()) == 1 and "sees no CUDA GPU here" in p.stderr
+    assert f"torch ({torch.__version__}, " in p.stderr and not (tmp_path / "out").exists()

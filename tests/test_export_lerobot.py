@@ -1,6 +1,9 @@
 """``peract export --format lerobot``: the dataset is written by LeRobot's writer and loads in LeRobot's
 ``LeRobotDataset`` (the real library: the optional extra ``[lerobot]``, installed by ``make install``)."""
 import json
+import re
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -81,3 +84,53 @@ def test_export_cli_refuses_existing_out_and_bad_camera(exported, small_demos, t
     helps = {p.name: p.help for p in cli.commands["export"].params}
     assert helps["velocity_threshold"].endswith("[default: 0.1]")
     assert helps["refractory_frames"].endswith("[default: 4]")
+
+
+def test_video_export_and_dataset_card(exported, small_demos, tmp_path):
+    """--video: one AV1 stream per camera, written by LeRobot's encoder (decoded here with PyAV, the
+    library it encodes with), every frame close to the demos' image; both exports carry a dataset
+    card naming the features, the tasks and how the data was made."""
+    import av
+
+    r = DemoReader(small_demos)
+    out = tmp_path / "video"
+    res = CliRunner().invoke(cli, ["export", str(small_demos), "--video", "--repo-id", REPO, "--out", str(out),
+                                   "--no-progress"])
+    assert res.exit_code == 0 and "cameras as video" in res.output, res.output
+    assert "Svt[" not in res.output and "moov atom" not in res.output     # the encoder's notes are not shown
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["features"]["observation.images.front"]["dtype"] == "video"
+    parquet_bytes = [sum(p.stat().st_size for p in d.glob("data/*/*.parquet")) for d in (out, exported[0])]
+    assert parquet_bytes[0] * 5 < parquet_bytes[1]                         # no images in the parquet files
+    assert read_manifest(out)["config"]["video_codec"] == "libsvtav1"
+    assert "video" not in read_manifest(exported[0])["config"]     # image exports keep their configuration
+    for c in r.cameras:
+        with av.open(str(next((out / "videos" / f"observation.images.{c}").glob("chunk-*/file-*.mp4")))) as v:
+            frames = np.stack([f.to_ndarray(format="rgb24") for f in v.decode(video=0)])
+        original = r.frames(names=[f"{c}_rgb"])[f"{c}_rgb"]
+        assert frames.shape == original.shape
+        assert np.abs(frames.astype(int) - original.astype(int)).mean() < 8     # lossy, as LeRobot's videos are
+    for folder in (out, exported[0]):
+        card = (folder / "README.md").read_text()
+        assert card.startswith("---\n") and "- LeRobot" in card and "task_categories:\n- robotics" in card
+        assert "`observation.state` | float32 | [9] |" in card and "`is_keyframe` | bool |" in card
+        assert all(f"| {g} |" in card for g in r.goals) and read_manifest(small_demos)["content_id"] in card
+        assert "Oracle demonstrations recorded by `peract generate` in PyBullet" in card
+
+
+LEROBOT_PYTHON = Path(__file__).resolve().parents[1] / ".venv-lerobot" / "bin" / "python"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not LEROBOT_PYTHON.exists(), reason="needs LeRobot's own environment (make lerobot-check)")
+def test_lerobot_itself_loads_the_video_export_and_trains_act(small_demos, tmp_path):
+    """In `lerobot` 0.4.4's own environment (its torch pin, torchvision): LeRobotDataset loads the
+    export and lerobot-train trains a small ACT on it (tools/lerobot_check.py)."""
+    out = tmp_path / "video"
+    export_demos(small_demos, out, ExportConfig(repo_id=REPO, video=True))
+    p = subprocess.run([str(LEROBOT_PYTHON), str(LEROBOT_PYTHON.parents[2] / "tools" / "lerobot_check.py"), str(out),
+                        "--steps", "2"], capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert f"LeRobotDataset({REPO!r}, root={str(out)!r}): 2 episodes" in p.stdout and "as video" in p.stdout
+    losses = [float(x) for x in re.findall(r"^step \d+: loss (\S+)$", p.stdout, re.M)]
+    assert len(losses) == 2 and all(np.isfinite(losses)) and "lerobot 0.4.4" in p.stdout
