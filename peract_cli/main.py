@@ -38,7 +38,8 @@ def cli() -> None:
 
 def _recipe_option(fn):
     return click.option("--recipe", default=DEFAULT_RECIPE, show_default=True,
-                        help="Recipe (stages/recipes/NAME.json or a path) whose settings the options override.")(fn)
+                        help="Recipe (stages/recipes/NAME.json or a path: a recipe file, a pipeline's OUT/recipe.json "
+                             "or a run's RUN/train_config.json) whose settings the options override.")(fn)
 
 
 @cli.command()
@@ -213,8 +214,8 @@ def keyframe(demos, recipe, out, overwrite, **options) -> None:
 @config_options(Targets)
 @click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Run folder.")
 @click.option("--resume", is_flag=True,
-              help="Continue from RUN/checkpoints/last, bit for bit, with the run's saved settings "
-                   "(RUN/train_config.json; SHARDS may be left out). Options may change "
+              help="Continue from RUN/checkpoints/last with the run's saved settings (RUN/train_config.json; "
+                   "SHARDS may be left out), bit for bit when no option is given. Options may change "
                    f"{', '.join('--' + f.replace('_', '-') for f in RESUME_CHANGEABLE)} (recorded in the run's "
                    "lineage); any other is refused: start a new run with --recipe RUN/train_config.json and the option.")
 @click.option("--overwrite", is_flag=True, help="Discard the run's checkpoints and metrics and start over "
