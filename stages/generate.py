@@ -91,7 +91,7 @@ class GenerateConfig:
     episode count allows; ``peract_data.seeds.balanced_variation``). Needs a recorder that takes a
     ``variation`` keyword and knows its tasks' variation counts."""
     task_module: tuple[str, ...] = ()
-    """Your own task files (my_tasks.py) or module names, comma-separated: their Task subclasses join the task registry (docs/tasks.md, "Write your own task"). Files are recorded by absolute path."""
+    """Your own task files (my_tasks.py) or module names, comma-separated: their Task subclasses join the task registry (docs/tasks.md, "Write your own task"). Each file is recorded by absolute path and sha256: its code is part of the content id."""
     backend: str = "local"
     """``local`` (worker processes on this machine) or ``ray``: ``workers`` Ray tasks on the cluster
     RAY_ADDRESS names. Does not change the data (same content id)."""

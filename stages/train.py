@@ -56,7 +56,8 @@ TENSORBOARD_DIR = "tensorboard"
 FLOAT_FIELDS = ("augment_translation", "augment_yaw_degrees")
 RESUME_CHANGEABLE = ("iterations", "checkpoint_every", "threads", "device", "log", "lr", "lr_schedule")
 """Settings ``--resume`` may change (as LeRobot's resume allows): how long and where the run goes on,
-what it logs and its learning rate from the resumed step on; the run's lineage records each change.
+what it logs and its learning rate from the resumed step on; the run's lineage records each change
+(but a longer run at a constant learning rate, which is bit for bit the run started that long).
 The rest (data, network, batch, seed, augmentation, targets, weight decay) would make its checkpoints
 mean something else: a new run."""
 
@@ -263,7 +264,7 @@ def _plan_start(method, shards_path, shards, contract: dict, model_cfg, override
     check_contract(meta["data_contract"], contract, f"{method.data_kind} {shards_path}")
     # the run keeps the network it was started with, even if its preset has changed since
     model_cfg = with_method_overrides(method.config_from_dict(meta["model_config"]), overrides)
-    changed = _check_same_settings(meta, config, model_cfg)
+    changed = _check_same_settings(meta, config, model_cfg, run)
     start_step = int(meta["step"])
     trained_on = meta.get("shards", {}).get("content_id")
     lineage = meta.get("data_lineage") or [{"shards": trained_on, "from_step": 0}]
@@ -292,7 +293,7 @@ def _plan_start(method, shards_path, shards, contract: dict, model_cfg, override
     return _Start(start_step, meta.get("run_id") or secrets.token_hex(8), lineage, model_cfg, last)
 
 
-def _check_same_settings(meta: dict, config: TrainConfig, model_cfg) -> dict:
+def _check_same_settings(meta: dict, config: TrainConfig, model_cfg, run: Path) -> dict:
     """The settings a resume changes, ``{field: [saved, now]}``: only RESUME_CHANGEABLE ones (fields
     added since the checkpoint was written count as their defaults); any other is refused."""
     def settings(train_config: dict, model_config: dict) -> dict:  # the resume-free fields included
@@ -300,6 +301,9 @@ def _check_same_settings(meta: dict, config: TrainConfig, model_cfg) -> dict:
 
     saved = settings({**asdict(TrainConfig()), **meta["train_config"]}, meta["model_config"])
     now = settings(asdict(config), model_cfg.to_dict())
+    if saved.get("lr_schedule") == now["lr_schedule"] == "constant":   # running longer at a constant lr: the same run
+        saved.pop("iterations", None)
+        now.pop("iterations")
     changed = {k: [saved.get(k), now[k]] for k in sorted(now) if saved.get(k) != now[k]}
     fixed = [k for k in changed if k not in RESUME_CHANGEABLE]
     if fixed:
@@ -307,7 +311,7 @@ def _check_same_settings(meta: dict, config: TrainConfig, model_cfg) -> dict:
         raise ArtifactError(
             f"--resume cannot change {', '.join(fixed)} ({k} was {changed[k][0]!r}, now {changed[k][1]!r}): it changes "
             f"what the checkpoints mean; resume with the run's value, or start a new run like this one with "
-            f"peract train SHARDS --recipe RUN/train_config.json --{k.replace('_', '-')} ... --out NEW_RUN "
+            f"peract train SHARDS --recipe {run / RUN_CONFIG} --{k.replace('_', '-')} {changed[k][1]} --out NEW_RUN "
             f"(a resume may change {', '.join(RESUME_CHANGEABLE)})")
     return changed
 

@@ -58,6 +58,25 @@ def test_recipe_errors_are_one_line(tmp_path):
     assert r.exit_code != 0 and "unknown fields ['learning_rate']" in r.output and len(r.output.strip().splitlines()) == 1
 
 
+def test_a_recipe_overrides_the_presets_training_groups_and_saves_them(tmp_path):
+    """A train section's nested optimizer/targets override the model preset's; the resolved recipe
+    (a pipeline's recipe.json) keeps them and reads back the same; a wrong field is one line."""
+    from peract_data.errors import ArtifactError
+
+    mine = tmp_path / "mine.json"
+    mine.write_text(json.dumps({"base": "smoke", "train": {"optimizer": {"lr": 1e-3},
+                                                          "targets": {"trans_label_sigma": 1.0}}}))
+    r = load_recipe(mine)
+    assert r.method_overrides == {"optimizer": {"lr": 1e-3}, "targets": {"trans_label_sigma": 1.0}}
+    assert r.train == load_recipe("smoke").train
+    saved = tmp_path / "recipe.json"
+    saved.write_text(json.dumps(r.to_dict()))
+    assert json.loads(saved.read_text())["train"]["optimizer"] == {"lr": 1e-3} and load_recipe(saved) == r
+    mine.write_text(json.dumps({"train": {"optimizer": {"learning_rate": 1e-3}}}))
+    with pytest.raises(ArtifactError, match="section train.optimizer must be an object of"):
+        load_recipe(mine)
+
+
 def test_stage_options_are_generated_from_the_config_fields():
     """One declaration per setting: each stage command has an option per config field, with its doc."""
     from peract_cli.options import field_docs, option_fields

@@ -92,9 +92,9 @@ def test_bad_input_is_refused(shards, tmp_path):
     train(shards, tmp_path / "run", TrainConfig(iterations=2, **SMOKE), progress=False)
     with pytest.raises(ArtifactError, match="already holds checkpoints"):
         train(shards, tmp_path / "run", TrainConfig(iterations=2, **SMOKE), progress=False)
-    with pytest.raises(ArtifactError, match="different config"):
-        train(shards, tmp_path / "run", TrainConfig(iterations=4, **SMOKE), method_overrides={"optimizer": {"lr": 1e-3}},
-              resume=True, progress=False)
+    with pytest.raises(ArtifactError, match="--resume cannot change weight_decay"):
+        train(shards, tmp_path / "run", TrainConfig(iterations=4, **SMOKE),
+              method_overrides={"optimizer": {"weight_decay": 1e-3}}, resume=True, progress=False)
     r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "y"), "--model", "nope"])
     assert r.exit_code != 0 and "unknown model preset" in r.output and len(r.output.strip().splitlines()) == 1
     r = CliRunner().invoke(cli, ["train", str(shards), "--out", str(tmp_path / "z"), "--model", "smoke",
@@ -333,7 +333,7 @@ def test_recipe_from_a_path_and_resume_from_the_runs_saved_config(shards, tmp_pa
     assert r.exit_code == 0, r.output
     meta = read_checkpoint_meta(run)
     assert meta["step"] == 4 and meta["model_config"]["optimizer"]["lr"] == 1e-3 and meta["train_config"]["seed"] == 3
-    assert meta["data_lineage"][-1]["changed"] == {"iterations": [2, 4]}    # a longer run, recorded
+    assert "changed" not in meta["data_lineage"][-1]     # running longer at a constant lr: the same run
     # the learning rate, the length, the threads may change (recorded); a batch size may not
     r = CliRunner().invoke(cli, ["train", "--out", str(run), "--resume", "--lr", "2e-3", "--iterations", "5",
                                  "--threads", "1", "--no-progress"])
@@ -342,11 +342,11 @@ def test_recipe_from_a_path_and_resume_from_the_runs_saved_config(shards, tmp_pa
     meta = read_checkpoint_meta(run)
     assert meta["model_config"]["optimizer"]["lr"] == 2e-3 and read_metrics(run / "metrics.jsonl")[-1]["lr"] == 2e-3
     assert meta["data_lineage"][-1] == {"shards": meta["shards"]["content_id"], "from_step": 4,
-                                        "changed": {"iterations": [4, 5], "lr": [1e-3, 2e-3], "threads": [0, 1]}}
+                                        "changed": {"lr": [1e-3, 2e-3], "threads": [0, 1]}}
     r = CliRunner().invoke(cli, ["train", "--out", str(run), "--resume", "--batch-size", "3", "--iterations", "6"])
     assert r.exit_code != 0 and len(r.output.strip().splitlines()) == 1, r.output
     assert "--resume cannot change batch_size (batch_size was 2, now 3)" in r.output
-    assert "--recipe RUN/train_config.json --batch-size" in r.output
+    assert f"--recipe {run / 'train_config.json'} --batch-size 3 --out NEW_RUN" in r.output
     # the run's train_config.json is a recipe: a new run like it, one setting changed
     r = CliRunner().invoke(cli, ["train", str(shards), "--recipe", str(run / "train_config.json"), "--seed", "4",
                                  "--iterations", "2", "--out", str(tmp_path / "like"), "--no-progress"])
