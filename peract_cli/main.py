@@ -22,7 +22,7 @@ from stages.keyframe import KeyframeStageConfig, extract_keyframes
 from stages.recipes import DEFAULT_RECIPE, load_recipe
 from peract_model.losses import Targets
 from peract_model.optim import Optimizer
-from stages.train import TrainConfig
+from stages.train import RESUME_CHANGEABLE, TrainConfig
 from stages.voxelize import VoxelizeConfig, format_voxelize_summary, voxelize_demos
 
 
@@ -38,7 +38,8 @@ def cli() -> None:
 
 def _recipe_option(fn):
     return click.option("--recipe", default=DEFAULT_RECIPE, show_default=True,
-                        help="Recipe (stages/recipes/NAME.json or a path) whose settings the options override.")(fn)
+                        help="Recipe (stages/recipes/NAME.json or a path: a recipe file, a pipeline's OUT/recipe.json "
+                             "or a run's RUN/train_config.json) whose settings the options override.")(fn)
 
 
 @cli.command()
@@ -114,16 +115,20 @@ def _given(**values) -> dict:
                                               "[default: peract/demos]")
 @click.option("--fps", type=int, default=None, help="Frames per second. [default: the demos' recording rate]")
 @click.option("--cameras", default=None, help="Comma-separated cameras to export. [default: all]")
+@click.option("--video/--images", default=False, show_default=True,
+              help="Camera streams as video files (LeRobot's encoder through PyAV, AV1), as LeRobot datasets usually "
+                   "are, or as PNG images in the parquet files.")
 @config_options(KeyframeConfig, from_recipe=False)
 @click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Output dataset folder.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing --out (only once the new one is complete).")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
-def export_command(demos, fmt, repo_id, fps, cameras, out, overwrite, progress, **options) -> None:
+def export_command(demos, fmt, repo_id, fps, cameras, video, out, overwrite, progress, **options) -> None:
     """Export a demos artifact for another toolkit: --format lerobot writes a LeRobot dataset with
-    per-frame is_keyframe, state/action columns, the goals as tasks and per-camera images."""
+    per-frame is_keyframe, state/action columns, the goals as tasks, per-camera images or videos
+    and a dataset card (README.md)."""
     try:
         cams = tuple(c.strip() for c in cameras.split(",") if c.strip()) if cameras else None
-        config = ExportConfig(**_given(format=fmt, repo_id=repo_id, fps=fps, cameras=cams),
+        config = ExportConfig(**_given(format=fmt, repo_id=repo_id, fps=fps, cameras=cams), video=video,
                               keyframes=KeyframeConfig(**given_options(KeyframeConfig, options)))
         manifest = export_demos(demos, out, config, overwrite=overwrite, progress=progress)
     except ArtifactError as e:
@@ -198,7 +203,7 @@ def keyframe(demos, recipe, out, overwrite, **options) -> None:
         manifest = extract_keyframes(demos, out, config, overwrite=overwrite)
     except ArtifactError as e:
         raise _fail(e) from None
-    click.echo(format_keyframe_summary(manifest))
+    click.echo(format_keyframe_summary(manifest, out))
 
 
 @cli.command("train")
@@ -209,8 +214,10 @@ def keyframe(demos, recipe, out, overwrite, **options) -> None:
 @config_options(Targets)
 @click.option("--out", required=True, type=click.Path(dir_okay=True, file_okay=False), help="Run folder.")
 @click.option("--resume", is_flag=True,
-              help="Continue from RUN/checkpoints/last, bit for bit, with the run's saved settings "
-                   "(RUN/train_config.json; SHARDS may be left out); options given override them.")
+              help="Continue from RUN/checkpoints/last with the run's saved settings (RUN/train_config.json; "
+                   "SHARDS may be left out), bit for bit when no option is given. Options may change "
+                   f"{', '.join('--' + f.replace('_', '-') for f in RESUME_CHANGEABLE)} (recorded in the run's "
+                   "lineage); any other is refused: start a new run with --recipe RUN/train_config.json and the option.")
 @click.option("--overwrite", is_flag=True, help="Discard the run's checkpoints and metrics and start over "
               "(with --resume: discard the checkpoints after the resumed one).")
 @click.option("--new-data", "new_data", is_flag=True,
@@ -219,6 +226,8 @@ def keyframe(demos, recipe, out, overwrite, **options) -> None:
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
 def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **options) -> None:
     """Train PerAct on a voxels artifact, or a baseline (--method) on a frames artifact (DDP: torchrun)."""
+    import time  # noqa: PLC0415
+
     from click.core import ParameterSource  # noqa: PLC0415
 
     from stages.train import run_shards, run_train_config, train  # noqa: PLC0415
@@ -229,9 +238,11 @@ def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **
         overrides = {"optimizer": given_options(Optimizer, options), "targets": given_options(Targets, options)}
         recipe_given = click.get_current_context().get_parameter_source("recipe") == ParameterSource.COMMANDLINE
         if resume and not recipe_given:
-            base = run_train_config(out)      # the run's own settings: nothing to retype
+            base = run_train_config(out)      # the run's own settings (their overrides in the checkpoint)
         else:
-            base = load_recipe(recipe).train
+            r = load_recipe(recipe)
+            base = r.train
+            overrides = {g: {**r.method_overrides.get(g, {}), **v} for g, v in overrides.items()}
         if shards is None:
             if not resume:
                 raise ArtifactError("missing SHARDS: pass the voxels artifact (a frames artifact for a baseline) "
@@ -239,6 +250,7 @@ def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **
             shards = run_shards(out)
             if shards is None:
                 raise ArtifactError(f"{out} does not say which data it was trained on; pass SHARDS")
+        start = time.perf_counter()
         row = train(shards, out, apply_options(base, given), method_overrides=overrides, resume=resume,
                     overwrite=overwrite, new_data=new_data, progress=progress)
     except ArtifactError as e:
@@ -247,6 +259,7 @@ def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **
         extra = (f", translation within 1 voxel {row['acc_trans_1vox']:.2f}" if "acc_trans_1vox" in row else
                  f", position error {row['pos_err_cm']:.1f} cm" if "pos_err_cm" in row else "")
         click.echo(f"step {row['step']}: loss {row['loss']:.4f}{extra}")
+    click.echo(f"wrote {os.path.join(out, 'checkpoints', 'last')} in {time.perf_counter() - start:.1f} s")
 
 
 @cli.command("eval")

@@ -53,6 +53,7 @@ from .voxels import (SparseVoxels, _bounds_np, densify_batch, point_to_voxel_coo
                      voxelize_points)
 
 __all__ = ["VoxelShards", "TaskUniformSampler", "loss_targets", "RaggedArrayWriter", "SAMPLE_COLUMNS", "CONTRACT_FIELDS",
+           "task_modules_contract",
            "voxels_contract", "check_contract"]
 
 KIND = "voxels"
@@ -143,6 +144,8 @@ class VoxelShards:
         self.bounds: tuple[float, ...] = tuple(float(b) for b in attrs["scene_bounds"])
         self.tasks: tuple[str, ...] = tuple(attrs["tasks"])
         self.goals: tuple[str, ...] = tuple(attrs["goals"])
+        self.paraphrase_rows: list[list[int]] | None = attrs.get("paraphrase_rows")
+        """Per language row, the rows of its episode's wordings (RLBench's paraphrases); None: one each."""
         self.language_encoder: str = attrs["language_encoder"]
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.cache_chunks = int(cache_chunks)
@@ -334,7 +337,11 @@ class VoxelShards:
             voxels, translation, rotation, pose = self._augment(sparse, pose, translation, rotation, augment, rng)
         else:
             voxels = densify_batch(sparse, self.voxel_size, self.bounds, device=self.device)
-        li = torch.from_numpy(cols["lang_index"][idx].astype(np.int64))
+        li = cols["lang_index"][idx].astype(np.int64)
+        if self.paraphrase_rows is not None and rng is not None:   # one wording of each goal, drawn per sample
+            choices = [self.paraphrase_rows[i] for i in li]
+            li = np.asarray([rows[rng.integers(len(rows))] for rows in choices], np.int64)
+        li = torch.from_numpy(li)
         out = {
             "voxels": voxels,
             "proprio": torch.from_numpy(np.ascontiguousarray(cols["proprio"][idx], np.float32)),
@@ -547,7 +554,14 @@ def voxels_contract(shards: "VoxelShards") -> dict:
             "image_size": int(a.get("image_size", 128)), "episode_length": int(a.get("episode_length", EPISODE_LENGTH)),
             "robot_visual_meshes": a.get("robot_visual_meshes", LEGACY_ROBOT_VISUAL_MESHES),
             "language_encoder": a["language_encoder"], "language_dim": int(a["language_dim"]),
-            "tasks": list(a["tasks"])}
+            "tasks": list(a["tasks"]), **task_modules_contract(a)}
+
+
+def task_modules_contract(attrs) -> dict:
+    """``{"task_modules": [...]}`` where the data was made with the user's own task modules (path and
+    sha256 of each file: evaluation and view load them from the checkpoint), else empty."""
+    modules = attrs.get("task_modules")
+    return {"task_modules": [dict(m) for m in modules]} if modules else {}
 
 
 def check_contract(expected: dict, actual: dict, what: str) -> None:

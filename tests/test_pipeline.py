@@ -58,6 +58,25 @@ def test_recipe_errors_are_one_line(tmp_path):
     assert r.exit_code != 0 and "unknown fields ['learning_rate']" in r.output and len(r.output.strip().splitlines()) == 1
 
 
+def test_a_recipe_overrides_the_presets_training_groups_and_saves_them(tmp_path):
+    """A train section's nested optimizer/targets override the model preset's; the resolved recipe
+    (a pipeline's recipe.json) keeps them and reads back the same; a wrong field is one line."""
+    from peract_data.errors import ArtifactError
+
+    mine = tmp_path / "mine.json"
+    mine.write_text(json.dumps({"base": "smoke", "train": {"optimizer": {"lr": 1e-3},
+                                                          "targets": {"trans_label_sigma": 1.0}}}))
+    r = load_recipe(mine)
+    assert r.method_overrides == {"optimizer": {"lr": 1e-3}, "targets": {"trans_label_sigma": 1.0}}
+    assert r.train == load_recipe("smoke").train
+    saved = tmp_path / "recipe.json"
+    saved.write_text(json.dumps(r.to_dict()))
+    assert json.loads(saved.read_text())["train"]["optimizer"] == {"lr": 1e-3} and load_recipe(saved) == r
+    mine.write_text(json.dumps({"train": {"optimizer": {"learning_rate": 1e-3}}}))
+    with pytest.raises(ArtifactError, match="section train.optimizer must be an object of"):
+        load_recipe(mine)
+
+
 def test_stage_options_are_generated_from_the_config_fields():
     """One declaration per setting: each stage command has an option per config field, with its doc."""
     from peract_cli.options import field_docs, option_fields
@@ -111,6 +130,11 @@ def test_smoke_recipe_pipeline_and_stage_by_stage_agree(tmp_path):
     assert json.loads((run / "eval/test-nolang/results.json").read_text())["config"]["no_language"] is True
     recipe = load_recipe("smoke")
     assert json.loads((out / "recipe.json").read_text()) == recipe.to_dict()
+    # the saved configurations are recipes: the pipeline's recipe.json, the run's train_config.json
+    assert load_recipe(out / "recipe.json") == recipe
+    from_run = load_recipe(run / "train_config.json")
+    assert (from_run.train, from_run.tasks, from_run.generate.image_size, from_run.voxelize.language_encoder) == \
+        (recipe.train, recipe.tasks, recipe.generate.image_size, recipe.voxelize.language_encoder)
     trained = json.loads((run / "train_config.json").read_text())["train_config"]
     assert (trained["augment_yaw_degrees"], trained["model"], trained["iterations"]) == \
         (recipe.train.augment_yaw_degrees, recipe.train.model, recipe.train.iterations)
@@ -120,7 +144,7 @@ def test_smoke_recipe_pipeline_and_stage_by_stage_agree(tmp_path):
 
     # The README's stages, one by one, with the same recipe and no other setting.
     s = tmp_path / "stages"
-    _ok(["generate", "--recipe", "smoke", "--out", s / "demos", "--no-progress"])
+    _ok(["generate", "--recipe", out / "recipe.json", "--out", s / "demos", "--no-progress"])
     _ok(["keyframe", s / "demos", "--recipe", "smoke", "--out", s / "keyframes"])
     _ok(["voxelize", s / "demos", s / "keyframes", "--recipe", "smoke", "--out", s / "voxels", "--no-progress"])
     for a, b in (("demos", "demos_train"), ("keyframes", "keyframes"), ("voxels", "voxels")):
