@@ -534,6 +534,26 @@ def _arguments(argv):
     return ap.parse_args(argv)
 
 
+def _device(args) -> str:
+    """The device ``--device`` names (auto = CUDA when torch sees a GPU); on a GPU the host allocator
+    does not matter, so ``--alloc both`` measures glibc only."""
+    import torch
+
+    device = args.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise SystemExit(f"--device {args.device}: torch {torch.__version__} sees no CUDA device here")
+        device = str(torch.device(device if ":" in device else "cuda:0"))
+        print(f"device {device}: {torch.cuda.get_device_name(device)}")
+        if args.alloc == "both":
+            args.alloc = "glibc"
+    elif device != "cpu":
+        raise SystemExit(f"--device must be cpu, cuda, cuda:i or auto, got {args.device!r}")
+    return device
+
+
 def main(argv=None):
     args = _arguments(argv)
 
@@ -552,19 +572,7 @@ def main(argv=None):
             overrides[k] = json.loads(v)
         except json.JSONDecodeError:
             overrides[k] = v
-    import torch
-    device = args.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise SystemExit(f"--device {args.device}: torch {torch.__version__} sees no CUDA device here")
-        device = str(torch.device(device if ":" in device else "cuda:0"))
-        print(f"device {device}: {torch.cuda.get_device_name(device)}")
-        if args.alloc == "both":
-            args.alloc = "glibc"          # the host allocator does not matter for GPU kernels
-    elif device != "cpu":
-        raise SystemExit(f"--device must be cpu, cuda, cuda:i or auto, got {args.device!r}")
+    device = _device(args)
     tc = find_tcmalloc()
     allocs = {"both": ["glibc", "tcmalloc"], "glibc": ["glibc"], "tcmalloc": ["tcmalloc"]}[args.alloc]
     if "tcmalloc" in allocs and not tc:

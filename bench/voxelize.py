@@ -109,24 +109,7 @@ def main() -> None:
     torch.set_num_threads(threads[0])
     V, bounds = args.voxel_size, SCENE_BOUNDS
 
-    if args.synthetic:
-        pts_np, rgb_np = synthetic_points(4 * args.image_size ** 2)
-        source = "synthetic table + 4 boxes"
-    else:
-        try:
-            rgb, depth, K, T = render_scene(args.image_size)
-        except Exception as e:  # noqa: BLE001 - fall back so the bench still runs
-            print(f"rendering failed ({e}); using a synthetic scene")
-            pts_np, rgb_np = synthetic_points(4 * args.image_size ** 2)
-            source = "synthetic table + 4 boxes"
-        else:
-            d, k, tt = torch.from_numpy(depth), torch.from_numpy(K), torch.from_numpy(T)
-            print(f"back-projection (points_from_cameras, 4 cameras): "
-                  f"{ms(timeit(lambda: points_from_cameras(d, k, tt), args.reps))}")
-            pts_np = points_from_cameras(d, k, tt).numpy()
-            rgb_np = rgb.reshape(1, -1, 3)
-            source = f"PyBullet render: table, Panda, 4 boxes, 4 cameras x {args.image_size}^2"
-
+    pts_np, rgb_np, source = _scene(args)
     P = pts_np.shape[1]
     pts, rgbt = torch.from_numpy(pts_np), torch.from_numpy(np.ascontiguousarray(rgb_np))
     print(f"scene: {source}; {P} points -> {V}^3 x 10 grid; torch {torch.__version__}; "
@@ -178,6 +161,29 @@ def main() -> None:
               f"{t_np_b[0] / B * 1e3:5.2f} ms/frame | speed-up {t_np_b[0] / t_torch_b[0]:4.1f}x "
               f"(min/min {t_np_b[1] / t_torch_b[1]:4.1f}x)")
 
+    _report_sparse(grid, bounds, V, B, args.reps)
+
+
+def _scene(args):
+    """(points (1, P, 3), colours (1, P, 3), what they are): a PyBullet render back-projected, or a
+    synthetic scene when ``--synthetic`` is given or rendering fails."""
+    if not args.synthetic:
+        try:
+            rgb, depth, K, T = render_scene(args.image_size)
+        except Exception as e:  # noqa: BLE001 - fall back so the bench still runs
+            print(f"rendering failed ({e}); using a synthetic scene")
+        else:
+            d, k, tt = torch.from_numpy(depth), torch.from_numpy(K), torch.from_numpy(T)
+            print(f"back-projection (points_from_cameras, 4 cameras): "
+                  f"{ms(timeit(lambda: points_from_cameras(d, k, tt), args.reps))}")
+            return (points_from_cameras(d, k, tt).numpy(), rgb.reshape(1, -1, 3),
+                    f"PyBullet render: table, Panda, 4 boxes, 4 cameras x {args.image_size}^2")
+    pts_np, rgb_np = synthetic_points(4 * args.image_size ** 2)
+    return pts_np, rgb_np, "synthetic table + 4 boxes"
+
+
+def _report_sparse(grid, bounds, V: int, B: int, reps: int) -> None:
+    """The sparse form of one frame's grid: its size against the dense grid, and densify times."""
     sp = to_sparse(grid[0], bounds)
     t_sp = timeit(lambda: to_sparse(grid[0], bounds), 3)
     dense_bytes = grid[0].numel() * 4
@@ -185,8 +191,8 @@ def main() -> None:
     print(f"sparse  : {len(sp)} occupied voxels ({100 * occ / V ** 3:.2f} %), {sp.nbytes / 1e3:.1f} kB "
           f"vs dense float32 {dense_bytes / 1e6:.1f} MB ({dense_bytes / sp.nbytes:.0f}x smaller); "
           f"to_sparse {ms(t_sp)}")
-    t_d1 = timeit(lambda: densify_batch([sp], V, bounds), args.reps)
-    t_db = timeit(lambda: densify_batch([sp] * B, V, bounds), max(3, args.reps // 2))
+    t_d1 = timeit(lambda: densify_batch([sp], V, bounds), reps)
+    t_db = timeit(lambda: densify_batch([sp] * B, V, bounds), max(3, reps // 2))
     print(f"densify ({torch.get_num_threads()} thread(s)): 1 sample {ms(t_d1)}, batch of {B} {ms(t_db)} "
           f"= {t_db[0] / B * 1e3:.2f} ms/sample")
 
