@@ -3,7 +3,8 @@
 An *artifact* is a folder written by one stage: its data plus ``manifest.json`` (what it is, the
 resolved config, the content ids of its inputs, a summary). Artifacts are written atomically:
 
-* everything goes into a temporary sibling folder ``<out>.tmp-<pid>-<hex>`` (same filesystem);
+* everything goes into a temporary sibling folder ``<out>.tmp-<pid>-<token>`` (same filesystem),
+  marked as this toolkit's (:func:`make_temporary`) so that a killed run's is removed, and nothing else;
 * ``manifest.json`` is the last file written inside it;
 * the folder is ``os.replace``d onto ``<out>`` only when complete. An existing ``<out>`` is
   refused unless ``overwrite=True``; even then the old folder is only moved aside (and deleted)
@@ -31,6 +32,7 @@ import os
 import re
 import secrets
 import shutil
+import stat
 import sys
 from dataclasses import asdict, fields, is_dataclass
 from pathlib import Path
@@ -46,6 +48,7 @@ __all__ = [
     "commit_folder", "open_group", "create_array", "verify_store", "SHARD_FRAMES",
     "identity_of", "attributes_sha256", "check_attributes", "check_writable", "check_no_overlap", "write_error",
     "locked_folder", "lock_holder", "remove_stale", "remove_stale_siblings", "chunk_errors",
+    "make_temporary", "mark_temporary", "unmark_temporary", "temporary_name", "TEMPORARY_MARKER",
     "atomic_file", "write_atomic", "write_json_atomic",
 ]
 
@@ -53,6 +56,10 @@ MANIFEST_NAME = "manifest.json"
 LOCK_NAME = "lock"
 MANIFEST_FIELDS = ("kind", "schema_version", "content_id", "created_by", "config", "inputs", "summary")
 CONTENT_ID_CHARS = 16
+TEMPORARY_MARKER = ".peract-temporary"
+"""File inside a temporary folder this toolkit made (:func:`make_temporary`): its creator and token."""
+PID_LIMIT = 4194304
+"""The largest pid Linux hands out (``PID_MAX_LIMIT``, the ceiling of ``/proc/sys/kernel/pid_max``)."""
 NON_IDENTITY_FIELDS = ("workers", "backend", "image_writer_threads", "merged_from", "source_path")
 """Config fields that cannot change an artifact's data (how a run executes; where its inputs were
 read or merged from, when their bytes are hashed): left out of its content id."""
@@ -377,7 +384,21 @@ def write_error(e: OSError, out: str | os.PathLike) -> ArtifactError:
     return ArtifactError(f"cannot write {out}: {e.strerror or e}{where}; {fix}")
 
 
-def _pid_alive(pid: int) -> bool:
+def _process_start(pid: int) -> str | None:
+    """The start time of process ``pid`` (clock ticks after boot, ``/proc/<pid>/stat`` field 22),
+    None when there is no such process or no ``/proc``: with the pid it names one process for good."""
+    try:
+        line = Path(f"/proc/{pid}/stat").read_text()
+    except (OSError, ValueError):
+        return None
+    return line.rsplit(")", 1)[-1].split()[19]
+
+
+def _creator_running(pid: int, start: str | None) -> bool:
+    """Whether the process that recorded (``pid``, ``start``) may still run; a pid outside the
+    kernel's range never named a process of ours, so whatever carries it is treated as running."""
+    if not 0 < pid <= PID_LIMIT:
+        return True
     if pid == os.getpid():
         return True
     try:
@@ -386,12 +407,51 @@ def _pid_alive(pid: int) -> bool:
         return False
     except OSError:  # another user's process
         return True
-    return True
+    return start is None or _process_start(pid) in (None, start)
+
+
+def make_temporary(path: str | os.PathLike, token: str) -> Path:
+    """Create the folder ``path`` with a :data:`TEMPORARY_MARKER` inside naming this process (pid,
+    start time) and ``token`` (the random part of its name): :func:`remove_stale` removes only
+    folders it can prove this toolkit made this way."""
+    path = Path(path)
+    path.mkdir()
+    mark_temporary(path, token)
+    return path
+
+
+def mark_temporary(path: str | os.PathLike, token: str) -> None:
+    """Write :func:`make_temporary`'s marker into the existing folder ``path``."""
+    marker = {"pid": os.getpid(), "start": _process_start(os.getpid()), "token": token}
+    (Path(path) / TEMPORARY_MARKER).write_text(json.dumps(marker))
+
+
+def unmark_temporary(path: str | os.PathLike) -> None:
+    """Remove :func:`make_temporary`'s marker: ``path`` is about to become an artifact."""
+    with contextlib.suppress(FileNotFoundError):
+        (Path(path) / TEMPORARY_MARKER).unlink()
+
+
+def _temporary_of_dead_run(path: Path, pid: int, token: str | None) -> bool:
+    """Whether the folder ``path`` holds the marker of :func:`make_temporary` for ``pid`` and
+    ``token`` (a regular file, not a link) and the process that wrote it is gone."""
+    marker = path / TEMPORARY_MARKER
+    try:
+        if not stat.S_ISREG(os.lstat(marker).st_mode) or token is None:
+            return False
+        m = json.loads(marker.read_text())
+    except (OSError, ValueError):
+        return False
+    if not isinstance(m, dict) or m.get("pid") != pid or m.get("token") != token:
+        return False
+    start = m.get("start")
+    return not _creator_running(pid, start if isinstance(start, str) else None)
 
 
 def remove_stale(folder: str | os.PathLike, pattern: str) -> list[Path]:
-    """Delete the entries of ``folder`` whose name matches ``pattern`` (a regex with a ``pid`` group)
-    and whose owner process is gone: the temporary folders of killed runs. Says so on stderr."""
+    """Delete the entries of ``folder`` whose name matches ``pattern`` (a regex with a ``pid`` and,
+    for folders, a ``token`` group) and whose creator is gone: the temporary folders of killed runs
+    (only those that carry :func:`make_temporary`'s marker) and their temporary links. Says so on stderr."""
     folder = Path(folder)
     removed = []
     try:
@@ -401,23 +461,53 @@ def remove_stale(folder: str | os.PathLike, pattern: str) -> list[Path]:
     rx = re.compile(pattern)
     for p in sorted(entries):
         m = rx.fullmatch(p.name)
-        if m is None or _pid_alive(int(m.group("pid"))):
+        if m is None:
             continue
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
+        pid, token = int(m.group("pid")), m.groupdict().get("token")
+        if p.is_symlink():  # a link of ours: removing it never touches what it points at
+            if _creator_running(pid, None):
+                continue
             with contextlib.suppress(OSError):
                 p.unlink()
+        elif p.is_dir() and _temporary_of_dead_run(p, pid, token):
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            continue
         if not p.exists() and not p.is_symlink():
             removed.append(p)
-            print(f"note: removed {p}, left by a killed run (pid {m.group('pid')})", file=sys.stderr)
+            print(f"note: removed {p}, left by a killed run (pid {pid})", file=sys.stderr)
     return removed
 
 
+def temporary_name(out: Path, kind: str = "tmp") -> tuple[Path, str]:
+    """(``<out>.<kind>-<pid>-<token>``, token): a sibling of ``out`` no other writer uses."""
+    token = secrets.token_hex(4)
+    return out.with_name(f"{out.name}.{kind}-{os.getpid()}-{token}"), token
+
+
 def remove_stale_siblings(out: str | os.PathLike) -> list[Path]:
-    """:func:`remove_stale` for the ``<out>.tmp-<pid>-*`` / ``<out>.old-<pid>-*`` siblings of ``out``."""
+    """:func:`remove_stale` for the ``<out>.tmp-<pid>-<token>`` / ``<out>.old-<pid>-<token>`` siblings of ``out``."""
     out = Path(os.path.abspath(os.fspath(out)))
-    return remove_stale(out.parent, re.escape(out.name) + r"\.(?:tmp|old)-(?P<pid>\d+)(?:-[0-9a-f]+)?")
+    return remove_stale(out.parent, re.escape(out.name) + r"\.(?:tmp|old)-(?P<pid>\d+)-(?P<token>[0-9a-f]+)")
+
+
+def _open_lock(folder: Path, flags: int) -> int:
+    """Open ``folder/lock`` without following a link (``O_NOFOLLOW``; ``O_NONBLOCK`` so that a FIFO
+    cannot hang us); ArtifactError unless it is a regular file of one name, so that writing our pid
+    into it never changes a file elsewhere."""
+    path = folder / LOCK_NAME
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o644)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise ArtifactError(f"{path} is a link, not peract's lock file; remove it (it is not followed)") from None
+        raise
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+        os.close(fd)
+        what = "a hard link to another file" if stat.S_ISREG(st.st_mode) else "not a regular file"
+        raise ArtifactError(f"{path} is {what}, not peract's lock file; remove it")
+    return fd
 
 
 def lock_holder(folder: str | os.PathLike) -> str | None:
@@ -425,8 +515,8 @@ def lock_holder(folder: str | os.PathLike) -> str | None:
     import fcntl
 
     try:
-        fd = os.open(Path(folder) / LOCK_NAME, os.O_RDONLY)
-    except OSError:
+        fd = _open_lock(Path(folder), os.O_RDONLY)
+    except FileNotFoundError:
         return None
     try:
         try:
@@ -440,12 +530,15 @@ def lock_holder(folder: str | os.PathLike) -> str | None:
 
 @contextlib.contextmanager
 def locked_folder(folder: str | os.PathLike) -> Iterator[None]:
-    """Hold an exclusive lock on ``folder`` (flock on ``folder/lock``, which records this pid) while
-    the block runs; ArtifactError naming the holder when another process has it."""
+    """Hold an exclusive lock on ``folder`` (flock on ``folder/lock``, a regular file that records
+    this pid) while the block runs; ArtifactError naming the holder when another process has it."""
     import fcntl
 
     folder = Path(folder)
-    fd = os.open(folder / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fd = _open_lock(folder, os.O_RDWR | os.O_CREAT)
+    except OSError as e:
+        raise write_error(e, folder) from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -496,18 +589,21 @@ def commit_folder(tmp: str | os.PathLike, out: str | os.PathLike, *, overwrite: 
     if out.exists() or out.is_symlink():
         if not overwrite:
             raise ArtifactError(f"output {out} already exists; pass --overwrite to replace it or choose another --out")
-        old = out.with_name(f"{out.name}.old-{os.getpid()}-{secrets.token_hex(4)}")
+        old, token = temporary_name(out, "old")
+        unmark_temporary(tmp)
         os.rename(out, old)
         try:
             os.replace(tmp, out)
         except OSError:
             os.rename(old, out)
             raise
+        mark_temporary(old, token)  # a kill from here on leaves a folder the next run may remove
         if old.is_dir() and not old.is_symlink():
             shutil.rmtree(old, ignore_errors=True)
         else:
             old.unlink(missing_ok=True)
     else:
+        unmark_temporary(tmp)
         try:
             os.replace(tmp, out)
         except OSError as e:
@@ -528,12 +624,15 @@ def atomic_artifact(out: str | os.PathLike, *, overwrite: bool = False,
     """
     out = check_output(out, overwrite=overwrite)
     remove_stale_siblings(out)
-    tmp_path = Path(tmp) if tmp is not None else out.with_name(f"{out.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    tmp_path, token = (Path(tmp), None) if tmp is not None else temporary_name(out)
     if tmp_path.parent != out.parent:
         raise ArtifactError(f"internal error: temporary folder {tmp_path} must be a sibling of {out}")
     make_dirs(out.parent, for_out=out)
     try:
-        tmp_path.mkdir(exist_ok=tmp is not None)
+        if token is None:
+            tmp_path.mkdir(exist_ok=True)
+        else:
+            make_temporary(tmp_path, token)
     except OSError as e:
         raise ArtifactError(f"cannot write {out}: {e.strerror or e}; choose a writable --out") from None
     try:

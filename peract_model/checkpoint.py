@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import secrets
 import shutil
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from peract_data.errors import ArtifactError
+from peract_data.storage import make_temporary, unmark_temporary
 
 CHECKPOINT_JSON = "checkpoint.json"
 WEIGHTS = "model.safetensors"
@@ -132,10 +134,8 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, model: torch.nn.Modul
     if final.exists():
         raise ArtifactError(f"{final} already exists; refusing to replace a checkpoint (resume from it, or pass "
                             "--overwrite to start over)")
-    tmp = ckpt_root / f".{step_name(step)}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
+    token = secrets.token_hex(4)
+    tmp = make_temporary(ckpt_root / f".{step_name(step)}.tmp-{os.getpid()}-{token}", token)
     try:
         state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
         save_file(state, str(tmp / WEIGHTS))
@@ -146,6 +146,7 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, model: torch.nn.Modul
     except BaseException:  # a full disk: no half-written checkpoint left behind
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    unmark_temporary(tmp)
     os.replace(tmp, final)
     link_tmp = ckpt_root / f".{LAST}.tmp-{os.getpid()}"
     if link_tmp.is_symlink() or link_tmp.exists():

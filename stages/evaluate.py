@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import time
 import dataclasses
 from dataclasses import asdict, dataclass, field
@@ -39,8 +40,8 @@ from peract_data.errors import ArtifactError, MotionError, option_int
 from peract_data.observation import EPISODE_LENGTH
 from peract_data.parallel import Executor, check_backend, open_executor, progress_bar
 from peract_data.seeds import SPLIT_SEED_RANGES, VARIATION_MODES, balanced_variation, check_split
-from peract_data.storage import (canonical_json, check_no_overlap, check_writable, make_dirs, write_atomic, write_error,
-                                 write_json_atomic)
+from peract_data.storage import (canonical_json, check_no_overlap, check_writable, locked_folder, make_dirs,
+                                 write_atomic, write_error, write_json_atomic)
 from stages.report import plot_validation, results_markdown, run_identity
 
 
@@ -401,7 +402,7 @@ def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool =
     make_dirs(out_dir, for_out=out_dir)
     scores, per_task = {}, {}
     identity = canonical_json(config.identity())
-    with _held(executor, config) as executor:
+    with locked_folder(out_dir), _held(executor, config) as executor:
         for ckpt in steps:
             path = out_dir / f"{ckpt.name}.json"
             res = json.loads(path.read_text()) if path.exists() else None
@@ -452,20 +453,33 @@ def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: 
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ArtifactError(f"--out {out} is a file, not a folder; choose another --out")
-    if (out / "results.json").exists() and not overwrite:
-        raise ArtifactError(f"{out} already holds results.json; pass --overwrite to replace it or choose another --out")
+    _refuse_results(out, overwrite)
     check_no_overlap(out, {"checkpoint": resolve_checkpoint(checkpoint)})
     check_writable(out)
-    res = relative_paths(evaluate_checkpoint(checkpoint, config, progress=progress, recording=recording,
-                                             executor=executor), out)
-    name = name or method_title(res.get("method", "peract"), config.no_language)
+    created = not out.exists()
+    make_dirs(out, for_out=out)
+    locked = False
     try:
-        make_dirs(out, for_out=out)
-        write_json_atomic(out / "results.json", res)
-        write_atomic(out / "results.md", results_markdown(res, name))
-    except OSError as e:
-        raise write_error(e, out) from None
+        with locked_folder(out):  # held over the episodes: a second eval into ``out`` is refused, not overwritten
+            locked = True
+            _refuse_results(out, overwrite)
+            res = relative_paths(evaluate_checkpoint(checkpoint, config, progress=progress, recording=recording,
+                                                     executor=executor), out)
+            name = name or method_title(res.get("method", "peract"), config.no_language)
+            write_json_atomic(out / "results.json", res)
+            write_atomic(out / "results.md", results_markdown(res, name))
+    except BaseException as e:
+        if created and locked and not (out / "results.json").exists():
+            shutil.rmtree(out, ignore_errors=True)  # a new folder that got no results leaves nothing
+        if isinstance(e, OSError):
+            raise write_error(e, out) from None
+        raise
     return res
+
+
+def _refuse_results(out: Path, overwrite: bool) -> None:
+    if (out / "results.json").exists() and not overwrite:
+        raise ArtifactError(f"{out} already holds results.json; pass --overwrite to replace it or choose another --out")
 
 
 def run_dir_of(checkpoint: str | os.PathLike) -> Path:

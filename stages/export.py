@@ -20,12 +20,13 @@ tasks are the demos' language goals. Columns (docs/data-format.md, "LeRobot expo
 * ``observation.images.<camera>`` (image, S x S x 3 uint8) per camera.
 
 The folder also gets a peract ``manifest.json`` (kind ``lerobot-dataset``, input: the demos'
-content id), written last; the dataset is assembled beside ``--out`` and renamed into place.
+content id), written last; the dataset is assembled beside ``--out`` (in a folder marked as this
+toolkit's, which the next export removes if this one is killed) and renamed into place. An ``--out``
+that is, holds or lies inside the demos is refused.
 """
 from __future__ import annotations
 
 import os
-import secrets
 import shutil
 import warnings
 from dataclasses import dataclass, field
@@ -38,8 +39,9 @@ from peract_data.demo_store import DemoReader
 from peract_data.errors import ArtifactError, option_int
 from peract_data.keyframes import KeyframeConfig, discover_keyframes
 from peract_data.lerobot import LEROBOT_FORMAT, lerobot_dataset_class
-from peract_data.storage import (check_output, commit_folder, flat_config, make_dirs, make_manifest, read_manifest,
-                                 write_manifest)
+from peract_data.storage import (check_no_overlap, check_output, commit_folder, flat_config, make_dirs,
+                                 make_manifest, make_temporary, read_manifest, remove_stale_siblings, temporary_name,
+                                 write_error, write_manifest)
 
 __all__ = ["ExportConfig", "export_demos", "lerobot_features", "format_export_summary", "FORMATS"]
 
@@ -147,8 +149,11 @@ def export_demos(demos: str | os.PathLike, out: str | os.PathLike, config: Expor
     config = config.validated(tuple(reader.cameras))
     LeRobotDataset = lerobot_dataset_class()
     out_path = check_output(out, overwrite=overwrite)
+    check_no_overlap(out_path, {"demos": demos})
     make_dirs(out_path.parent, for_out=out_path)
-    tmp = out_path.with_name(f"{out_path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    remove_stale_siblings(out_path)
+    work = make_temporary(*temporary_name(out_path))  # marked: a killed export's is removed by the next
+    tmp = work / "dataset"  # LeRobot creates its root itself
     fps = config.fps or demos_fps(demos_manifest)
     if not progress:
         _quiet_datasets()
@@ -189,10 +194,13 @@ def export_demos(demos: str | os.PathLike, out: str | os.PathLike, config: Expor
                                  summary=summary)
         write_manifest(tmp, manifest)
         commit_folder(tmp, out_path, overwrite=overwrite)
-    except BaseException:
+    except BaseException as e:
         _stop_image_writer(ds)
-        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, OSError):  # disk full, read-only: one line, nothing left
+            raise write_error(e, out_path) from None
         raise
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     return manifest
 
 

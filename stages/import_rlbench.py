@@ -41,7 +41,7 @@ from peract_data.rlbench import (
 )
 from peract_data.seeds import check_split
 from peract_data.scene import SCENE_BOUNDS
-from peract_data.storage import atomic_artifact, make_manifest, verify_store, write_manifest
+from peract_data.storage import atomic_artifact, check_no_overlap, make_manifest, verify_store, write_manifest
 
 __all__ = ["RLBenchImportConfig", "import_rlbench", "format_import_summary", "RLBENCH_SCENE_BOUNDS"]
 
@@ -224,6 +224,7 @@ def import_rlbench(path: str | os.PathLike, out: str | os.PathLike,
 
     config = config.validated()
     root = Path(os.path.abspath(os.fspath(path)))
+    check_no_overlap(out, {"RLBench folder": root})  # often the one copy a user cannot regenerate
     episodes = find_episodes(root, config.tasks)
     tasks = tuple(dict.fromkeys(ep["task"] for ep in episodes))
     offset = np.asarray(config.world_offset, np.float64)

@@ -244,7 +244,7 @@ def _plan_start(method, shards_path, shards, contract: dict, model_cfg, override
     later checkpoints); rank 0 clears what the new start replaces."""
     ckpt_dir = run / "checkpoints"
     if rank == 0:
-        remove_stale(ckpt_dir, r"\.(?:step-\d+|last)\.tmp-(?P<pid>\d+)")
+        remove_stale(ckpt_dir, r"\.(?:step-\d+|last)\.tmp-(?P<pid>\d+)(?:-(?P<token>[0-9a-f]+))?")
         remove_stale(run, r"\.best\.tmp-(?P<pid>\d+)")
     if not mode.resume:
         if rank == 0:

@@ -20,6 +20,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import types
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -83,11 +85,71 @@ def _section(cls, values: dict, where: str, **defaults):
                             f"(--{unknown[0].replace('_', '-')}) to peract train")
     if unknown:
         raise ArtifactError(f"{where} has unknown fields {unknown}; known: {sorted(known)}")
+    check_types(cls, values, where)
     kw = {**defaults, **values}
     for name in ("tasks", "shard", "cameras", "task_module"):
         if isinstance(kw.get(name), list):
             kw[name] = tuple(kw[name])
     return cls(**kw)
+
+
+STRING_OR_LIST = ("task_module",)
+"""Tuple fields a recipe may also give as one string (one task file)."""
+
+
+def check_types(cls, values: dict, where: str) -> None:
+    """ArtifactError (naming the field) unless every value in ``values`` has the declared type of
+    ``cls``'s field: a JSON ``"false"`` is a string, not a boolean, and would read as True."""
+    hints = typing.get_type_hints(cls)
+    for name, value in values.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+            unknown = sorted(set(value) - {f.name for f in dataclasses.fields(hint)})
+            if unknown:
+                raise ArtifactError(f"{where}: {name} has unknown fields {unknown}; "
+                                    f"known: {sorted(f.name for f in dataclasses.fields(hint))}")
+            check_types(hint, value, f"{where}: {name}")
+        elif not _has_type(value, hint) and not (name in STRING_OR_LIST and isinstance(value, str)):
+            raise ArtifactError(f"{where}: {name} must be {_type_name(hint)}, got {json.dumps(value)}; "
+                                f"fix the recipe (JSON true/false for booleans, numbers without quotes)")
+
+
+def _has_type(value, hint) -> bool:
+    """Whether a JSON value fits a field's type hint (bool is not an int; an int is a float)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_has_type(value, a) for a in args)
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_has_type(v, args[0]) for v in value)
+        return len(value) == len(args) and all(_has_type(v, a) for v, a in zip(value, args))
+    if dataclasses.is_dataclass(hint):
+        return isinstance(value, hint)
+    return True  # a type this checker does not know: the config's own validation decides
+
+
+def _type_name(hint) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in args)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_type_name(args[0])}"
+        return f"a list of {len(args)} ({', '.join(_type_name(a) for a in args)})"
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string", type(None): "null"}
+    return names.get(hint, getattr(hint, "__name__", str(hint)))
 
 
 def load_recipe(name_or_path: str | os.PathLike = DEFAULT_RECIPE) -> Recipe:
@@ -101,7 +163,11 @@ def load_recipe(name_or_path: str | os.PathLike = DEFAULT_RECIPE) -> Recipe:
     unknown = sorted(set(data) - top)
     if unknown:
         raise ArtifactError(f"recipe {path} has unknown fields {unknown}; known: {sorted(top)}")
+    check_types(Recipe, {k: data[k] for k in ("description", "val_episodes", "test_episodes") if k in data},
+                f"recipe {path}")
     tasks = data.get("tasks", ())
+    if tasks != "all" and not _has_type(tasks, tuple[str, ...]):
+        raise ArtifactError(f"recipe {path}: tasks must be \"all\" or a list of task names, got {json.dumps(tasks)}")
     if tasks == "all":  # the whole registered suite: the recipe grows with it
         from peract_data.tasks import TASKS
 
@@ -122,15 +188,21 @@ def load_recipe(name_or_path: str | os.PathLike = DEFAULT_RECIPE) -> Recipe:
                         language_encoder=voxelize.language_encoder, episode_length=voxelize.episode_length),
         train=train,
         eval=_section(EvalConfig, sec["eval"], f"recipe {path} section eval"),
-        val_episodes=int(data.get("val_episodes", 5)), test_episodes=int(data.get("test_episodes", 25)))
+        val_episodes=data.get("val_episodes", 5), test_episodes=data.get("test_episodes", 25))
 
 
 def _read_with_base(path: Path, seen: tuple) -> dict:
     """A recipe file's fields over those of its ``base`` recipe (section by section)."""
     try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ArtifactError(f"recipe {path} is not valid JSON: {e}") from None
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ArtifactError(f"recipe {path} is not valid JSON: {e}; fix the file") from None
+    if not isinstance(data, dict):
+        raise ArtifactError(f"recipe {path} must be a JSON object of fields, got {type(data).__name__}; fix the file")
+    bad = [k for k in SECTIONS if not isinstance(data.get(k, {}), dict)]
+    if bad:
+        raise ArtifactError(f"recipe {path}: section {bad[0]} must be a JSON object of fields, got "
+                            f"{json.dumps(data[bad[0]])}; fix the file")
     base = data.pop("base", None)
     if base is None:
         return data
