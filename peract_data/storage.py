@@ -499,8 +499,9 @@ def _open_lock(folder: Path, flags: int) -> int:
     try:
         fd = os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC, 0o644)
     except OSError as e:
-        if e.errno == errno.ELOOP:
-            raise ArtifactError(f"{path} is a link, not peract's lock file; remove it (it is not followed)") from None
+        if e.errno in (errno.ELOOP, errno.EISDIR):
+            what = "a link" if e.errno == errno.ELOOP else "a folder"
+            raise ArtifactError(f"{path} is {what}, not peract's lock file; remove it") from None
         raise
     st = os.fstat(fd)
     if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:

@@ -204,8 +204,9 @@ def test_locked_run_killed_and_resumed_keeps_one_row_per_step(vox, tmp_path):
     killed = steps(a)
     assert killed == list(range(1, len(killed) + 1)) and len(killed) >= 5   # no interleaved rows
     assert os.readlink(a / "checkpoints/last") == "step-0000002"
-    stale = a / "checkpoints" / f".step-0001000.tmp-{proc.pid}"   # as a kill mid-save leaves it
+    stale = a / "checkpoints" / f".step-0001000.tmp-{proc.pid}-0123abcd"   # as a kill mid-save leaves it
     stale.mkdir()
+    (stale / ".peract-temporary").write_text(json.dumps({"pid": proc.pid, "start": "1", "token": "0123abcd"}))
     (stale / "model.safetensors").write_bytes(b"half")
 
     r = train_cli(vox, a, 4, "--resume", every=1000)
@@ -605,14 +606,24 @@ def _dead_pid() -> int:
     return p.pid
 
 
+def _temporary_of_a_killed_run(parent: Path, name: str, token: str) -> Path:
+    """``parent/<name>-<pid>-<token>``, made as a stage makes its temporary folder, by a process
+    (of that pid) that is gone by now."""
+    code = ("import os, sys; from pathlib import Path; from peract_data.storage import make_temporary; "
+            "p = Path(sys.argv[1]) / f'{sys.argv[2]}-{os.getpid()}-{sys.argv[3]}'; make_temporary(p, sys.argv[3]); "
+            "(p / 'manifest.json').write_text('{}'); print(p)")
+    out = subprocess.run([sys.executable, "-c", code, str(parent), name, token], env=ENV, check=True,
+                         capture_output=True, text=True).stdout.strip()
+    return Path(out)
+
+
 def test_stale_temporary_folders_of_killed_runs_are_removed(small_demos, tmp_path):
+    from peract_data.storage import make_temporary
+
     out = tmp_path / "kf"
-    dead, alive = _dead_pid(), os.getppid()
-    stale = [tmp_path / f"kf.tmp-{dead}-0123abcd", tmp_path / f"kf.old-{dead}-89abcdef"]
-    live = tmp_path / f"kf.tmp-{alive}-01234567"    # a run still going: kept
-    for p in (*stale, live):
-        p.mkdir()
-        (p / "manifest.json").write_text("{}")
+    stale = [_temporary_of_a_killed_run(tmp_path, "kf.tmp", "0123abcd"),
+             _temporary_of_a_killed_run(tmp_path, "kf.old", "89abcdef")]
+    live = make_temporary(tmp_path / f"kf.tmp-{os.getpid()}-01234567", "01234567")  # a run still going: kept
     r = run("keyframe", small_demos, "--out", out)
     assert r.exit_code == 0, r.output
     for p in stale:
@@ -638,3 +649,190 @@ def test_voxel_shards_in_forked_dataloader_workers(vox):
     assert torch.equal(got[0]["voxels"], first["voxels"])
     for i, s in enumerate(got):
         assert torch.equal(s["voxels"], ds[i]["voxels"]) and int(s["index"]) == i
+
+
+# === issue 32: the newer paths ===========================================================================
+
+# --- 1, 2. export and import never destroy their input ---------------------------------------------------
+
+@pytest.fixture(scope="module")
+def rlbench_src(small_demos, tmp_path_factory):
+    """An RLBench saved-demo folder of the small demos."""
+    from peract_data.demo_store import DemoReader
+    from test_import_rlbench import write_rlbench_layout
+
+    root = tmp_path_factory.mktemp("rlbench") / "data"
+    r = DemoReader(small_demos)
+    far = float(max(r.frames(names=[f"{c}_depth"])[f"{c}_depth"].max() for c in r.cameras)) + 0.01
+    write_rlbench_layout(small_demos, root, far)
+    return root
+
+
+@pytest.mark.parametrize("out,more", [(".", ["--overwrite"]), ("demos.zarr/lr", []), ("..", ["--overwrite"])],
+                         ids=["onto", "inside", "around"])
+def test_export_refuses_an_out_overlapping_its_demos(small_demos, tmp_path, out, more):
+    demos = copy(small_demos, tmp_path / "d" / "demos")
+    before = digest(tmp_path)
+    assert_one_line_error(run("export", demos, "--out", demos / out, *more, "--no-progress"),
+                          "--out", "input demos", "choose another --out")
+    assert digest(tmp_path) == before
+
+
+@pytest.mark.parametrize("out,more", [(".", ["--overwrite"]), ("lr", []), ("..", ["--overwrite"])],
+                         ids=["onto", "inside", "around"])
+def test_import_refuses_an_out_overlapping_its_source(rlbench_src, tmp_path, out, more):
+    src = copy(rlbench_src, tmp_path / "s" / "src")
+    before = digest(tmp_path)
+    assert_one_line_error(run("import", "rlbench", src, "--out", src / out, *more, "--no-progress"),
+                          "--out", "input RLBench folder", "choose another --out")
+    assert digest(tmp_path) == before
+
+
+def test_a_killed_exports_temporary_folder_is_removed_by_the_next(small_demos, tmp_path):
+    dead = _temporary_of_a_killed_run(tmp_path, "lr.tmp", "0badc0de")
+    (dead / "dataset").mkdir()
+    r = run("export", small_demos, "--out", tmp_path / "lr", "--no-progress")
+    assert r.exit_code == 0, r.output
+    assert not dead.exists() and f"removed {dead}" in r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lr"]
+
+
+# --- 3. stale-temporary cleanup removes only what the toolkit made ----------------------------------------
+
+@pytest.mark.parametrize("name", ["kf.old-20241223", "kf.tmp-20241223", f"kf.tmp-{4194304 + 1}-0123abcd",
+                                  "kf.tmp-99999999999999999999"],
+                         ids=["dated backup", "dated tmp", "beyond pid_max", "huge digits"])
+def test_cleanup_keeps_a_users_folder_named_like_a_temporary(small_demos, tmp_path, name):
+    user = tmp_path / name
+    user.mkdir()
+    (user / "notes.txt").write_text("mine")
+    before = digest(user)
+    r = run("keyframe", small_demos, "--out", tmp_path / "kf")
+    assert r.exit_code == 0, r.output
+    assert digest(user) == before and "removed" not in r.output
+
+
+def test_cleanup_needs_the_marker_of_the_named_run(small_demos, tmp_path):
+    dead = _dead_pid()
+    unmarked = tmp_path / f"kf.tmp-{dead}-0123abcd"      # the name of a temporary, no marker
+    unmarked.mkdir()
+    other = _temporary_of_a_killed_run(tmp_path, "kf.tmp", "89abcdef")
+    forged = tmp_path / f"kf.tmp-{dead}-deadbeef"           # another folder's marker copied in
+    forged.mkdir()
+    shutil.copy(other / ".peract-temporary", forged / ".peract-temporary")
+    linked = tmp_path / f"kf.old-{dead}-feedface"           # the marker is a link
+    linked.mkdir()
+    os.symlink(other / ".peract-temporary", linked / ".peract-temporary")
+    r = run("keyframe", small_demos, "--out", tmp_path / "kf")
+    assert r.exit_code == 0, r.output
+    assert unmarked.exists() and forged.exists() and linked.exists() and not other.exists()
+
+
+# --- 4. lock files are never followed ---------------------------------------------------------------------
+
+def test_a_lock_link_is_refused_and_its_target_untouched(run4, vox, tmp_path):
+    a = copy(run4, tmp_path / "run")
+    precious = tmp_path / "precious.txt"
+    precious.write_text("precious\n")
+    (a / "lock").unlink()
+    os.symlink("../precious.txt", a / "lock")
+    before = digest(tmp_path)
+    assert_one_line_error(train_cli(vox, a, 6, "--resume"), str(a / "lock"), "link", "remove it")
+    assert digest(tmp_path) == before and precious.read_text() == "precious\n"
+
+
+@pytest.mark.parametrize("kind", ["hard link", "fifo", "folder"])
+def test_a_lock_that_is_not_a_regular_file_is_refused(tmp_path, kind):
+    from peract_data.storage import lock_holder, locked_folder
+
+    folder = tmp_path / "partial"
+    folder.mkdir()
+    precious = tmp_path / "precious.txt"
+    precious.write_text("precious\n")
+    {"hard link": lambda p: os.link(precious, p), "fifo": os.mkfifo, "folder": os.mkdir}[kind](folder / "lock")
+    with pytest.raises(ArtifactError, match="not peract's lock file"):
+        with locked_folder(folder):
+            pass
+    if kind != "folder":
+        with pytest.raises(ArtifactError, match="not peract's lock file"):
+            lock_holder(folder)
+    assert precious.read_text() == "precious\n"
+
+
+# --- 5. every recipe field has its declared type -----------------------------------------------------------
+
+@pytest.mark.parametrize("section,field,value,needle", [
+    ("train", "no_language", "false", "true or false"),
+    ("train", "augment", "no", "true or false"),
+    ("train", "bf16", "false", "true or false"),
+    ("eval", "no_language", "false", "true or false"),
+    ("train", "iterations", "6", "an integer"),
+    ("train", "batch_size", True, "an integer"),
+    ("generate", "episodes", 2.5, "an integer"),
+    ("generate", "tasks", "synth_reach", "a list of a string"),
+    ("generate", "shard", [0], "a list of 2"),
+    ("voxelize", "augment", {"translation": "0.1"}, "a number"),
+    ("keyframe", "heuristic", {"refractory_frames": "4"}, "an integer"),
+    ("keyframe", "heuristic", {"refractory": 4}, None),
+    (None, "val_episodes", "2", "an integer"),
+], ids=lambda v: str(v))
+def test_recipe_fields_of_the_wrong_type_are_refused_naming_them(tmp_path, section, field, value, needle):
+    from stages.recipes import load_recipe
+
+    data = {"base": "smoke", **({section: {field: value}} if section else {field: value})}
+    path = tmp_path / "recipe.json"
+    path.write_text(json.dumps(data))
+    named = f"{field}.{next(iter(value))} must be {needle}" if isinstance(value, dict) and needle else \
+        f"{field} has unknown fields" if isinstance(value, dict) else f"{field} must be {needle}"
+    with pytest.raises(ArtifactError, match=named):
+        load_recipe(path)
+
+
+def test_a_string_boolean_in_a_recipe_stops_train_before_anything_is_written(vox, tmp_path):
+    path = tmp_path / "recipe.json"
+    path.write_text(json.dumps({"base": "smoke", "train": {"no_language": "false"}}))
+    r = run("train", vox, "--out", tmp_path / "run", "--recipe", path, "--no-progress")
+    assert_one_line_error(r, "no_language must be true or false", '"false"')
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("text,needle", [("[1, 2]", "JSON object"), ('{"train": 5}', "section train"),
+                                         ('{"train": {', "not valid JSON")], ids=["list", "section", "truncated"])
+def test_malformed_recipe_json_is_one_line(tmp_path, text, needle):
+    path = tmp_path / "recipe.json"
+    path.write_text(text)
+    assert_one_line_error(run("train", tmp_path, "--out", tmp_path / "run", "--recipe", path), needle)
+
+
+# --- 6. concurrent evals into one --out ---------------------------------------------------------------
+
+def test_eval_holds_its_results_folder_for_the_whole_evaluation(run4, tmp_path, monkeypatch):
+    import stages.evaluate as evaluate
+    from peract_data.storage import lock_holder
+
+    out = tmp_path / "results"
+    seen = []
+    real = evaluate.evaluate_checkpoint
+
+    def watched(*a, **k):
+        seen.append(lock_holder(out))
+        return real(*a, **k)
+
+    monkeypatch.setattr(evaluate, "evaluate_checkpoint", watched)
+    r = run("eval", "--checkpoint", run4, "--episodes", 1, "--episode-length", 1, "--out", out, "--no-progress")
+    assert r.exit_code == 0, r.output
+    assert seen == [str(os.getpid())]
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["lock", "results.json",
+                                                                                  "results.md"]
+
+
+def test_a_second_eval_into_a_folder_being_written_is_refused(run4, tmp_path):
+    from peract_data.storage import locked_folder
+
+    out = tmp_path / "results"
+    out.mkdir()
+    with locked_folder(out):                 # another eval is running into ``out``
+        r = run("eval", "--checkpoint", run4, "--episodes", 1, "--episode-length", 1, "--out", out, "--overwrite",
+                "--no-progress")
+    assert_one_line_error(r, f"pid {os.getpid()}", str(out), "wait for it to finish")
+    assert sorted(p.name for p in out.iterdir()) == ["lock"]

@@ -97,20 +97,20 @@ STRING_OR_LIST = ("task_module",)
 """Tuple fields a recipe may also give as one string (one task file)."""
 
 
-def check_types(cls, values: dict, where: str) -> None:
+def check_types(cls, values: dict, where: str, prefix: str = "") -> None:
     """ArtifactError (naming the field) unless every value in ``values`` has the declared type of
     ``cls``'s field: a JSON ``"false"`` is a string, not a boolean, and would read as True."""
     hints = typing.get_type_hints(cls)
     for name, value in values.items():
-        hint = hints[name]
+        hint, field = hints[name], prefix + name
         if dataclasses.is_dataclass(hint) and isinstance(value, dict):
-            unknown = sorted(set(value) - {f.name for f in dataclasses.fields(hint)})
+            known = sorted(f.name for f in dataclasses.fields(hint))
+            unknown = sorted(set(value) - set(known))
             if unknown:
-                raise ArtifactError(f"{where}: {name} has unknown fields {unknown}; "
-                                    f"known: {sorted(f.name for f in dataclasses.fields(hint))}")
-            check_types(hint, value, f"{where}: {name}")
+                raise ArtifactError(f"{where}: {field} has unknown fields {unknown}; known: {known}")
+            check_types(hint, value, where, f"{field}.")
         elif not _has_type(value, hint) and not (name in STRING_OR_LIST and isinstance(value, str)):
-            raise ArtifactError(f"{where}: {name} must be {_type_name(hint)}, got {json.dumps(value)}; "
+            raise ArtifactError(f"{where}: {field} must be {_type_name(hint)}, got {json.dumps(value)}; "
                                 f"fix the recipe (JSON true/false for booleans, numbers without quotes)")
 
 
