@@ -30,6 +30,14 @@ from peract_data.storage import code_version
 __all__ = ["RayExecutor", "ray_session", "imap_shards", "shard_jobs"]
 
 
+PROBE_TIMEOUT_S = 5.0
+"""Seconds a ``RAY_ADDRESS`` gets to accept a connection and answer as a Ray (gRPC) server."""
+LOCAL_START_TRIES = 2
+"""Tries at starting a local Ray: on a loaded machine its processes may miss Ray's 30 s limit once."""
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])  # + empty SETTINGS
+_HTTP2_SETTINGS = 4
+
+
 @contextlib.contextmanager
 def ray_session() -> Iterator[None]:
     """Connect to Ray for the duration of the block: reuse a Ray already initialised in this
@@ -42,30 +50,73 @@ def ray_session() -> Iterator[None]:
         return
     address = os.environ.get("RAY_ADDRESS") or None
     _probe(address)
-    try:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False)
-    except (ConnectionError, RuntimeError, ValueError) as e:
-        where = f"RAY_ADDRESS={address}" if address else "a local Ray instance"
-        raise ArtifactError(f"cannot start or reach {where}: {str(e).splitlines()[0] if str(e) else type(e).__name__}; "
-                            "check RAY_ADDRESS (ray status) or use --backend local") from None
+    _init(ray, address)
     try:
         yield
     finally:
         ray.shutdown()
 
 
-def _probe(address: str | None, timeout: float = 5.0) -> None:
-    """Fail fast on a ``host:port`` nobody listens on (``ray.init`` would retry for minutes)."""
+def _init(ray, address: str | None) -> None:
+    """``ray.init``, with its failures as one line naming the cause and the remedy; a local start
+    that times out is tried :data:`LOCAL_START_TRIES` times."""
+    where = f"RAY_ADDRESS={address}" if address else "a local Ray instance"
+    for attempt in range(1, LOCAL_START_TRIES + 1):
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+            return
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            raise ArtifactError(f"cannot start or reach {where}: {_first_line(e)}; "
+                                "check RAY_ADDRESS (ray status) or use --backend local") from None
+        except Exception as e:  # Ray's own startup timeout is a bare Exception
+            with contextlib.suppress(Exception):
+                ray.shutdown()  # the processes of the failed start
+            if address is not None or attempt == LOCAL_START_TRIES:
+                raise ArtifactError(
+                    f"{where} did not start ({_first_line(e)}, {attempt} tries): its processes missed Ray's start-up "
+                    "limit, usually on a busy machine; retry when the machine is less loaded, start Ray yourself "
+                    "(ray start --head, then RAY_ADDRESS=127.0.0.1:6379) or use --backend local") from None
+
+
+def _first_line(e: BaseException) -> str:
+    return str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+
+
+def _probe(address: str | None, timeout: float = PROBE_TIMEOUT_S) -> None:
+    """Fail fast on a ``host:port`` where no Ray listens: nobody (``ray.init`` would retry for
+    minutes), or a server that does not answer the HTTP/2 greeting as Ray's gRPC server does
+    (``ray.init`` would wait on it for minutes)."""
     m = re.fullmatch(r"([\w.-]+):(\d+)", address or "")
     if not m:
         return  # unset, "auto", "ray://...": left to Ray
     try:
-        socket.create_connection((m.group(1), int(m.group(2))), timeout=timeout).close()
+        conn = socket.create_connection((m.group(1), int(m.group(2))), timeout=timeout)
     except OSError as e:
         raise ArtifactError(f"no Ray cluster answers at RAY_ADDRESS={address} ({e.strerror or e}); "
                             "start one (ray start --head) or fix RAY_ADDRESS") from None
+    with conn:
+        try:
+            conn.sendall(_HTTP2_PREFACE)
+            reply = _read_frame_header(conn)
+            why = "it closed the connection" if reply is None else "it answered, but not as Ray's gRPC server does"
+        except socket.timeout:
+            reply, why = None, f"no reply within {timeout:g} s"
+        except OSError as e:
+            reply, why = None, e.strerror or str(e)
+    if reply is None or reply[3] != _HTTP2_SETTINGS:
+        raise ArtifactError(f"RAY_ADDRESS={address} is not a Ray cluster ({why}: something else listens on that "
+                            "port); point RAY_ADDRESS at the head's GCS address (ray status) or use --backend local")
 
 
+def _read_frame_header(conn: socket.socket) -> bytes | None:
+    """The 9-byte header of the first HTTP/2 frame ``conn`` sends, or None when it closes first."""
+    data = b""
+    while len(data) < 9:
+        chunk = conn.recv(9 - len(data))
+        if not chunk:
+            return None
+        data += chunk
+    return data
 
 
 class RayExecutor:

@@ -5,14 +5,17 @@ edited, concurrent writers, kills, a full or read-only disk, bad numbers). Each 
 half-written; kills, corruption and concurrency go through the CLI."""
 from __future__ import annotations
 
+import contextlib
 import errno
 import hashlib
 import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -836,3 +839,106 @@ def test_a_second_eval_into_a_folder_being_written_is_refused(run4, tmp_path):
                 "--no-progress")
     assert_one_line_error(r, f"pid {os.getpid()}", str(out), "wait for it to finish")
     assert sorted(p.name for p in out.iterdir()) == ["lock"]
+
+
+# --- issue 31's and 32's Ray items: a local Ray that does not start, a RAY_ADDRESS where no Ray listens ------
+
+RAY_GENERATE = ["generate", *GEN, "--backend", "ray"]
+
+
+@contextlib.contextmanager
+def _listener(reply: bytes | None):
+    """A plain TCP server on a free local port that reads what it gets and sends ``reply`` (None:
+    nothing); yields its ``host:port``, stopped when the block ends."""
+    server = socket.create_server(("127.0.0.1", 0))
+    server.settimeout(0.2)
+    stop = threading.Event()
+    conns = []
+
+    def serve():
+        while not stop.is_set():
+            try:
+                conn, _ = server.accept()
+            except OSError:
+                continue
+            conns.append(conn)
+            conn.settimeout(0.5)
+            with contextlib.suppress(OSError):
+                conn.recv(1024)
+                if reply is not None:
+                    conn.sendall(reply)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield f"127.0.0.1:{server.getsockname()[1]}"
+    finally:
+        stop.set()
+        thread.join(5)
+        for c in conns:
+            c.close()
+        server.close()
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("reply,needle", [(None, "no reply within"),
+                                          (b"HTTP/1.1 400 Bad Request\r\n\r\n", "not as Ray's gRPC server")],
+                         ids=["silent", "http1"])
+def test_a_ray_address_where_something_else_listens_is_one_line(tmp_path, monkeypatch, reply, needle):
+    import ray
+
+    if ray.is_initialized():
+        pytest.skip("a Ray is already initialised in this process")
+    with _listener(reply) as address:
+        monkeypatch.setenv("RAY_ADDRESS", address)
+        r = run(*RAY_GENERATE, "--out", tmp_path / "x")
+    assert_one_line_error(r, f"RAY_ADDRESS={address} is not a Ray cluster", needle, "--backend local")
+    assert sorted(os.listdir(tmp_path)) == []
+
+
+@pytest.mark.parametrize("failures", [1, 2], ids=["once", "twice"])
+def test_a_local_ray_that_misses_its_start_limit_is_retried_then_one_line(monkeypatch, failures):
+    import ray
+
+    from peract_data.ray_backend import ray_session
+
+    if ray.is_initialized():
+        pytest.skip("a Ray is already initialised in this process")
+    calls = []
+
+    def init(**kw):  # Ray's own words when its raylet misses the 30 s limit (ray/_private/node.py)
+        calls.append(kw)
+        if len(calls) <= failures:
+            raise Exception("The current node timed out during startup. This could happen because some of "
+                            "the raylet failed to startup or the GCS has become overloaded.")
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setattr(ray, "init", init)
+    monkeypatch.setattr(ray, "shutdown", lambda: None)
+    if failures == 1:
+        with ray_session():
+            pass
+        assert len(calls) == 2
+    else:
+        with pytest.raises(ArtifactError) as e:
+            with ray_session():
+                pass
+        msg = str(e.value)
+        assert len(calls) == 2 and "\n" not in msg
+        assert "timed out during startup" in msg and "ray start --head" in msg and "--backend local" in msg
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_the_ray_address_probe_accepts_a_real_ray():
+    import ray
+
+    from peract_data.ray_backend import _probe
+
+    if ray.is_initialized():
+        pytest.skip("a Ray is already initialised in this process")
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        _probe(ray.get_runtime_context().gcs_address)   # its GCS answers the HTTP/2 greeting
+    finally:
+        ray.shutdown()
