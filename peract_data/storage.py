@@ -184,9 +184,16 @@ def make_manifest(kind: str, config: Mapping[str, Any], *, schema_version: int,
 
 def check_attributes(manifest: Mapping[str, Any] | None, attrs: Mapping[str, Any], store: str | os.PathLike) -> None:
     """ArtifactError if ``attrs`` (the group attributes of ``store``) differ from what the manifest's
-    checksum covers; artifacts written before the checksum existed are not checked."""
-    expected = (manifest or {}).get(ATTRIBUTES_SHA256)
-    if expected is not None and attributes_sha256(attrs) != expected:
+    checksum covers, or the manifest has no checksum: without it edited goals would pass (artifacts
+    written before 2026-12-18 have none and are refused too, naming the fix). A store read without
+    a manifest (a stage's own scratch store) is not checked."""
+    if manifest is None:
+        return
+    expected = manifest.get(ATTRIBUTES_SHA256)
+    if not isinstance(expected, str):
+        raise ArtifactError(f"{store}: the manifest has no {ATTRIBUTES_SHA256} (removed, or written before 2026-12-18), "
+                            "so its group attributes cannot be verified; regenerate the artifact")
+    if attributes_sha256(attrs) != expected:
         raise ArtifactError(f"{store}: the group attributes (zarr.json) do not match the checksum in the manifest; "
                             "they were edited or damaged, regenerate the artifact")
 

@@ -228,13 +228,26 @@ def read_checkpoint_meta(path: str | os.PathLike) -> dict:
     return upgrade_meta(meta)
 
 
+def has_checksums(meta: dict) -> bool:
+    """Whether a checkpoint.json is of a layout that records its files' sha256: every checkpoint
+    with a ``run_id`` (written since 2026-12-18); the older layouts have neither."""
+    return "run_id" in meta or FILES in meta
+
+
 def _verified(ckpt: Path, name: str) -> Path:
-    """``ckpt/name`` after checking it against the sha256 in checkpoint.json (older checkpoints
-    record none): safetensors and torch files carry no checksum of their own."""
+    """``ckpt/name`` after checking it against the sha256 in checkpoint.json: safetensors and torch
+    files carry no checksum of their own. Only the layouts before run ids (:func:`has_checksums`)
+    may lack it, and only outside a run that records a run id."""
     file = ckpt / name
-    expected = _read_json(ckpt / CHECKPOINT_JSON).get(FILES, {}).get(name)
+    meta = _read_json(ckpt / CHECKPOINT_JSON)
+    files = meta.get(FILES)
+    expected = files.get(name) if isinstance(files, dict) else None
     if not file.is_file():
         raise ArtifactError(f"{file} is missing; the checkpoint is incomplete: use another checkpoint or retrain")
+    in_run_with_id = ckpt.parent.name == "checkpoints" and _run_id_of(ckpt.parent.parent) is not None
+    if not isinstance(expected, str) and (has_checksums(meta) or in_run_with_id):
+        raise ArtifactError(f"{ckpt / CHECKPOINT_JSON} records no sha256 of {name} (its {FILES} field was removed "
+                            "or damaged), so the file cannot be verified; use another checkpoint of the run or retrain")
     if expected is not None and file_sha256(file) != expected:
         raise ArtifactError(f"{file} does not match its sha256 in {CHECKPOINT_JSON} (damaged or edited); "
                             "use another checkpoint of the run or retrain")

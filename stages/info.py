@@ -47,7 +47,10 @@ def info(path: str | os.PathLike, *, verify: bool = False) -> dict:
     path = Path(path)
     kind = output_kind(path)
     if kind is not None:
-        return {"path": str(path), "kind": kind, **OUTPUT_HANDLERS[kind][0](path), "bytes": disk_bytes(path)}
+        d = {"path": str(path), "kind": kind, **OUTPUT_HANDLERS[kind][0](path), "bytes": disk_bytes(path)}
+        if kind in ("run", "checkpoint"):
+            d["verified"] = _verify_checkpoints(path, kind) if verify else "not verified (pass --verify)"
+        return d
     manifest = read_manifest(path)
     d: dict[str, Any] = {
         "path": str(path),
@@ -102,7 +105,7 @@ def _demos_text(d: dict) -> list[str]:
              f"shard: {d['shard'][0]}/{d['shard'][1]}" if d.get("shard") else f"episodes: {d['episodes']}  frames: {d['frames']}",
              f"cameras: {', '.join(d['cameras'])}  image size: {d['image_size']}x{d['image_size']}",
              f"seeds: {d['seeds'][0]}..{d['seeds'][1]}" if d["seeds"] else "seeds: -",
-             f"check: {d['verified']}"]
+             f"check: {d.get('verified', '-')}"]
     width = max([4] + [len(t) for t in d["tasks"]])
     lines.append(f"{'task':<{width}}  {'episodes':>8}  {'frames':>7}  variations (episodes)")
     for t, td in d["tasks"].items():
@@ -161,7 +164,7 @@ def _voxels_text(d: dict) -> list[str]:
              f"({d['language_dim']}-d, {len(d['goals'])} goals)",
              f"bytes/sample: {d['bytes_per_sample']:.0f} on disk vs {d['dense_bytes_per_sample']} dense  "
              f"occupancy: {100 * d['occupancy']['mean']:.2f} %",
-             f"check: {d['verified']}"]
+             f"check: {d.get('verified', '-')}"]
     width = max([4] + [len(t) for t in d["tasks"]])
     lines.append(f"{'task':<{width}}  {'samples':>7}  {'pairs':>5}  {'demo-aug':>8}  {'copies':>6}")
     for t, td in d["tasks"].items():
@@ -239,7 +242,34 @@ def _checkpoint_info(path: Path) -> dict:
             "parameters": _parameters(path / "model.safetensors"), "metrics": _metrics_brief(meta.get("metrics")),
             "train_config": meta.get("train_config", {}), "model_config": meta.get("model_config", {}),
             "data_contract": meta.get("data_contract", {}), "shards": meta.get("shards", {}),
-            "world_size": meta.get("world_size", 1)}
+            "world_size": meta.get("world_size", 1), "checksums": _checksums(meta)}
+
+
+def _checksums(meta: dict) -> str:
+    """Which integrity layout a checkpoint.json has (``peract_model.checkpoint.has_checksums``)."""
+    if isinstance(meta.get("files"), dict):
+        return "sha256 of each file recorded"
+    if "run_id" in meta:
+        return "its files' sha256 were removed: loaders refuse it"
+    return "older layout (before 2026-12-18): no sha256 of its files, loaded unverified"
+
+
+def _verify_checkpoints(path: Path, kind: str) -> str:
+    """Check what every loader checks, for the checkpoint at ``path`` or every checkpoint of the
+    run (and its last and best links): metadata, links, sha256, and that the tensors load."""
+    # imports torch: only ``info --verify`` of a run or checkpoint needs it
+    from peract_model.checkpoint import load_optimizer_state, load_weights, resolve_checkpoint, verify_checkpoint
+
+    if kind == "checkpoint":
+        ckpts = [path]
+    else:
+        ckpts = sorted(p for p in (path / "checkpoints").glob("step-*") if (p / CHECKPOINT_JSON).is_file())
+        ckpts += [link for link in (path / "checkpoints" / "last", path / "best") if link.exists() or link.is_symlink()]
+    for c in ckpts:
+        ckpt = verify_checkpoint(resolve_checkpoint(c) if c.is_symlink() else c)
+        load_weights(ckpt)
+        load_optimizer_state(ckpt)
+    return f"{len(ckpts)} checkpoint(s) and link(s): metadata, sha256 and tensors ok"
 
 
 def _val_scores(folder: Path) -> dict[str, float]:
@@ -347,7 +377,7 @@ def _run_text(d: dict) -> list[str]:
     lines += [f"shards: {shards.get('path', '-')} (content id {shards.get('content_id', '-')})  "
               f"world size: {d['world_size']}",
               _contract_line(d["data_contract"]), _config_line("train config", d["train_config"]),
-              "files: " + (", ".join(d["files"]) or "-")]
+              "files: " + (", ".join(d["files"]) or "-"), f"check: {d.get('verified', '-')}"]
     return lines
 
 
@@ -356,7 +386,8 @@ def _checkpoint_text(d: dict) -> list[str]:
     return [f"step {d['step']} ({d['checkpoint']}) of run {d['run'] or '-'}; {params}",
             f"metrics at this step: {_metrics_text(d['metrics'])}",
             f"shards: {d['shards'].get('path', '-')} (content id {d['shards'].get('content_id', '-')})",
-            _contract_line(d["data_contract"]), _config_line("train config", d["train_config"])]
+            _contract_line(d["data_contract"]), _config_line("train config", d["train_config"]),
+            f"integrity: {d['checksums']}", f"check: {d.get('verified', '-')}"]
 
 
 def _evaluation_text(d: dict) -> list[str]:

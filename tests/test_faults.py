@@ -403,9 +403,10 @@ def _malicious_optimizer(a: Path) -> Path:
 
 
 def _no_checksums(a: Path) -> Path:
-    """A checkpoint as written before the files' checksums existed."""
+    """A checkpoint as written before the files' checksums (and run ids) existed."""
     ckpt = a / "checkpoints/step-0000004"
-    _edit_json(ckpt / "checkpoint.json", lambda m: m.pop("files"))
+    for f in (ckpt / "checkpoint.json", a / "train_config.json"):
+        _edit_json(f, lambda m: [m.pop(k, None) for k in ("files", "run_id", "data_lineage")])
     return ckpt
 
 
@@ -942,3 +943,54 @@ def test_the_ray_address_probe_accepts_a_real_ray():
         _probe(ray.get_runtime_context().gcs_address)   # its GCS answers the HTTP/2 greeting
     finally:
         ray.shutdown()
+
+
+# --- integrity fields are required in today's layouts; info --verify checks runs and checkpoints ------------
+
+def test_a_checkpoint_whose_checksums_were_removed_is_refused(run4, vox, tmp_path):
+    a = copy(run4, tmp_path / "run")
+    ckpt = a / "checkpoints/step-0000004"
+    _edit_json(ckpt / "checkpoint.json", lambda m: m.pop("files"))
+    flip(ckpt / "model.safetensors", 0.9)                     # corrupted weights, nothing to catch them
+    before = digest(tmp_path)
+    assert_one_line_error(train_cli(vox, a, 6, "--resume"), "records no sha256", "model.safetensors")
+    assert_one_line_error(run("eval", "--checkpoint", a, "--episodes", 1, "--out", tmp_path / "e", "--no-progress"),
+                          "records no sha256")
+    assert_one_line_error(run("info", ckpt, "--verify"), "records no sha256")
+    assert digest(tmp_path) == before
+
+
+def test_removing_the_run_id_too_does_not_pass_for_an_older_layout(run4, tmp_path):
+    a = copy(run4, tmp_path / "run")
+    ckpt = a / "checkpoints/step-0000004"
+    _edit_json(ckpt / "checkpoint.json", lambda m: [m.pop(k) for k in ("files", "run_id")])
+    assert_one_line_error(run("info", a, "--verify"), "records no sha256")
+
+
+def test_info_names_the_integrity_layout_of_a_checkpoint(run4, tmp_path):
+    r = run("info", run4 / "checkpoints/step-0000004")
+    assert r.exit_code == 0 and "integrity: sha256 of each file recorded" in r.output, r.output
+    old = _no_checksums(copy(run4, tmp_path / "run"))
+    r = run("info", old, "--verify")
+    assert r.exit_code == 0, r.output
+    assert "older layout (before 2026-12-18)" in r.output and "check: 1 checkpoint(s)" in r.output
+
+
+@pytest.mark.parametrize("what", ["damaged weights", "pickled optimizer"])
+def test_info_verify_refuses_a_checkpoint_every_loader_refuses(run4, tmp_path, what):
+    a = copy(run4, tmp_path / "run")
+    if what == "damaged weights":
+        flip(a / "checkpoints/step-0000002/model.safetensors", 0.9)
+    else:
+        _malicious_optimizer(a)
+    assert_one_line_error(run("info", a, "--verify"), "step-000000")
+    assert not (tmp_path / "pwned").exists()
+    assert run("info", a).exit_code == 0                    # without --verify: the files are not read
+
+
+def test_a_manifest_whose_attributes_checksum_was_removed_is_refused(small_demos, tmp_path):
+    demos = copy(small_demos, tmp_path / "demos")
+    _edit_json(demos / "manifest.json", lambda m: m.pop("attributes_sha256"))
+    before = digest(tmp_path)
+    assert_one_line_error(run("keyframe", demos, "--out", tmp_path / "kf"), "attributes_sha256", "regenerate")
+    assert digest(tmp_path) == before

@@ -167,7 +167,7 @@ def test_voxels_with_floored_rotation_bins_are_refused(shards, tmp_path):
     are a half bin off what this code decodes, so training on them must stop with the fix."""
     import shutil
 
-    from peract_data.storage import open_group
+    from peract_data.storage import attributes_sha256, open_group
 
     old = tmp_path / "old_vox"
     shutil.copytree(shards, old)
@@ -178,7 +178,7 @@ def test_voxels_with_floored_rotation_bins_are_refused(shards, tmp_path):
     g.attrs.clear()
     g.update_attributes(attrs)
     manifest = json.loads((old / "manifest.json").read_text())
-    del manifest["attributes_sha256"]  # such stores also predate the attributes' checksum
+    manifest["attributes_sha256"] = attributes_sha256(attrs)  # consistent: only the convention is old
     (old / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ArtifactError, match="'euler-xyz-floor'.*rerun peract voxelize"):
         train(old, tmp_path / "run", TrainConfig(iterations=1, **SMOKE), progress=False)
