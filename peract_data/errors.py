@@ -30,12 +30,18 @@ class MotionError(DemoFailure):
     """The executor could not reach a target pose (``reason``: ``ik_unreachable`` or ``plan_failed``)."""
 
 
-def option_int(value: Any, option: str, minimum: int | None = None) -> int:
-    """``value`` as an int (bools and non-integers refused), at least ``minimum`` if given;
-    ArtifactError naming ``option`` otherwise."""
+def option_int(value: Any, option: str, minimum: int | None = None, maximum: int | None = None) -> int:
+    """``value`` as an int (bools and non-integers refused), at least ``minimum`` and at most
+    ``maximum`` if given; ArtifactError naming ``option`` otherwise."""
     if isinstance(value, bool) or not hasattr(value, "__index__"):
         raise ArtifactError(f"{option} must be an integer, got {value!r}")
     value = int(value)
     if minimum is not None and value < minimum:
         raise ArtifactError(f"{option} must be >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise ArtifactError(f"{option} must be <= {maximum}, got {value}")
     return value
+
+
+SEED_MAX = 2**63 - 1
+"""The largest seed every generator takes (torch's and numpy's seeds are 64-bit)."""

@@ -49,10 +49,17 @@ class Optimizer:
         return Lamb(parameters, lr=self.lr, weight_decay=self.weight_decay)
 
 
+FLOAT32_MAX = 3.4028234663852886e38
+"""The largest float32: the weights, and every number the optimiser multiplies them by, are float32."""
+
+
 def check_finite(value, name: str) -> None:
-    """ArtifactError naming ``--name`` unless ``value`` is a finite number (not a bool)."""
+    """ArtifactError naming ``--name`` unless ``value`` is a finite number (not a bool) that float32
+    can hold (a larger one overflows inside the optimiser's step)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ArtifactError(f"--{name.replace('_', '-')} must be a finite number, got {value!r}")
+    if abs(value) > FLOAT32_MAX:
+        raise ArtifactError(f"--{name.replace('_', '-')} must be within float32's range (|x| <= 3.4e38), got {value!r}")
 
 
 __all__ = ["Optimizer", "LR_SCHEDULES", "WSD_DECAY_FRACTION", "check_finite"]

@@ -224,8 +224,8 @@ def import_rlbench(path: str | os.PathLike, out: str | os.PathLike,
 
     config = config.validated()
     root = Path(os.path.abspath(os.fspath(path)))
-    check_no_overlap(out, {"RLBench folder": root})  # often the one copy a user cannot regenerate
     episodes = find_episodes(root, config.tasks)
+    check_no_overlap(out, {"RLBench folder": root})  # often the one copy a user cannot regenerate
     tasks = tuple(dict.fromkeys(ep["task"] for ep in episodes))
     offset = np.asarray(config.world_offset, np.float64)
     src = _Source(episodes[0]["variation_dir"].parent.parent)  # paths hashed as <task>/...: PATH may be a task folder
@@ -259,7 +259,7 @@ def import_rlbench(path: str | os.PathLike, out: str | os.PathLike,
                     "world_offset": list(config.world_offset), "image_size": size, "source": "rlbench",
                     "source_path": str(root), "source_sha256": src.digest.hexdigest()}
         manifest = make_manifest(DEMOS_KIND, resolved, schema_version=SCHEMA_VERSION, inputs={},
-                                 summary=summary)
+                                 summary=summary, store=tmp / ZARR_NAME)
         write_manifest(tmp, manifest)
     return manifest
 

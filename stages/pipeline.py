@@ -25,7 +25,7 @@ from pathlib import Path
 
 from typing import Any, Callable
 
-from peract_data.errors import ArtifactError
+from peract_data.errors import ArtifactError, option_int
 from peract_data.machine import cpu_kind
 from peract_data.parallel import open_executor
 from peract_data.storage import (canonical_sha256, check_writable, make_dirs, read_manifest, write_atomic, write_error,
@@ -60,6 +60,7 @@ def run_pipeline(recipe: Recipe, out: str | os.PathLike, *, progress: bool = Tru
     """Run every stage of ``recipe`` into ``out``; returns {"timings": {stage: s}, "test": results,
     "test_no_language": results}. A file, an impossible or read-only ``out`` is a one-line error."""
     out = Path(out)
+    check_recipe(recipe)
     if out.exists() and not out.is_dir():
         raise ArtifactError(f"--out {out} is a file; choose a folder for the pipeline's artifacts")
     make_dirs(out, for_out=out)
@@ -68,6 +69,18 @@ def run_pipeline(recipe: Recipe, out: str | os.PathLike, *, progress: bool = Tru
         return _run_pipeline(recipe, out, progress)
     except OSError as e:
         raise write_error(e, out) from None
+
+
+def check_recipe(recipe: Recipe) -> None:
+    """Every stage's settings checked before the first stage runs (one-line ArtifactError naming the
+    field): a bad number for a late stage must not cost the early stages' hours first."""
+    recipe.generate.validated()
+    recipe.keyframe.validated()
+    method = get_method(recipe.train.validated().method)
+    (recipe.voxelize if method.data_kind == "voxels" else recipe.frames).validated()
+    for split, field in (("val", "val_episodes"), ("test", "test_episodes")):
+        episodes = option_int(getattr(recipe, field), f"recipe {recipe.name}: {field}", 1)
+        dataclasses.replace(recipe.eval, split=split, episodes=episodes).validated()
 
 
 def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:

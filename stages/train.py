@@ -39,7 +39,7 @@ import torch
 from peract_data.augmentation import AugmentConfig
 from peract_data.dataset import TaskUniformSampler, check_contract
 from peract_data.actions import check_rotation_convention
-from peract_data.errors import ArtifactError, option_int
+from peract_data.errors import SEED_MAX, ArtifactError, option_int
 from peract_data.storage import (atomic_file, check_no_overlap, check_writable, locked_folder, make_dirs,
                                  read_manifest, remove_stale, write_atomic, write_error)
 from peract_model.checkpoint import (RUN_CONFIG, load_optimizer_state, load_state, read_checkpoint_meta,
@@ -96,7 +96,7 @@ class TrainConfig:
             raise ArtifactError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
         for name in ("iterations", "batch_size", "checkpoint_every"):
             option_int(getattr(self, name), f"--{name.replace('_', '-')}", 1)
-        option_int(self.seed, "--seed", 0)
+        option_int(self.seed, "--seed", 0, SEED_MAX)
         option_int(self.threads, "--threads", 0)
         for name in FLOAT_FIELDS:
             value = getattr(self, name)

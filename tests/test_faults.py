@@ -994,3 +994,28 @@ def test_a_manifest_whose_attributes_checksum_was_removed_is_refused(small_demos
     before = digest(tmp_path)
     assert_one_line_error(run("keyframe", demos, "--out", tmp_path / "kf"), "attributes_sha256", "regenerate")
     assert digest(tmp_path) == before
+
+
+# --- pipeline: every stage's numbers before the first stage -----------------------------------------------
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("fields,needle", [({"val_episodes": 0}, "val_episodes must be >= 1"),
+                                           ({"test_episodes": -1}, "test_episodes must be >= 1"),
+                                           ({"eval": {"episode_length": 0}}, "--episode-length"),
+                                           ({"train": {"checkpoint_every": 0}}, "--checkpoint-every")],
+                         ids=["val_episodes", "test_episodes", "eval episode_length", "train checkpoint_every"])
+def test_pipeline_checks_every_stage_before_the_first(tmp_path, fields, needle):
+    path = tmp_path / "recipe.json"
+    path.write_text(json.dumps({"base": "smoke", **fields}))
+    assert_one_line_error(run("pipeline", "--recipe", path, "--out", tmp_path / "out", "--no-progress"), needle)
+    assert not (tmp_path / "out").exists()
+
+
+# --- numbers beyond what the arithmetic holds ---------------------------------------------------------------
+
+@pytest.mark.parametrize("argv,needle", [(["--lr", "1e300"], "--lr must be within float32's range"),
+                                         (["--seed", str(10**20)], "--seed must be <=")],
+                         ids=["lr 1e300", "seed 1e20"])
+def test_train_numbers_beyond_their_arithmetic_are_refused(vox, tmp_path, argv, needle):
+    assert_one_line_error(train_cli(vox, tmp_path / "run", 2, *argv), needle)
+    assert not (tmp_path / "run").exists()
