@@ -554,8 +554,9 @@ def locked_folder(folder: str | os.PathLike) -> Iterator[None]:
             holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
             raise ArtifactError(f"another peract process (pid {holder}) is writing {folder}; "
                                 "wait for it to finish or choose another --out") from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        with contextlib.suppress(OSError):  # a full disk: the lock holds, only its holder goes unnamed
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         yield
     finally:
         os.close(fd)
@@ -777,6 +778,25 @@ def _check_shard_index(fpath: Path, codec, shard_coords: tuple[int, ...], shape:
                                 "the artifact is damaged, regenerate it")
 
 
+def _check_node_metadata(root: Path) -> None:
+    """ArtifactError naming the file unless every group and array folder of the store holds a
+    readable ``zarr.json``: zarr reports a missing one as a KeyError and a damaged one as a JSON
+    traceback, later, on first use."""
+    todo = [root]
+    while todo:
+        folder = todo.pop()
+        meta = folder / "zarr.json"
+        try:
+            node_type = json.loads(meta.read_text(encoding="utf-8"))["node_type"]
+        except FileNotFoundError:
+            raise ArtifactError(f"{meta} is missing; the artifact is damaged, regenerate it") from None
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ArtifactError(f"{meta} is unreadable ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
+                                "the artifact is damaged, regenerate it") from None
+        if node_type == "group":
+            todo += sorted(p for p in folder.iterdir() if p.is_dir())
+
+
 def verify_store(path: str | os.PathLike, *, deep: bool = False, inner: bool = True) -> dict:
     """Check that every array of a zarr store has all its chunk files.
 
@@ -787,6 +807,7 @@ def verify_store(path: str | os.PathLike, *, deep: bool = False, inner: bool = T
     """
     path = Path(path)
     group = open_group(path, "r")
+    _check_node_metadata(path)
     n_arrays = n_files = 0
     import zarr
 

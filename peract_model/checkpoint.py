@@ -16,6 +16,7 @@ onto any device (a run trained on a GPU resumes or evaluates on a CPU, and the o
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -143,8 +144,11 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, model: torch.nn.Modul
         files = {name: file_sha256(tmp / name) for name in (WEIGHTS, OPTIMIZER)}
         with open(tmp / CHECKPOINT_JSON, "w") as f:
             json.dump({"step": int(step), **meta, FILES: files}, f, indent=2, sort_keys=True)
-    except BaseException:  # a full disk: no half-written checkpoint left behind
+    except BaseException as e:  # a full disk: no half-written checkpoint left behind
+        full = isinstance(e, Exception) and not isinstance(e, OSError) and _out_of_space(e, tmp)
         shutil.rmtree(tmp, ignore_errors=True)
+        if full:  # safetensors and torch.save report it in their own exception types
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(final)) from None
         raise
     unmark_temporary(tmp)
     os.replace(tmp, final)
@@ -154,6 +158,21 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, model: torch.nn.Modul
     os.symlink(final.name, link_tmp)
     os.replace(link_tmp, ckpt_root / LAST)  # atomic: `last` is never missing or dangling
     return final
+
+
+LOW_SPACE_BYTES = 1 << 20
+"""Free bytes below which a failed write is taken for a full disk."""
+
+
+def _out_of_space(e: Exception, folder: Path) -> bool:
+    """Whether a writer's non-OSError ``e`` means the disk under ``folder`` is full: it says so
+    (safetensors: "os error 28"), or hardly any space is left (torch.save: "unexpected pos")."""
+    if "os error 28" in str(e) or "No space left" in str(e):
+        return True
+    try:
+        return shutil.disk_usage(folder).free < LOW_SPACE_BYTES
+    except OSError:
+        return False
 
 
 def _to_cpu(obj):

@@ -394,15 +394,51 @@ def relative_paths(results: dict, folder: str | os.PathLike) -> dict:
 def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool = True,
                  executor: Executor | None = None) -> dict:
     """Evaluate every checkpoint of ``run`` on ``config.split`` (on ``executor`` when given, else on
-    one of ``config``'s backend for all of them); mark the best as ``RUN/best``. Returns {step: mean success}."""
+    one of ``config``'s backend for all of them); mark the best as ``RUN/best``. Returns {step: mean success}.
+    A failure (a full disk) leaves no folder that holds no result."""
     config = config.validated()
     run = Path(run)
     steps = _complete_checkpoints(run)
     out_dir = run / "eval" / config.split
+    created = [p for p in (out_dir.parent, out_dir) if not p.exists()]
     make_dirs(out_dir, for_out=out_dir)
+    locked = False
+    try:
+        with locked_folder(out_dir):
+            locked = True
+            scores, per_task = _validate_checkpoints(steps, out_dir, config, progress, executor)
+    except BaseException as e:
+        if locked and out_dir in created and not any(out_dir.glob("step-*.json")):
+            shutil.rmtree(out_dir, ignore_errors=True)
+            with contextlib.suppress(OSError):
+                if out_dir.parent in created:
+                    out_dir.parent.rmdir()
+        if isinstance(e, OSError):
+            raise write_error(e, out_dir) from None
+        raise
+    # Highest mean success; among equals the later (longer-trained) checkpoint.
+    best = max(scores, key=lambda name: (scores[name], name))
+    try:
+        link_tmp = run / f".best.tmp-{os.getpid()}"
+        if link_tmp.is_symlink() or link_tmp.exists():
+            link_tmp.unlink()
+        os.symlink(os.path.join("checkpoints", best), link_tmp)
+        os.replace(link_tmp, run / "best")
+        plot_validation(scores, out_dir / "success_vs_step.png",
+                        per_task=per_task, best=best,
+                        title=f"{run.resolve().name}: {config.split} success, {config.episodes} episode(s) per task")
+    except OSError as e:
+        raise write_error(e, run) from None
+    return scores
+
+
+def _validate_checkpoints(steps: list[Path], out_dir: Path, config: EvalConfig, progress: bool,
+                          executor: Executor | None) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+    """({checkpoint name: mean success}, {checkpoint name: {task: success}}) of ``steps``, each
+    evaluated unless ``out_dir`` already holds its results for the same settings."""
     scores, per_task = {}, {}
     identity = canonical_json(config.identity())
-    with locked_folder(out_dir), _held(executor, config) as executor:
+    with _held(executor, config) as executor:
         for ckpt in steps:
             path = out_dir / f"{ckpt.name}.json"
             res = json.loads(path.read_text()) if path.exists() else None
@@ -412,16 +448,7 @@ def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool =
                 write_json_atomic(path, res)
             scores[ckpt.name] = res["aggregated"]["mean_success_rate"]
             per_task[ckpt.name] = {t: v["success_rate"] for t, v in res["per_task"].items()}
-    # Highest mean success; among equals the later (longer-trained) checkpoint.
-    best = max(scores, key=lambda name: (scores[name], name))
-    link_tmp = run / f".best.tmp-{os.getpid()}"
-    if link_tmp.is_symlink() or link_tmp.exists():
-        link_tmp.unlink()
-    os.symlink(os.path.join("checkpoints", best), link_tmp)
-    os.replace(link_tmp, run / "best")
-    plot_validation(scores, out_dir / "success_vs_step.png", per_task=per_task, best=best,
-                    title=f"{run.resolve().name}: {config.split} success, {config.episodes} episode(s) per task")
-    return scores
+    return scores, per_task
 
 
 def _complete_checkpoints(run: Path) -> list[Path]:

@@ -66,6 +66,10 @@ Recorder = Callable[[str, int, int], EpisodeRecord]
 # Configuration
 # ---------------------------------------------------------------------------------------------
 
+MAX_IMAGE_SIZE = 2048
+"""Largest camera image side: four cameras' RGB, depth and mask at this size already take ~0.2 GB a
+frame; far larger sizes fail inside the renderer's allocation (std::bad_alloc) instead of with a line."""
+
 @dataclass(frozen=True)
 class GenerateConfig:
     tasks: tuple[str, ...]
@@ -122,7 +126,7 @@ class GenerateConfig:
         if n < 1 or not 0 <= k < n:
             raise ArtifactError(f"--shard {k}/{n} is invalid; use i/n with 0 <= i < n (e.g. 0/4)")
         attempts = option_int(self.max_attempts_per_episode, "--max-attempts", 1)
-        size = option_int(self.image_size, "--image-size", 1)
+        size = option_int(self.image_size, "--image-size", 1, MAX_IMAGE_SIZE)
         last_seed(self.split, seed, episodes, attempts)  # SeedRangeError if the run leaves its range
         if self.variations not in VARIATION_MODES:
             raise ArtifactError(f"--variations must be one of {', '.join(VARIATION_MODES)}, got {self.variations!r}")

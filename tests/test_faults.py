@@ -1019,3 +1019,64 @@ def test_pipeline_checks_every_stage_before_the_first(tmp_path, fields, needle):
 def test_train_numbers_beyond_their_arithmetic_are_refused(vox, tmp_path, argv, needle):
     assert_one_line_error(train_cli(vox, tmp_path / "run", 2, *argv), needle)
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("argv", [["--image-size", 100000]], ids=["image-size 1e5"])
+def test_generate_sizes_beyond_the_renderer_are_refused(tmp_path, argv):
+    assert_one_line_error(run("generate", *GEN, *argv, "--out", tmp_path / "d"), "--image-size must be <=")
+    assert sorted(os.listdir(tmp_path)) == []
+
+
+# --- a bad or missing zarr.json -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("damage", ["missing", "bad JSON", "not an object"])
+@pytest.mark.parametrize("node", ["data/joint_positions", "meta"], ids=["array", "group"])
+def test_a_bad_or_missing_node_zarr_json_is_one_line(small_demos, tmp_path, node, damage):
+    demos = copy(small_demos, tmp_path / "demos")
+    meta = demos / "demos.zarr" / node / "zarr.json"
+    assert meta.is_file()
+    {"missing": lambda: meta.unlink(), "bad JSON": lambda: meta.write_text('{"zarr_format": 3, "shape": ['),
+     "not an object": lambda: meta.write_text("[]")}[damage]()
+    before = digest(tmp_path)
+    for argv in (["keyframe", demos, "--out", tmp_path / "kf"], ["info", demos, "--verify"]):
+        assert_one_line_error(run(*argv), str(meta), "regenerate it")
+    assert digest(tmp_path) == before
+
+
+# --- a full disk, as the writers report it --------------------------------------------------------------
+
+@pytest.mark.parametrize("how", ["safetensors", "torch.save"])
+def test_train_on_a_full_disk_is_one_line_and_leaves_nothing(vox, tmp_path, monkeypatch, how):
+    import shutil as shutil_module
+
+    import peract_model.checkpoint as checkpoint
+    from safetensors import SafetensorError
+
+    if how == "safetensors":   # the error safetensors raises on ENOSPC
+        def full(*a, **k):
+            raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
+        monkeypatch.setattr(checkpoint, "save_file", full)
+    else:                      # torch.save's zip writer on ENOSPC, with no space left
+        def full(*a, **k):
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 102464 vs 102352")
+        usage = shutil_module.disk_usage(tmp_path)
+        monkeypatch.setattr(checkpoint.torch, "save", full)
+        monkeypatch.setattr(checkpoint.shutil, "disk_usage", lambda p: usage._replace(free=4096))
+    r = train_cli(vox, tmp_path / "run", 2)
+    assert_one_line_error(r, "No space left on device", "free some space")
+    assert sorted(os.listdir(tmp_path)) == []
+
+
+def test_validation_on_a_full_disk_is_one_line_and_leaves_nothing(run4, tmp_path, monkeypatch):
+    import stages.evaluate as evaluate
+
+    a = copy(run4, tmp_path / "run")
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(evaluate, "write_json_atomic", full)
+    before = digest(tmp_path)
+    assert_one_line_error(run("eval", "--run", a, "--episodes", 1, "--episode-length", 1, "--no-progress"),
+                          "No space left on device", "free some space")
+    assert digest(tmp_path) == before
