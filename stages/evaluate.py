@@ -400,7 +400,7 @@ def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool =
     run = Path(run)
     steps = _complete_checkpoints(run)
     out_dir = run / "eval" / config.split
-    created = [p for p in (out_dir.parent, out_dir) if not p.exists()]
+    created = _first_missing(out_dir)
     make_dirs(out_dir, for_out=out_dir)
     locked = False
     try:
@@ -408,11 +408,8 @@ def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool =
             locked = True
             scores, per_task = _validate_checkpoints(steps, out_dir, config, progress, executor)
     except BaseException as e:
-        if locked and out_dir in created and not any(out_dir.glob("step-*.json")):
-            shutil.rmtree(out_dir, ignore_errors=True)
-            with contextlib.suppress(OSError):
-                if out_dir.parent in created:
-                    out_dir.parent.rmdir()
+        if created is not None and locked and not any(out_dir.glob("step-*.json")):
+            _remove_new(out_dir, created)
         if isinstance(e, OSError):
             raise write_error(e, out_dir) from None
         raise
@@ -481,9 +478,10 @@ def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: 
     if out.exists() and not out.is_dir():
         raise ArtifactError(f"--out {out} is a file, not a folder; choose another --out")
     _refuse_results(out, overwrite)
+    config = config.validated()
     check_no_overlap(out, {"checkpoint": resolve_checkpoint(checkpoint)})
     check_writable(out)
-    created = not out.exists()
+    created = _first_missing(out)
     make_dirs(out, for_out=out)
     locked = False
     try:
@@ -496,12 +494,35 @@ def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: 
             write_json_atomic(out / "results.json", res)
             write_atomic(out / "results.md", results_markdown(res, name))
     except BaseException as e:
-        if created and locked and not (out / "results.json").exists():
-            shutil.rmtree(out, ignore_errors=True)  # a new folder that got no results leaves nothing
+        if created is not None and locked and not (out / "results.json").exists():
+            _remove_new(out, created)
         if isinstance(e, OSError):
             raise write_error(e, out) from None
         raise
     return res
+
+
+def _first_missing(folder: Path) -> Path | None:
+    """The outermost of ``folder`` and its parents that does not exist yet (None: it exists)."""
+    missing = None
+    for p in (folder, *folder.parents):
+        if p.exists():
+            break
+        missing = p
+    return missing
+
+
+def _remove_new(folder: Path, created: Path) -> None:
+    """Remove ``folder`` (made by this call, holding no results) and its parents up to ``created``
+    while they are empty: another writer's folder beside it stays."""
+    shutil.rmtree(folder, ignore_errors=True)
+    for p in folder.parents:
+        if p == created.parent:
+            break
+        try:
+            p.rmdir()
+        except OSError:
+            break
 
 
 def _refuse_results(out: Path, overwrite: bool) -> None:
