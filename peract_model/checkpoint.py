@@ -16,9 +16,11 @@ onto any device (a run trained on a GPU resumes or evaluates on a CPU, and the o
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
+import secrets
 import shutil
 from pathlib import Path
 from typing import Any
@@ -27,6 +29,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from peract_data.errors import ArtifactError
+from peract_data.storage import make_temporary, unmark_temporary
 
 CHECKPOINT_JSON = "checkpoint.json"
 WEIGHTS = "model.safetensors"
@@ -132,10 +135,8 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, model: torch.nn.Modul
     if final.exists():
         raise ArtifactError(f"{final} already exists; refusing to replace a checkpoint (resume from it, or pass "
                             "--overwrite to start over)")
-    tmp = ckpt_root / f".{step_name(step)}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
+    token = secrets.token_hex(4)
+    tmp = make_temporary(ckpt_root / f".{step_name(step)}.tmp-{os.getpid()}-{token}", token)
     try:
         state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
         save_file(state, str(tmp / WEIGHTS))
@@ -143,9 +144,13 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, model: torch.nn.Modul
         files = {name: file_sha256(tmp / name) for name in (WEIGHTS, OPTIMIZER)}
         with open(tmp / CHECKPOINT_JSON, "w") as f:
             json.dump({"step": int(step), **meta, FILES: files}, f, indent=2, sort_keys=True)
-    except BaseException:  # a full disk: no half-written checkpoint left behind
+    except BaseException as e:  # a full disk: no half-written checkpoint left behind
+        full = isinstance(e, Exception) and not isinstance(e, OSError) and _out_of_space(e, tmp)
         shutil.rmtree(tmp, ignore_errors=True)
+        if full:  # safetensors and torch.save report it in their own exception types
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(final)) from None
         raise
+    unmark_temporary(tmp)
     os.replace(tmp, final)
     link_tmp = ckpt_root / f".{LAST}.tmp-{os.getpid()}"
     if link_tmp.is_symlink() or link_tmp.exists():
@@ -153,6 +158,21 @@ def save_checkpoint(run_dir: str | os.PathLike, step: int, model: torch.nn.Modul
     os.symlink(final.name, link_tmp)
     os.replace(link_tmp, ckpt_root / LAST)  # atomic: `last` is never missing or dangling
     return final
+
+
+LOW_SPACE_BYTES = 1 << 20
+"""Free bytes below which a failed write is taken for a full disk."""
+
+
+def _out_of_space(e: Exception, folder: Path) -> bool:
+    """Whether a writer's non-OSError ``e`` means the disk under ``folder`` is full: it says so
+    (safetensors: "os error 28"), or hardly any space is left (torch.save: "unexpected pos")."""
+    if "os error 28" in str(e) or "No space left" in str(e):
+        return True
+    try:
+        return shutil.disk_usage(folder).free < LOW_SPACE_BYTES
+    except OSError:
+        return False
 
 
 def _to_cpu(obj):
@@ -227,13 +247,26 @@ def read_checkpoint_meta(path: str | os.PathLike) -> dict:
     return upgrade_meta(meta)
 
 
+def has_checksums(meta: dict) -> bool:
+    """Whether a checkpoint.json is of a layout that records its files' sha256: every checkpoint
+    with a ``run_id`` (written since 2026-12-18); the older layouts have neither."""
+    return "run_id" in meta or FILES in meta
+
+
 def _verified(ckpt: Path, name: str) -> Path:
-    """``ckpt/name`` after checking it against the sha256 in checkpoint.json (older checkpoints
-    record none): safetensors and torch files carry no checksum of their own."""
+    """``ckpt/name`` after checking it against the sha256 in checkpoint.json: safetensors and torch
+    files carry no checksum of their own. Only the layouts before run ids (:func:`has_checksums`)
+    may lack it, and only outside a run that records a run id."""
     file = ckpt / name
-    expected = _read_json(ckpt / CHECKPOINT_JSON).get(FILES, {}).get(name)
+    meta = _read_json(ckpt / CHECKPOINT_JSON)
+    files = meta.get(FILES)
+    expected = files.get(name) if isinstance(files, dict) else None
     if not file.is_file():
         raise ArtifactError(f"{file} is missing; the checkpoint is incomplete: use another checkpoint or retrain")
+    in_run_with_id = ckpt.parent.name == "checkpoints" and _run_id_of(ckpt.parent.parent) is not None
+    if not isinstance(expected, str) and (has_checksums(meta) or in_run_with_id):
+        raise ArtifactError(f"{ckpt / CHECKPOINT_JSON} records no sha256 of {name} (its {FILES} field was removed "
+                            "or damaged), so the file cannot be verified; use another checkpoint of the run or retrain")
     if expected is not None and file_sha256(file) != expected:
         raise ArtifactError(f"{file} does not match its sha256 in {CHECKPOINT_JSON} (damaged or edited); "
                             "use another checkpoint of the run or retrain")

@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import time
 import dataclasses
 from dataclasses import asdict, dataclass, field
@@ -39,8 +40,8 @@ from peract_data.errors import ArtifactError, MotionError, option_int
 from peract_data.observation import EPISODE_LENGTH
 from peract_data.parallel import Executor, check_backend, open_executor, progress_bar
 from peract_data.seeds import SPLIT_SEED_RANGES, VARIATION_MODES, balanced_variation, check_split
-from peract_data.storage import (canonical_json, check_no_overlap, check_writable, make_dirs, write_atomic, write_error,
-                                 write_json_atomic)
+from peract_data.storage import (canonical_json, check_no_overlap, check_writable, locked_folder, make_dirs,
+                                 write_atomic, write_error, write_json_atomic)
 from stages.report import plot_validation, results_markdown, run_identity
 
 
@@ -405,12 +406,45 @@ def relative_paths(results: dict, folder: str | os.PathLike) -> dict:
 def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool = True,
                  executor: Executor | None = None) -> dict:
     """Evaluate every checkpoint of ``run`` on ``config.split`` (on ``executor`` when given, else on
-    one of ``config``'s backend for all of them); mark the best as ``RUN/best``. Returns {step: mean success}."""
+    one of ``config``'s backend for all of them); mark the best as ``RUN/best``. Returns {step: mean success}.
+    A failure (a full disk) leaves no folder that holds no result."""
     config = config.validated()
     run = Path(run)
     steps = _complete_checkpoints(run)
     out_dir = run / "eval" / config.split
+    created = _first_missing(out_dir)
     make_dirs(out_dir, for_out=out_dir)
+    locked = False
+    try:
+        with locked_folder(out_dir):
+            locked = True
+            scores, per_task = _validate_checkpoints(steps, out_dir, config, progress, executor)
+    except BaseException as e:
+        if created is not None and locked and not any(out_dir.glob("step-*.json")):
+            _remove_new(out_dir, created)
+        if isinstance(e, OSError):
+            raise write_error(e, out_dir) from None
+        raise
+    # Highest mean success; among equals the later (longer-trained) checkpoint.
+    best = max(scores, key=lambda name: (scores[name], name))
+    try:
+        link_tmp = run / f".best.tmp-{os.getpid()}"
+        if link_tmp.is_symlink() or link_tmp.exists():
+            link_tmp.unlink()
+        os.symlink(os.path.join("checkpoints", best), link_tmp)
+        os.replace(link_tmp, run / "best")
+        plot_validation(scores, out_dir / "success_vs_step.png",
+                        per_task=per_task, best=best,
+                        title=f"{run.resolve().name}: {config.split} success, {config.episodes} episode(s) per task")
+    except OSError as e:
+        raise write_error(e, run) from None
+    return scores
+
+
+def _validate_checkpoints(steps: list[Path], out_dir: Path, config: EvalConfig, progress: bool,
+                          executor: Executor | None) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+    """({checkpoint name: mean success}, {checkpoint name: {task: success}}) of ``steps``, each
+    evaluated unless ``out_dir`` already holds its results for the same settings."""
     scores, per_task = {}, {}
     identity = canonical_json(config.identity())
     with _held(executor, config) as executor:
@@ -423,16 +457,7 @@ def validate_run(run: str | os.PathLike, config: EvalConfig, *, progress: bool =
                 write_json_atomic(path, res)
             scores[ckpt.name] = res["aggregated"]["mean_success_rate"]
             per_task[ckpt.name] = {t: v["success_rate"] for t, v in res["per_task"].items()}
-    # Highest mean success; among equals the later (longer-trained) checkpoint.
-    best = max(scores, key=lambda name: (scores[name], name))
-    link_tmp = run / f".best.tmp-{os.getpid()}"
-    if link_tmp.is_symlink() or link_tmp.exists():
-        link_tmp.unlink()
-    os.symlink(os.path.join("checkpoints", best), link_tmp)
-    os.replace(link_tmp, run / "best")
-    plot_validation(scores, out_dir / "success_vs_step.png", per_task=per_task, best=best,
-                    title=f"{run.resolve().name}: {config.split} success, {config.episodes} episode(s) per task")
-    return scores
+    return scores, per_task
 
 
 def _complete_checkpoints(run: Path) -> list[Path]:
@@ -464,20 +489,57 @@ def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: 
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ArtifactError(f"--out {out} is a file, not a folder; choose another --out")
-    if (out / "results.json").exists() and not overwrite:
-        raise ArtifactError(f"{out} already holds results.json; pass --overwrite to replace it or choose another --out")
+    _refuse_results(out, overwrite)
+    config = config.validated()
     check_no_overlap(out, {"checkpoint": resolve_checkpoint(checkpoint)})
     check_writable(out)
-    res = relative_paths(evaluate_checkpoint(checkpoint, config, progress=progress, recording=recording,
-                                             executor=executor), out)
-    name = name or method_title(res.get("method", "peract"), config.no_language)
+    created = _first_missing(out)
+    make_dirs(out, for_out=out)
+    locked = False
     try:
-        make_dirs(out, for_out=out)
-        write_json_atomic(out / "results.json", res)
-        write_atomic(out / "results.md", results_markdown(res, name))
-    except OSError as e:
-        raise write_error(e, out) from None
+        with locked_folder(out):  # held over the episodes: a second eval into ``out`` is refused, not overwritten
+            locked = True
+            _refuse_results(out, overwrite)
+            res = relative_paths(evaluate_checkpoint(checkpoint, config, progress=progress, recording=recording,
+                                                     executor=executor), out)
+            name = name or method_title(res.get("method", "peract"), config.no_language)
+            write_json_atomic(out / "results.json", res)
+            write_atomic(out / "results.md", results_markdown(res, name))
+    except BaseException as e:
+        if created is not None and locked and not (out / "results.json").exists():
+            _remove_new(out, created)
+        if isinstance(e, OSError):
+            raise write_error(e, out) from None
+        raise
     return res
+
+
+def _first_missing(folder: Path) -> Path | None:
+    """The outermost of ``folder`` and its parents that does not exist yet (None: it exists)."""
+    missing = None
+    for p in (folder, *folder.parents):
+        if p.exists():
+            break
+        missing = p
+    return missing
+
+
+def _remove_new(folder: Path, created: Path) -> None:
+    """Remove ``folder`` (made by this call, holding no results) and its parents up to ``created``
+    while they are empty: another writer's folder beside it stays."""
+    shutil.rmtree(folder, ignore_errors=True)
+    for p in folder.parents:
+        if p == created.parent:
+            break
+        try:
+            p.rmdir()
+        except OSError:
+            break
+
+
+def _refuse_results(out: Path, overwrite: bool) -> None:
+    if (out / "results.json").exists() and not overwrite:
+        raise ArtifactError(f"{out} already holds results.json; pass --overwrite to replace it or choose another --out")
 
 
 def run_dir_of(checkpoint: str | os.PathLike) -> Path:

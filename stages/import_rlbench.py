@@ -42,7 +42,7 @@ from peract_data.rlbench import (
 )
 from peract_data.seeds import check_split
 from peract_data.scene import SCENE_BOUNDS
-from peract_data.storage import atomic_artifact, make_manifest, verify_store, write_manifest
+from peract_data.storage import atomic_artifact, check_no_overlap, make_manifest, verify_store, write_manifest
 
 __all__ = ["RLBenchImportConfig", "import_rlbench", "format_import_summary", "RLBENCH_SCENE_BOUNDS"]
 
@@ -226,6 +226,7 @@ def import_rlbench(path: str | os.PathLike, out: str | os.PathLike,
     config = config.validated()
     root = Path(os.path.abspath(os.fspath(path)))
     episodes = find_episodes(root, config.tasks)
+    check_no_overlap(out, {"RLBench folder": root})  # often the one copy a user cannot regenerate
     tasks = tuple(dict.fromkeys(ep["task"] for ep in episodes))
     offset = np.asarray(config.world_offset, np.float64)
     src = _Source(episodes[0]["variation_dir"].parent.parent)  # paths hashed as <task>/...: PATH may be a task folder
@@ -266,7 +267,7 @@ def import_rlbench(path: str | os.PathLike, out: str | os.PathLike,
         if paraphrased:   # only then: demos of one description each keep their content id
             resolved["goal_paraphrases"] = True
         manifest = make_manifest(DEMOS_KIND, resolved, schema_version=SCHEMA_VERSION, inputs={},
-                                 summary=summary)
+                                 summary=summary, store=tmp / ZARR_NAME)
         write_manifest(tmp, manifest)
     return manifest
 

@@ -41,7 +41,7 @@ import torch
 from peract_data.augmentation import AugmentConfig
 from peract_data.dataset import TaskUniformSampler, check_contract
 from peract_data.actions import check_rotation_convention
-from peract_data.errors import ArtifactError, option_int
+from peract_data.errors import SEED_MAX, ArtifactError, option_int
 from peract_data.storage import (atomic_file, check_no_overlap, check_writable, locked_folder, make_dirs,
                                  read_manifest, remove_stale, write_atomic, write_error)
 from peract_model.checkpoint import (RESUME_FREE_FIELDS, RUN_CONFIG, load_optimizer_state, load_state,
@@ -105,7 +105,7 @@ class TrainConfig:
             raise ArtifactError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
         for name in ("iterations", "batch_size", "checkpoint_every"):
             option_int(getattr(self, name), f"--{name.replace('_', '-')}", 1)
-        option_int(self.seed, "--seed", 0)
+        option_int(self.seed, "--seed", 0, SEED_MAX)
         option_int(self.threads, "--threads", 0)
         for name in FLOAT_FIELDS:
             value = getattr(self, name)
@@ -253,7 +253,7 @@ def _plan_start(method, shards_path, shards, contract: dict, model_cfg, override
     later checkpoints); rank 0 clears what the new start replaces."""
     ckpt_dir = run / "checkpoints"
     if rank == 0:
-        remove_stale(ckpt_dir, r"\.(?:step-\d+|last)\.tmp-(?P<pid>\d+)")
+        remove_stale(ckpt_dir, r"\.(?:step-\d+|last)\.tmp-(?P<pid>\d+)(?:-(?P<token>[0-9a-f]+))?")
         remove_stale(run, r"\.best\.tmp-(?P<pid>\d+)")
     if not mode.resume:
         if rank == 0:

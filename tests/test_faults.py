@@ -5,14 +5,17 @@ edited, concurrent writers, kills, a full or read-only disk, bad numbers). Each 
 half-written; kills, corruption and concurrency go through the CLI."""
 from __future__ import annotations
 
+import contextlib
 import errno
 import hashlib
 import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -204,8 +207,9 @@ def test_locked_run_killed_and_resumed_keeps_one_row_per_step(vox, tmp_path):
     killed = steps(a)
     assert killed == list(range(1, len(killed) + 1)) and len(killed) >= 5   # no interleaved rows
     assert os.readlink(a / "checkpoints/last") == "step-0000002"
-    stale = a / "checkpoints" / f".step-0001000.tmp-{proc.pid}"   # as a kill mid-save leaves it
+    stale = a / "checkpoints" / f".step-0001000.tmp-{proc.pid}-0123abcd"   # as a kill mid-save leaves it
     stale.mkdir()
+    (stale / ".peract-temporary").write_text(json.dumps({"pid": proc.pid, "start": "1", "token": "0123abcd"}))
     (stale / "model.safetensors").write_bytes(b"half")
 
     r = train_cli(vox, a, 4, "--resume", every=1000)
@@ -399,9 +403,10 @@ def _malicious_optimizer(a: Path) -> Path:
 
 
 def _no_checksums(a: Path) -> Path:
-    """A checkpoint as written before the files' checksums existed."""
+    """A checkpoint as written before the files' checksums (and run ids) existed."""
     ckpt = a / "checkpoints/step-0000004"
-    _edit_json(ckpt / "checkpoint.json", lambda m: m.pop("files"))
+    for f in (ckpt / "checkpoint.json", a / "train_config.json"):
+        _edit_json(f, lambda m: [m.pop(k, None) for k in ("files", "run_id", "data_lineage")])
     return ckpt
 
 
@@ -605,14 +610,24 @@ def _dead_pid() -> int:
     return p.pid
 
 
+def _temporary_of_a_killed_run(parent: Path, name: str, token: str) -> Path:
+    """``parent/<name>-<pid>-<token>``, made as a stage makes its temporary folder, by a process
+    (of that pid) that is gone by now."""
+    code = ("import os, sys; from pathlib import Path; from peract_data.storage import make_temporary; "
+            "p = Path(sys.argv[1]) / f'{sys.argv[2]}-{os.getpid()}-{sys.argv[3]}'; make_temporary(p, sys.argv[3]); "
+            "(p / 'manifest.json').write_text('{}'); print(p)")
+    out = subprocess.run([sys.executable, "-c", code, str(parent), name, token], env=ENV, check=True,
+                         capture_output=True, text=True).stdout.strip()
+    return Path(out)
+
+
 def test_stale_temporary_folders_of_killed_runs_are_removed(small_demos, tmp_path):
+    from peract_data.storage import make_temporary
+
     out = tmp_path / "kf"
-    dead, alive = _dead_pid(), os.getppid()
-    stale = [tmp_path / f"kf.tmp-{dead}-0123abcd", tmp_path / f"kf.old-{dead}-89abcdef"]
-    live = tmp_path / f"kf.tmp-{alive}-01234567"    # a run still going: kept
-    for p in (*stale, live):
-        p.mkdir()
-        (p / "manifest.json").write_text("{}")
+    stale = [_temporary_of_a_killed_run(tmp_path, "kf.tmp", "0123abcd"),
+             _temporary_of_a_killed_run(tmp_path, "kf.old", "89abcdef")]
+    live = make_temporary(tmp_path / f"kf.tmp-{os.getpid()}-01234567", "01234567")  # a run still going: kept
     r = run("keyframe", small_demos, "--out", out)
     assert r.exit_code == 0, r.output
     for p in stale:
@@ -638,3 +653,430 @@ def test_voxel_shards_in_forked_dataloader_workers(vox):
     assert torch.equal(got[0]["voxels"], first["voxels"])
     for i, s in enumerate(got):
         assert torch.equal(s["voxels"], ds[i]["voxels"]) and int(s["index"]) == i
+
+
+# === issue 32: the newer paths ===========================================================================
+
+# --- 1, 2. export and import never destroy their input ---------------------------------------------------
+
+@pytest.fixture(scope="module")
+def rlbench_src(small_demos, tmp_path_factory):
+    """An RLBench saved-demo folder of the small demos."""
+    from peract_data.demo_store import DemoReader
+    from test_import_rlbench import write_rlbench_layout
+
+    root = tmp_path_factory.mktemp("rlbench") / "data"
+    r = DemoReader(small_demos)
+    far = float(max(r.frames(names=[f"{c}_depth"])[f"{c}_depth"].max() for c in r.cameras)) + 0.01
+    write_rlbench_layout(small_demos, root, far)
+    return root
+
+
+@pytest.mark.parametrize("out,more", [(".", ["--overwrite"]), ("demos.zarr/lr", []), ("..", ["--overwrite"])],
+                         ids=["onto", "inside", "around"])
+def test_export_refuses_an_out_overlapping_its_demos(small_demos, tmp_path, out, more):
+    demos = copy(small_demos, tmp_path / "d" / "demos")
+    before = digest(tmp_path)
+    assert_one_line_error(run("export", demos, "--out", demos / out, *more, "--no-progress"),
+                          "--out", "input demos", "choose another --out")
+    assert digest(tmp_path) == before
+
+
+@pytest.mark.parametrize("out,more", [(".", ["--overwrite"]), ("lr", []), ("..", ["--overwrite"])],
+                         ids=["onto", "inside", "around"])
+def test_import_refuses_an_out_overlapping_its_source(rlbench_src, tmp_path, out, more):
+    src = copy(rlbench_src, tmp_path / "s" / "src")
+    before = digest(tmp_path)
+    assert_one_line_error(run("import", "rlbench", src, "--out", src / out, *more, "--no-progress"),
+                          "--out", "input RLBench folder", "choose another --out")
+    assert digest(tmp_path) == before
+
+
+def test_a_killed_exports_temporary_folder_is_removed_by_the_next(small_demos, tmp_path):
+    dead = _temporary_of_a_killed_run(tmp_path, "lr.tmp", "0badc0de")
+    (dead / "dataset").mkdir()
+    r = run("export", small_demos, "--out", tmp_path / "lr", "--no-progress")
+    assert r.exit_code == 0, r.output
+    assert not dead.exists() and f"removed {dead}" in r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lr"]
+
+
+# --- 3. stale-temporary cleanup removes only what the toolkit made ----------------------------------------
+
+@pytest.mark.parametrize("name", ["kf.old-20241223", "kf.tmp-20241223", f"kf.tmp-{4194304 + 1}-0123abcd",
+                                  "kf.tmp-99999999999999999999"],
+                         ids=["dated backup", "dated tmp", "beyond pid_max", "huge digits"])
+def test_cleanup_keeps_a_users_folder_named_like_a_temporary(small_demos, tmp_path, name):
+    user = tmp_path / name
+    user.mkdir()
+    (user / "notes.txt").write_text("mine")
+    before = digest(user)
+    r = run("keyframe", small_demos, "--out", tmp_path / "kf")
+    assert r.exit_code == 0, r.output
+    assert digest(user) == before and "removed" not in r.output
+
+
+def test_cleanup_needs_the_marker_of_the_named_run(small_demos, tmp_path):
+    dead = _dead_pid()
+    unmarked = tmp_path / f"kf.tmp-{dead}-0123abcd"      # the name of a temporary, no marker
+    unmarked.mkdir()
+    other = _temporary_of_a_killed_run(tmp_path, "kf.tmp", "89abcdef")
+    forged = tmp_path / f"kf.tmp-{dead}-deadbeef"           # another folder's marker copied in
+    forged.mkdir()
+    shutil.copy(other / ".peract-temporary", forged / ".peract-temporary")
+    linked = tmp_path / f"kf.old-{dead}-feedface"           # the marker is a link
+    linked.mkdir()
+    os.symlink(other / ".peract-temporary", linked / ".peract-temporary")
+    r = run("keyframe", small_demos, "--out", tmp_path / "kf")
+    assert r.exit_code == 0, r.output
+    assert unmarked.exists() and forged.exists() and linked.exists() and not other.exists()
+
+
+# --- 4. lock files are never followed ---------------------------------------------------------------------
+
+def test_a_lock_link_is_refused_and_its_target_untouched(run4, vox, tmp_path):
+    a = copy(run4, tmp_path / "run")
+    precious = tmp_path / "precious.txt"
+    precious.write_text("precious\n")
+    (a / "lock").unlink()
+    os.symlink("../precious.txt", a / "lock")
+    before = digest(tmp_path)
+    assert_one_line_error(train_cli(vox, a, 6, "--resume"), str(a / "lock"), "link", "remove it")
+    assert digest(tmp_path) == before and precious.read_text() == "precious\n"
+
+
+@pytest.mark.parametrize("kind", ["hard link", "fifo", "folder"])
+def test_a_lock_that_is_not_a_regular_file_is_refused(tmp_path, kind):
+    from peract_data.storage import lock_holder, locked_folder
+
+    folder = tmp_path / "partial"
+    folder.mkdir()
+    precious = tmp_path / "precious.txt"
+    precious.write_text("precious\n")
+    {"hard link": lambda p: os.link(precious, p), "fifo": os.mkfifo, "folder": os.mkdir}[kind](folder / "lock")
+    with pytest.raises(ArtifactError, match="not peract's lock file"):
+        with locked_folder(folder):
+            pass
+    if kind != "folder":
+        with pytest.raises(ArtifactError, match="not peract's lock file"):
+            lock_holder(folder)
+    assert precious.read_text() == "precious\n"
+
+
+# --- 5. every recipe field has its declared type -----------------------------------------------------------
+
+@pytest.mark.parametrize("section,field,value,needle", [
+    ("train", "no_language", "false", "true or false"),
+    ("train", "augment", "no", "true or false"),
+    ("train", "bf16", "false", "true or false"),
+    ("eval", "no_language", "false", "true or false"),
+    ("train", "iterations", "6", "an integer"),
+    ("train", "batch_size", True, "an integer"),
+    ("generate", "episodes", 2.5, "an integer"),
+    ("generate", "tasks", "synth_reach", "a list of a string"),
+    ("generate", "shard", [0], "a list of 2"),
+    ("voxelize", "augment", {"translation": "0.1"}, "a number"),
+    ("keyframe", "heuristic", {"refractory_frames": "4"}, "an integer"),
+    ("keyframe", "heuristic", {"refractory": 4}, None),
+    (None, "val_episodes", "2", "an integer"),
+], ids=lambda v: str(v))
+def test_recipe_fields_of_the_wrong_type_are_refused_naming_them(tmp_path, section, field, value, needle):
+    from stages.recipes import load_recipe
+
+    data = {"base": "smoke", **({section: {field: value}} if section else {field: value})}
+    path = tmp_path / "recipe.json"
+    path.write_text(json.dumps(data))
+    named = f"{field}.{next(iter(value))} must be {needle}" if isinstance(value, dict) and needle else \
+        f"{field} has unknown fields" if isinstance(value, dict) else f"{field} must be {needle}"
+    with pytest.raises(ArtifactError, match=named):
+        load_recipe(path)
+
+
+def test_a_string_boolean_in_a_recipe_stops_train_before_anything_is_written(vox, tmp_path):
+    path = tmp_path / "recipe.json"
+    path.write_text(json.dumps({"base": "smoke", "train": {"no_language": "false"}}))
+    r = run("train", vox, "--out", tmp_path / "run", "--recipe", path, "--no-progress")
+    assert_one_line_error(r, "no_language must be true or false", '"false"')
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("text,needle", [("[1, 2]", "JSON object"), ('{"train": 5}', "section train"),
+                                         ('{"train": {', "not valid JSON")], ids=["list", "section", "truncated"])
+def test_malformed_recipe_json_is_one_line(tmp_path, text, needle):
+    path = tmp_path / "recipe.json"
+    path.write_text(text)
+    assert_one_line_error(run("train", tmp_path, "--out", tmp_path / "run", "--recipe", path), needle)
+
+
+# --- 6. concurrent evals into one --out ---------------------------------------------------------------
+
+def test_eval_holds_its_results_folder_for_the_whole_evaluation(run4, tmp_path, monkeypatch):
+    import stages.evaluate as evaluate
+    from peract_data.storage import lock_holder
+
+    out = tmp_path / "results"
+    seen = []
+    real = evaluate.evaluate_checkpoint
+
+    def watched(*a, **k):
+        seen.append(lock_holder(out))
+        return real(*a, **k)
+
+    monkeypatch.setattr(evaluate, "evaluate_checkpoint", watched)
+    r = run("eval", "--checkpoint", run4, "--episodes", 1, "--episode-length", 1, "--out", out, "--no-progress")
+    assert r.exit_code == 0, r.output
+    assert seen == [str(os.getpid())]
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["lock", "results.json",
+                                                                                  "results.md"]
+
+
+def test_a_second_eval_into_a_folder_being_written_is_refused(run4, tmp_path):
+    from peract_data.storage import locked_folder
+
+    out = tmp_path / "results"
+    out.mkdir()
+    with locked_folder(out):                 # another eval is running into ``out``
+        r = run("eval", "--checkpoint", run4, "--episodes", 1, "--episode-length", 1, "--out", out, "--overwrite",
+                "--no-progress")
+    assert_one_line_error(r, f"pid {os.getpid()}", str(out), "wait for it to finish")
+    assert sorted(p.name for p in out.iterdir()) == ["lock"]
+
+
+# --- issue 31's and 32's Ray items: a local Ray that does not start, a RAY_ADDRESS where no Ray listens ------
+
+RAY_GENERATE = ["generate", *GEN, "--backend", "ray"]
+
+
+@contextlib.contextmanager
+def _listener(reply: bytes | None):
+    """A plain TCP server on a free local port that reads what it gets and sends ``reply`` (None:
+    nothing); yields its ``host:port``, stopped when the block ends."""
+    server = socket.create_server(("127.0.0.1", 0))
+    server.settimeout(0.2)
+    stop = threading.Event()
+    conns = []
+
+    def serve():
+        while not stop.is_set():
+            try:
+                conn, _ = server.accept()
+            except OSError:
+                continue
+            conns.append(conn)
+            conn.settimeout(0.5)
+            with contextlib.suppress(OSError):
+                conn.recv(1024)
+                if reply is not None:
+                    conn.sendall(reply)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield f"127.0.0.1:{server.getsockname()[1]}"
+    finally:
+        stop.set()
+        thread.join(5)
+        for c in conns:
+            c.close()
+        server.close()
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("reply,needle", [(None, "no reply within"),
+                                          (b"HTTP/1.1 400 Bad Request\r\n\r\n", "not as Ray's gRPC server")],
+                         ids=["silent", "http1"])
+def test_a_ray_address_where_something_else_listens_is_one_line(tmp_path, monkeypatch, reply, needle):
+    import ray
+
+    if ray.is_initialized():
+        pytest.skip("a Ray is already initialised in this process")
+    with _listener(reply) as address:
+        monkeypatch.setenv("RAY_ADDRESS", address)
+        r = run(*RAY_GENERATE, "--out", tmp_path / "x")
+    assert_one_line_error(r, f"RAY_ADDRESS={address} is not a Ray cluster", needle, "--backend local")
+    assert sorted(os.listdir(tmp_path)) == []
+
+
+@pytest.mark.parametrize("failures", [1, 2], ids=["once", "twice"])
+def test_a_local_ray_that_misses_its_start_limit_is_retried_then_one_line(monkeypatch, failures):
+    import ray
+
+    from peract_data.ray_backend import ray_session
+
+    if ray.is_initialized():
+        pytest.skip("a Ray is already initialised in this process")
+    calls = []
+
+    def init(**kw):  # Ray's own words when its raylet misses the 30 s limit (ray/_private/node.py)
+        calls.append(kw)
+        if len(calls) <= failures:
+            raise Exception("The current node timed out during startup. This could happen because some of "
+                            "the raylet failed to startup or the GCS has become overloaded.")
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setattr(ray, "init", init)
+    monkeypatch.setattr(ray, "shutdown", lambda: None)
+    if failures == 1:
+        with ray_session():
+            pass
+        assert len(calls) == 2
+    else:
+        with pytest.raises(ArtifactError) as e:
+            with ray_session():
+                pass
+        msg = str(e.value)
+        assert len(calls) == 2 and "\n" not in msg
+        assert "timed out during startup" in msg and "ray start --head" in msg and "--backend local" in msg
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_the_ray_address_probe_accepts_a_real_ray():
+    import ray
+
+    from peract_data.ray_backend import _probe
+
+    if ray.is_initialized():
+        pytest.skip("a Ray is already initialised in this process")
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        _probe(ray.get_runtime_context().gcs_address)   # its GCS answers the HTTP/2 greeting
+    finally:
+        ray.shutdown()
+
+
+# --- integrity fields are required in today's layouts; info --verify checks runs and checkpoints ------------
+
+def test_a_checkpoint_whose_checksums_were_removed_is_refused(run4, vox, tmp_path):
+    a = copy(run4, tmp_path / "run")
+    ckpt = a / "checkpoints/step-0000004"
+    _edit_json(ckpt / "checkpoint.json", lambda m: m.pop("files"))
+    flip(ckpt / "model.safetensors", 0.9)                     # corrupted weights, nothing to catch them
+    before = digest(tmp_path)
+    assert_one_line_error(train_cli(vox, a, 6, "--resume"), "records no sha256", "model.safetensors")
+    assert_one_line_error(run("eval", "--checkpoint", a, "--episodes", 1, "--out", tmp_path / "e", "--no-progress"),
+                          "records no sha256")
+    assert_one_line_error(run("info", ckpt, "--verify"), "records no sha256")
+    assert digest(tmp_path) == before
+
+
+def test_removing_the_run_id_too_does_not_pass_for_an_older_layout(run4, tmp_path):
+    a = copy(run4, tmp_path / "run")
+    ckpt = a / "checkpoints/step-0000004"
+    _edit_json(ckpt / "checkpoint.json", lambda m: [m.pop(k) for k in ("files", "run_id")])
+    assert_one_line_error(run("info", a, "--verify"), "records no sha256")
+
+
+def test_info_names_the_integrity_layout_of_a_checkpoint(run4, tmp_path):
+    r = run("info", run4 / "checkpoints/step-0000004")
+    assert r.exit_code == 0 and "integrity: sha256 of each file recorded" in r.output, r.output
+    old = _no_checksums(copy(run4, tmp_path / "run"))
+    r = run("info", old, "--verify")
+    assert r.exit_code == 0, r.output
+    assert "older layout (before 2026-12-18)" in r.output and "check: 1 checkpoint(s)" in r.output
+
+
+@pytest.mark.parametrize("what", ["damaged weights", "pickled optimizer"])
+def test_info_verify_refuses_a_checkpoint_every_loader_refuses(run4, tmp_path, what):
+    a = copy(run4, tmp_path / "run")
+    if what == "damaged weights":
+        flip(a / "checkpoints/step-0000002/model.safetensors", 0.9)
+    else:
+        _malicious_optimizer(a)
+    assert_one_line_error(run("info", a, "--verify"), "step-000000")
+    assert not (tmp_path / "pwned").exists()
+    assert run("info", a).exit_code == 0                    # without --verify: the files are not read
+
+
+def test_a_manifest_whose_attributes_checksum_was_removed_is_refused(small_demos, tmp_path):
+    demos = copy(small_demos, tmp_path / "demos")
+    _edit_json(demos / "manifest.json", lambda m: m.pop("attributes_sha256"))
+    before = digest(tmp_path)
+    assert_one_line_error(run("keyframe", demos, "--out", tmp_path / "kf"), "attributes_sha256", "regenerate")
+    assert digest(tmp_path) == before
+
+
+# --- pipeline: every stage's numbers before the first stage -----------------------------------------------
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("fields,needle", [({"val_episodes": 0}, "val_episodes must be >= 1"),
+                                           ({"test_episodes": -1}, "test_episodes must be >= 1"),
+                                           ({"eval": {"episode_length": 0}}, "--episode-length"),
+                                           ({"train": {"checkpoint_every": 0}}, "--checkpoint-every")],
+                         ids=["val_episodes", "test_episodes", "eval episode_length", "train checkpoint_every"])
+def test_pipeline_checks_every_stage_before_the_first(tmp_path, fields, needle):
+    path = tmp_path / "recipe.json"
+    path.write_text(json.dumps({"base": "smoke", **fields}))
+    assert_one_line_error(run("pipeline", "--recipe", path, "--out", tmp_path / "out", "--no-progress"), needle)
+    assert not (tmp_path / "out").exists()
+
+
+# --- numbers beyond what the arithmetic holds ---------------------------------------------------------------
+
+@pytest.mark.parametrize("argv,needle", [(["--lr", "1e300"], "--lr must be within float32's range"),
+                                         (["--seed", str(10**20)], "--seed must be <=")],
+                         ids=["lr 1e300", "seed 1e20"])
+def test_train_numbers_beyond_their_arithmetic_are_refused(vox, tmp_path, argv, needle):
+    assert_one_line_error(train_cli(vox, tmp_path / "run", 2, *argv), needle)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("argv", [["--image-size", 100000]], ids=["image-size 1e5"])
+def test_generate_sizes_beyond_the_renderer_are_refused(tmp_path, argv):
+    assert_one_line_error(run("generate", *GEN, *argv, "--out", tmp_path / "d"), "--image-size must be <=")
+    assert sorted(os.listdir(tmp_path)) == []
+
+
+# --- a bad or missing zarr.json -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("damage", ["missing", "bad JSON", "not an object"])
+@pytest.mark.parametrize("node", ["data/joint_positions", "meta"], ids=["array", "group"])
+def test_a_bad_or_missing_node_zarr_json_is_one_line(small_demos, tmp_path, node, damage):
+    demos = copy(small_demos, tmp_path / "demos")
+    meta = demos / "demos.zarr" / node / "zarr.json"
+    assert meta.is_file()
+    {"missing": lambda: meta.unlink(), "bad JSON": lambda: meta.write_text('{"zarr_format": 3, "shape": ['),
+     "not an object": lambda: meta.write_text("[]")}[damage]()
+    before = digest(tmp_path)
+    for argv in (["keyframe", demos, "--out", tmp_path / "kf"], ["info", demos, "--verify"]):
+        assert_one_line_error(run(*argv), str(meta), "regenerate it")
+    assert digest(tmp_path) == before
+
+
+# --- a full disk, as the writers report it --------------------------------------------------------------
+
+@pytest.mark.parametrize("how", ["safetensors", "torch.save"])
+def test_train_on_a_full_disk_is_one_line_and_leaves_nothing(vox, tmp_path, monkeypatch, how):
+    import shutil as shutil_module
+
+    import peract_model.checkpoint as checkpoint
+    from safetensors import SafetensorError
+
+    if how == "safetensors":   # the error safetensors raises on ENOSPC
+        def full(*a, **k):
+            raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
+        monkeypatch.setattr(checkpoint, "save_file", full)
+    else:                      # torch.save's zip writer on ENOSPC, with no space left
+        def full(*a, **k):
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 102464 vs 102352")
+        usage = shutil_module.disk_usage(tmp_path)
+        monkeypatch.setattr(checkpoint.torch, "save", full)
+        monkeypatch.setattr(checkpoint.shutil, "disk_usage", lambda p: usage._replace(free=4096))
+    r = train_cli(vox, tmp_path / "run", 2)
+    assert_one_line_error(r, "No space left on device", "free some space")
+    assert sorted(os.listdir(tmp_path)) == []
+
+
+def test_validation_on_a_full_disk_is_one_line_and_leaves_nothing(run4, tmp_path, monkeypatch):
+    import stages.evaluate as evaluate
+
+    a = copy(run4, tmp_path / "run")
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(evaluate, "write_json_atomic", full)
+    before = digest(tmp_path)
+    assert_one_line_error(run("eval", "--run", a, "--episodes", 1, "--episode-length", 1, "--no-progress"),
+                          "No space left on device", "free some space")
+    assert digest(tmp_path) == before
