@@ -56,7 +56,7 @@ def reexec_with_tcmalloc(argv: list[str] | None = None, environ: Mapping[str, st
 
 def main() -> None:  # pragma: no cover - the console script
     reexec_with_tcmalloc()
-    from peract_cli.main import cli
+    from peract_cli.main import cli  # noqa: PLC0415 - after the re-exec: torch must load with tcmalloc
 
     cli(prog_name="peract")
 

@@ -4,25 +4,33 @@ command's settings come from ``--recipe`` (``stages/recipes``), overridden by th
 ``peract_cli.options`` generates from the stage's config dataclass."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
+import time
 
 import click
+from click.core import ParameterSource
 
 from peract_cli.options import apply_options, config_options, given_options
 from peract_data.errors import ArtifactError
 from peract_data.keyframes import KeyframeConfig, format_keyframe_summary
-from stages.evaluate import EvalConfig
+from peract_model.checkpoint import method_of
+from peract_model.losses import Targets
+from peract_model.optim import Optimizer
+from peract_model.registry import method_title
+from stages.evaluate import EvalConfig, evaluate_test_split, run_dir_of, validate_run
 from stages.export import ExportConfig, export_demos, format_export_summary
 from stages.frames import FramesConfig, extract_frames, format_frames_summary
 from stages.generate import GenerateConfig, format_summary, generate_demos, merge_demos, tasks_from_spec
 from stages.import_rlbench import RLBenchImportConfig, format_import_summary, import_rlbench
+from stages.info import format_info, info as info_fn
 from stages.keyframe import KeyframeStageConfig, extract_keyframes
+from stages.pipeline import report_name, report_text, run_pipeline
 from stages.recipes import DEFAULT_RECIPE, load_recipe
-from peract_model.losses import Targets
-from peract_model.optim import Optimizer
-from stages.train import RESUME_CHANGEABLE, TrainConfig
+from stages.report import results_table
+from stages.train import RESUME_CHANGEABLE, TrainConfig, run_shards, run_train_config, train
 from stages.voxelize import VoxelizeConfig, format_voxelize_summary, voxelize_demos
 
 
@@ -80,7 +88,6 @@ def generate(recipe, out, overwrite, resume, recorder, progress, **options) -> N
 def info(path, as_json, verify) -> None:
     """Describe any output: an artifact (demos, keyframes, voxels: kind, content id, config,
     contents), a training run, a checkpoint, or an evaluation folder."""
-    from stages.info import format_info, info as info_fn  # noqa: PLC0415
 
     try:
         d = info_fn(path, verify=verify)
@@ -226,11 +233,8 @@ def keyframe(demos, recipe, out, overwrite, **options) -> None:
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
 def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **options) -> None:
     """Train PerAct on a voxels artifact, or a baseline (--method) on a frames artifact (DDP: torchrun)."""
-    import time  # noqa: PLC0415
 
-    from click.core import ParameterSource  # noqa: PLC0415
 
-    from stages.train import run_shards, run_train_config, train  # noqa: PLC0415
 
     try:
         given = given_options(TrainConfig, options)
@@ -280,10 +284,7 @@ def train_command(shards, recipe, out, resume, overwrite, new_data, progress, **
 def eval_command(run_dir, checkpoint, recipe, out, overwrite, record, record_top_k, progress, **options) -> None:
     """Closed-loop evaluation: --run validates all checkpoints, --checkpoint tests one. Episodes
     default to the recipe's val_episodes / test_episodes for the split."""
-    import dataclasses  # noqa: PLC0415
 
-    from stages.evaluate import evaluate_test_split, run_dir_of, validate_run  # noqa: PLC0415
-    from stages.report import results_table  # noqa: PLC0415
 
     try:
         if (run_dir is None) == (checkpoint is None):
@@ -310,11 +311,9 @@ def eval_command(run_dir, checkpoint, recipe, out, overwrite, record, record_top
             return
         recording = None
         if record is not None:
-            from stages.view import EvalRecording  # noqa: PLC0415
+            from stages.view import EvalRecording  # noqa: PLC0415 - rerun only where a recording is made
 
             recording = EvalRecording(record, top_k=record_top_k)  # checks the path before any work
-        from peract_model.checkpoint import method_of  # noqa: PLC0415
-        from peract_model.registry import method_title  # noqa: PLC0415
 
         name = method_title(method_of(checkpoint), config.no_language)
         out = out or os.path.join(run_dir_of(checkpoint), "eval", config.split + ("-nolang" if config.no_language else ""))
@@ -339,9 +338,7 @@ def eval_command(run_dir, checkpoint, recipe, out, overwrite, record, record_top
 @click.option("--progress/--no-progress", default=True, help="Show progress bars.")
 def pipeline(recipe, out, method, progress) -> None:
     """Run the whole chain from a recipe; finished stages are skipped on a rerun."""
-    import dataclasses  # noqa: PLC0415
 
-    from stages.pipeline import report_name, report_text, run_pipeline  # noqa: PLC0415
 
     try:
         r = load_recipe(recipe)
@@ -429,7 +426,7 @@ def view(artifact, episode, task, keyframes, sample, frame, augmented, seed, sav
     """Show a demo episode (cameras, fused point cloud, gripper, trajectory, keyframes) or a training
     sample (voxels, target; with --checkpoint the model's prediction) in Rerun; by default writes an
     .rrd file to open with `rerun FILE`."""
-    from stages.view import ViewConfig, format_view_summary, view_artifact  # noqa: PLC0415
+    from stages.view import ViewConfig, format_view_summary, view_artifact  # noqa: PLC0415 - rerun, only for view
 
     try:
         config = ViewConfig(episode=episode, task=task, images=images, points=points, point_stride=point_stride)

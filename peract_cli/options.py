@@ -15,6 +15,8 @@ from collections.abc import Mapping
 
 import click
 
+from stages.generate import parse_shard  # i/n of --shard; an ArtifactError is the command's one-line error
+
 
 _CONVERTERS: dict[tuple[type, str], typing.Callable] = {}
 """(config class, field) -> parser of its command-line text, for fields click cannot type."""
@@ -33,12 +35,6 @@ def field_docs(cls) -> dict[str, str]:
     return docs
 
 
-def _parse_shard(text: str) -> tuple[int, int]:
-    from stages.generate import parse_shard
-
-    return parse_shard(text)  # ArtifactError: the command's one-line error
-
-
 def _click_type(hint) -> tuple[typing.Any, typing.Callable | None]:
     """(click type, converter of the parsed value) for a field's type hint."""
     origin, args = typing.get_origin(hint), typing.get_args(hint)
@@ -50,7 +46,7 @@ def _click_type(hint) -> tuple[typing.Any, typing.Callable | None]:
     if hint in (int, float, str):
         return hint, None
     if origin is tuple and args == (int, int):
-        return str, _parse_shard
+        return str, parse_shard
     if origin is tuple:
         return str, lambda text: tuple(t for t in text.split(",") if t)
     raise TypeError(f"no command-line type for {hint!r}")

@@ -33,6 +33,8 @@ from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
+from peract_data.errors import ArtifactError
+
 MAX_TOKENS = 77
 
 
@@ -314,8 +316,6 @@ def encode_with_paraphrases(goals: Sequence[str], paraphrases: Sequence[Sequence
 
 def stage_encoder(name: str) -> LanguageEncoder:
     """:func:`get_encoder` for a stage: an unavailable or unknown encoder is a one-line ArtifactError."""
-    from peract_data.errors import ArtifactError
-
     try:
         return get_encoder(name)
     except LanguageEncoderUnavailable as e:

@@ -35,13 +35,20 @@ from pathlib import Path
 from typing import Any, Protocol, Sequence
 
 import numpy as np
+import torch
 
+from peract_data.actions import check_rotation_convention
+from peract_data.dataset import check_contract
 from peract_data.errors import ArtifactError, MotionError, option_int
+from peract_data.language import encode_unique, get_encoder
 from peract_data.observation import EPISODE_LENGTH
 from peract_data.parallel import Executor, check_backend, open_executor, progress_bar
 from peract_data.seeds import SPLIT_SEED_RANGES, VARIATION_MODES, balanced_variation, check_split
 from peract_data.storage import (canonical_json, check_no_overlap, check_writable, locked_folder, make_dirs,
                                  write_atomic, write_error, write_json_atomic)
+from peract_model.checkpoint import CHECKPOINT_JSON, WEIGHTS, read_checkpoint_meta, resolve_checkpoint, verify_checkpoint
+from peract_model.device import resolve_device
+from peract_model.registry import load_policy as load_method_policy, method_title
 from stages.report import plot_validation, results_markdown, run_identity
 
 
@@ -124,7 +131,7 @@ def episode_variation(config: EvalConfig, task: str, episode: int) -> int | None
     episodes deal them out in shuffled rounds (``peract_data.seeds.balanced_variation``)."""
     if config.variations == "seeded":
         return None
-    from peract_data.tasks import TASKS
+    from peract_data.tasks import TASKS  # noqa: PLC0415 - imports the simulator
 
     return balanced_variation(TASKS[task].num_variations, config.seed, task, episode)
 
@@ -169,11 +176,6 @@ def episode_length_of(config: EvalConfig, contract: dict) -> int:
 def load_policy(checkpoint: str | os.PathLike, no_language: bool = False, device: str = "cpu"):
     """The checkpoint's policy (its method's: ``peract_model.registry``) on ``device`` (auto, cpu,
     cuda[:i]); on the CPU with one thread (one per evaluation worker)."""
-    import torch
-
-    from peract_model.device import resolve_device
-    from peract_model.registry import load_policy as load_method_policy
-
     dev = resolve_device(device)
     if dev.type == "cpu":
         torch.set_num_threads(1)
@@ -185,9 +187,9 @@ def run_episode(policy, task: str, episode: int, seed: int, config: EvalConfig,
     """One closed-loop episode of ``policy`` (any method's, ``peract_model.policy.GoalPolicy``, with
     its data contract); deterministic given the checkpoint, the seed and (balanced variations) the
     episode index."""
-    from peract_data.sim.cameras import CameraRig
-    from peract_data.episodes import seeded_episode
-    from peract_data.sim.world import HAND_LINK, sim_config_of
+    from peract_data.episodes import seeded_episode  # noqa: PLC0415 - these three import the simulator
+    from peract_data.sim.cameras import CameraRig  # noqa: PLC0415
+    from peract_data.sim.world import HAND_LINK, sim_config_of  # noqa: PLC0415
 
     start = time.perf_counter()
     variation = episode_variation(config, task, episode)
@@ -255,8 +257,7 @@ def _episode_job(job: dict) -> dict:
 def encode_goals(jobs: list[dict], encoder_name: str) -> None:
     """Adds each job's goal and its language features (tokens, mask), encoded once here for all
     jobs, so that worker processes need not load the encoder."""
-    from peract_data.language import encode_unique, get_encoder
-    from peract_data.episodes import make_task, variation_for_seed
+    from peract_data.episodes import make_task, variation_for_seed  # noqa: PLC0415 - imports the simulator
 
     if not jobs:
         return
@@ -273,11 +274,7 @@ def _checked_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig,
                         recording: Recording | None) -> tuple[Path, dict, tuple[str, ...], tuple[str, ...]]:
     """(the verified checkpoint, its metadata, the tasks to evaluate, the user's task modules loaded
     for them), after every check that can fail before an episode runs (one-line ArtifactErrors)."""
-    from peract_data.tasks import TASKS  # noqa: PLC0415 - imports the simulator
-    from peract_data.actions import check_rotation_convention
-    from peract_data.dataset import check_contract
-    from peract_data.tasks import load_recorded_task_modules  # noqa: PLC0415 - imports the simulator
-    from peract_model.checkpoint import read_checkpoint_meta, verify_checkpoint  # noqa: PLC0415 - torch
+    from peract_data.tasks import TASKS, load_recorded_task_modules  # noqa: PLC0415 - imports the simulator
 
     ckpt = verify_checkpoint(checkpoint)  # links, lineage, sha256 of the files: before any episode
     meta = read_checkpoint_meta(ckpt)
@@ -309,9 +306,6 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, config: EvalConfig, *, pr
     the episodes then run in this process, so it needs ``config.workers == 1``, and the results
     are the same as without it. ``executor``: run the episodes there (workers kept across calls)
     instead of on a new one of ``config.backend`` with ``config.workers``; the results are the same."""
-    from peract_model.checkpoint import CHECKPOINT_JSON, WEIGHTS  # noqa: PLC0415 - imports torch
-    from peract_model.device import resolve_device  # noqa: PLC0415 - imports torch
-
     config = config.validated()
     ckpt, meta, tasks, modules = _checked_checkpoint(checkpoint, config, recording)
     i, n = config.shard
@@ -462,7 +456,6 @@ def _validate_checkpoints(steps: list[Path], out_dir: Path, config: EvalConfig, 
 
 def _complete_checkpoints(run: Path) -> list[Path]:
     """``run``'s complete checkpoints in step order, each verified; ArtifactError when there are none."""
-    from peract_model.checkpoint import verify_checkpoint  # noqa: PLC0415 - imports torch
 
     ckpt_root = run / "checkpoints"
     if not ckpt_root.is_dir():
@@ -483,8 +476,6 @@ def evaluate_test_split(checkpoint: str | os.PathLike, config: EvalConfig, out: 
     peract_model.registry.method_title); an ``out`` that already holds results is refused
     unless ``overwrite``. ``recording``: also log every step (see :func:`evaluate_checkpoint`).
     ``out`` is checked (a folder, not overlapping the checkpoint, writable) before any episode runs."""
-    from peract_model.checkpoint import resolve_checkpoint  # noqa: PLC0415 - imports torch
-    from peract_model.registry import method_title  # noqa: PLC0415 - imports torch
 
     out = Path(out)
     if out.exists() and not out.is_dir():

@@ -276,7 +276,7 @@ def variation_counts(recorder: Recorder, tasks: Sequence[str]) -> dict[str, int]
     when it has one, else the suite's (``peract_data.tasks.TASKS``)."""
     counts = getattr(recorder, "num_variations", None)
     if counts is None:
-        from peract_data.tasks import TASKS
+        from peract_data.tasks import TASKS  # noqa: PLC0415 - imports the simulator
 
         counts = {t: TASKS[t].num_variations for t in tasks if t in TASKS}
     missing = [t for t in tasks if t not in counts]
@@ -393,7 +393,7 @@ def _resolved(config: GenerateConfig, recorder_ref: str) -> tuple[dict, dict]:
         # demo is: record them, and let a change in them change the content id.
         from dataclasses import asdict
 
-        from peract_data.sim.world import SimConfig
+        from peract_data.sim.world import SimConfig  # noqa: PLC0415 - imports the simulator
 
         resolved["sim"] = asdict(SimConfig(image_size=config.image_size))
     if config.task_module:   # the task code is part of what a demo is (the suite's own: the code version)

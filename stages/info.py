@@ -21,7 +21,12 @@ import struct
 from pathlib import Path
 from typing import Any, Callable
 
+from peract_data.dataset import STORE as VOXELS_STORE, VoxelShards
+from peract_data.demo_store import ZARR_NAME, DemoReader, demos_summary
+from peract_data.errors import ArtifactError
+from peract_data.keyframes import STORE as KEYFRAMES_STORE, KeyframeSet, format_keyframe_summary
 from peract_data.storage import MANIFEST_NAME, disk_bytes, read_manifest, verify_store
+from peract_model.checkpoint import load_optimizer_state, load_weights, resolve_checkpoint, verify_checkpoint
 
 __all__ = ["info", "format_info"]
 
@@ -74,8 +79,6 @@ def info(path: str | os.PathLike, *, verify: bool = False) -> dict:
 
 
 def _demos_info(path: Path, manifest: dict, verify: bool) -> dict:
-    from peract_data.demo_store import ZARR_NAME, DemoReader, demos_summary
-
     if verify:
         verify_store(path / ZARR_NAME, deep=True)
     r = DemoReader(path, verify=True)
@@ -118,10 +121,8 @@ register_info("demos", _demos_text)(_demos_info)
 
 
 def _keyframes_info(path: Path, manifest: dict, verify: bool) -> dict:
-    from peract_data.keyframes import STORE, KeyframeSet
-
     if verify:
-        verify_store(path / STORE, deep=True)
+        verify_store(path / KEYFRAMES_STORE, deep=True)
     kf = KeyframeSet(path)
     return {"episodes": kf.num_episodes, "samples": len(kf.samples["episode"]),
             "matched_episodes": int(kf.match.sum()), "tasks": manifest["summary"]["tasks"],
@@ -129,8 +130,6 @@ def _keyframes_info(path: Path, manifest: dict, verify: bool) -> dict:
 
 
 def _keyframe_table(d: dict) -> list[str]:
-    from peract_data.keyframes import format_keyframe_summary
-
     return format_keyframe_summary({"summary": d}).splitlines()
 
 
@@ -143,10 +142,8 @@ register_info("keyframes", _keyframes_text)(_keyframes_info)
 
 
 def _voxels_info(path: Path, manifest: dict, verify: bool) -> dict:
-    from peract_data.dataset import STORE, VoxelShards
-
     if verify:
-        verify_store(path / STORE, deep=True)
+        verify_store(path / VOXELS_STORE, deep=True)
     attrs = VoxelShards(path).attrs
     s = manifest["summary"]
     return {
@@ -202,8 +199,6 @@ def output_kind(path: Path) -> str | None:
 
 
 def _read_json(path: Path) -> dict:
-    from peract_data.errors import ArtifactError
-
     try:
         return json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -257,8 +252,6 @@ def _checksums(meta: dict) -> str:
 def _verify_checkpoints(path: Path, kind: str) -> str:
     """Check what every loader checks, for the checkpoint at ``path`` or every checkpoint of the
     run (and its last and best links): metadata, links, sha256, and that the tensors load."""
-    # imports torch: only ``info --verify`` of a run or checkpoint needs it
-    from peract_model.checkpoint import load_optimizer_state, load_weights, resolve_checkpoint, verify_checkpoint
 
     if kind == "checkpoint":
         ckpts = [path]

@@ -61,10 +61,19 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+import torch
 
+from peract_data.actions import ROTATION_BINS, ActionSpace, DiscreteAction, continuous
+from peract_data.augmentation import AugmentConfig
+from peract_data.dataset import VoxelShards, check_contract, voxels_contract
 from peract_data.demo_store import DemoReader
 from peract_data.errors import ArtifactError
-from peract_data.storage import atomic_file, check_no_overlap
+from peract_data.keyframes import discover_keyframes, open_keyframes
+from peract_data.scene import SCENE_BOUNDS
+from peract_data.storage import atomic_file, check_no_overlap, read_manifest
+from peract_data.voxels import CH_OCC, CH_RGB
+from peract_model.checkpoint import read_checkpoint_meta, resolve_checkpoint
+from peract_model.registry import load_policy
 
 RERUN_PIN = "rerun-sdk==0.41.*"
 
@@ -96,7 +105,7 @@ def _require_rerun():
         import rerun  # noqa: F401, PLC0415
     except ImportError:
         raise ArtifactError(f"the viewer needs the Rerun SDK: pip install '{RERUN_PIN}'") from None
-    from peract_data import visualize  # noqa: PLC0415
+    from peract_data import visualize  # noqa: PLC0415 - imports rerun
 
     return visualize
 
@@ -151,7 +160,6 @@ def _check_rrd_out(save: str | os.PathLike, overwrite: bool, inputs: dict | None
 
 
 def _open_keyframes(keyframes: str | os.PathLike, reader: DemoReader):
-    from peract_data.keyframes import open_keyframes  # noqa: PLC0415
 
     kf = open_keyframes(keyframes)
     demos_id = reader.manifest["content_id"] if reader.manifest else None
@@ -208,10 +216,9 @@ def _record(viz, log, out: Path | None, spawn: bool, connect: str | None) -> dic
 
 
 def _log_episode(rec, viz, reader: DemoReader, episode: int, meta: dict, kf, config: ViewConfig) -> dict:
-    import rerun as rr  # noqa: PLC0415
+    import rerun as rr  # noqa: PLC0415 - rerun only where a recording is made
 
-    from peract_data.sim.cameras import DEFAULT_CAMERAS  # noqa: PLC0415
-    from peract_data.scene import SCENE_BOUNDS  # noqa: PLC0415
+    from peract_data.sim.cameras import DEFAULT_CAMERAS  # noqa: PLC0415 - imports the simulator
 
     far = {s.name: s.far for s in DEFAULT_CAMERAS}
     cams = reader.cameras
@@ -286,7 +293,6 @@ def _log_episode(rec, viz, reader: DemoReader, episode: int, meta: dict, kf, con
 def artifact_kind(path: str | os.PathLike) -> str:
     """The manifest kind of ``path`` (``demos`` for a bare demos.zarr store); ArtifactError if
     ``path`` is missing or not an artifact."""
-    from peract_data.storage import read_manifest  # noqa: PLC0415
 
     p = Path(path)
     if p.name.endswith(".zarr") and (p / "zarr.json").exists():
@@ -304,9 +310,6 @@ def load_checkpoint_for(checkpoint: str | os.PathLike, shards, what: str):
     """(PerActPolicy, checkpoint meta) of ``checkpoint``, after checking that its data contract
     matches the voxels artifact ``shards`` (a ``VoxelShards``): voxel size, scene bounds, language
     encoder, … (``check_contract``; one-line ArtifactError naming every mismatching field)."""
-    from peract_data.dataset import check_contract, voxels_contract  # noqa: PLC0415
-    from peract_model.checkpoint import read_checkpoint_meta, resolve_checkpoint  # noqa: PLC0415
-    from peract_model.registry import load_policy  # noqa: PLC0415
 
     ckpt = resolve_checkpoint(checkpoint)
     meta = read_checkpoint_meta(ckpt)
@@ -330,7 +333,6 @@ def view_sample(shards: str | os.PathLike, sample: int = 0, *, augmented: bool =
     docstring): the ``top_k`` most probable voxels of the translation Q-map, the predicted action
     next to the target, and the rotation / gripper / collide distributions. A checkpoint whose data
     contract does not match the shards is refused before anything is written."""
-    from peract_data.dataset import VoxelShards  # noqa: PLC0415
 
     ds = VoxelShards(shards)
     n = len(ds)
@@ -353,11 +355,8 @@ def view_sample(shards: str | os.PathLike, sample: int = 0, *, augmented: bool =
 
 
 def _log_sample(rec, viz, ds, sample: int, augmented: bool, seed: int, model=None, top_k: int = 1000) -> dict:
-    import rerun as rr  # noqa: PLC0415
+    import rerun as rr  # noqa: PLC0415 - rerun only where a recording is made
 
-    from peract_data.actions import ROTATION_BINS, ActionSpace, DiscreteAction, continuous  # noqa: PLC0415
-    from peract_data.augmentation import AugmentConfig  # noqa: PLC0415
-    from peract_data.voxels import CH_OCC, CH_RGB  # noqa: PLC0415
 
     if augmented:
         b = ds.batch([sample], augment=AugmentConfig(), rng=np.random.default_rng(seed))
@@ -415,8 +414,7 @@ def _log_sample(rec, viz, ds, sample: int, augmented: bool, seed: int, model=Non
 
 def _log_prediction(rec, viz, model, b: dict, bounds, top_k: int, target) -> dict:
     """Run the checkpoint on the (one-sample) batch ``b`` and log its outputs at the current time."""
-    import rerun as rr  # noqa: PLC0415
-    import torch  # noqa: PLC0415
+    import rerun as rr  # noqa: PLC0415 - rerun only where a recording is made
 
     agent, meta = model
     lang, mask = b["lang_tokens"], b["lang_mask"]
@@ -481,12 +479,8 @@ def view_demo_prediction(demos: str | os.PathLike, checkpoint: str | os.PathLike
     four cameras voxelized with the same code, proprioception with the keyframe step reached at
     that frame), and log the voxels, the Q-map top-k, the predicted action, and the expert's next
     keyframe pose as the target (``world/target/pose``)."""
-    from peract_data.keyframes import discover_keyframes  # noqa: PLC0415
-    from peract_data.sim.cameras import CameraImage  # noqa: PLC0415
-    import torch  # noqa: PLC0415
+    from peract_data.sim.cameras import CameraImage  # noqa: PLC0415 - imports the simulator
 
-    from peract_data.dataset import check_contract  # noqa: PLC0415
-    from peract_model.registry import load_policy  # noqa: PLC0415
 
     config = config.validated()
     reader = DemoReader(demos)
@@ -516,7 +510,7 @@ def view_demo_prediction(demos: str | os.PathLike, checkpoint: str | os.PathLike
     bounds, V = tuple(policy.contract["scene_bounds"]), int(policy.contract["voxel_size"])
 
     def log(rec):
-        import rerun as rr  # noqa: PLC0415
+        import rerun as rr  # noqa: PLC0415 - rerun only where a recording is made
 
         viz.log_world(rec, bounds)
         rec.log(viz.GOAL, rr.TextDocument(f"# {meta['goal']}\n\nepisode {episode}, frame {frame}, keyframe step {step}, "
@@ -680,7 +674,7 @@ class EpisodeRecorder:
         self.started = False
 
     def _begin(self, goal: str) -> None:
-        import rerun as rr  # noqa: PLC0415
+        import rerun as rr  # noqa: PLC0415 - rerun only where a recording is made
 
         viz, rec, p = self.r.viz, self.r.rec, self.prefix
         bounds = self.r.contract["scene_bounds"]
@@ -697,7 +691,7 @@ class EpisodeRecorder:
         self.r.rec.set_time("step", sequence=int(step))
 
     def __call__(self, *, step: int, images: dict, sparse, output: dict, goal: str) -> None:
-        import rerun as rr  # noqa: PLC0415
+        import rerun as rr  # noqa: PLC0415 - rerun only where a recording is made
 
         viz, rec, p = self.r.viz, self.r.rec, self.prefix
         if not self.started:
@@ -728,7 +722,7 @@ class EpisodeRecorder:
         """Log the outcome of the episode (``asdict(EpisodeResult)``): a TextLog for every motion
         error at its step and one for success / failure at the last step; the goal document
         gets the result."""
-        import rerun as rr  # noqa: PLC0415
+        import rerun as rr  # noqa: PLC0415 - rerun only where a recording is made
 
         viz, rec, p = self.r.viz, self.r.rec, self.prefix
         if not self.started:

@@ -1067,6 +1067,18 @@ def test_train_on_a_full_disk_is_one_line_and_leaves_nothing(vox, tmp_path, monk
     assert sorted(os.listdir(tmp_path)) == []
 
 
+def test_export_on_a_full_disk_is_one_line_and_leaves_nothing(small_demos, tmp_path, monkeypatch):
+    import stages.export as export
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(export, "write_manifest", full)     # the disk fills as the dataset is finished
+    assert_one_line_error(run("export", small_demos, "--out", tmp_path / "lr", "--no-progress"),
+                          "No space left on device", "free some space")
+    assert sorted(os.listdir(tmp_path)) == []
+
+
 def test_validation_on_a_full_disk_is_one_line_and_leaves_nothing(run4, tmp_path, monkeypatch):
     import stages.evaluate as evaluate
 

@@ -213,7 +213,7 @@ def load_recipe(name_or_path: str | os.PathLike = DEFAULT_RECIPE) -> Recipe:
     if tasks != "all" and not _has_type(tasks, tuple[str, ...]):
         raise ArtifactError(f"recipe {path}: tasks must be \"all\" or a list of task names, got {json.dumps(tasks)}")
     if tasks == "all":  # the whole registered suite: the recipe grows with it
-        from peract_data.tasks import TASKS
+        from peract_data.tasks import TASKS  # noqa: PLC0415 - imports the simulator
 
         tasks = tuple(TASKS)
     tasks = tuple(tasks)
