@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import secrets
 import shutil
@@ -48,6 +47,7 @@ from peract_model.checkpoint import (RESUME_FREE_FIELDS, RUN_CONFIG, load_optimi
                                      read_checkpoint_meta, resolve_checkpoint, save_checkpoint, step_of,
                                      training_settings, upgrade_meta)
 from peract_model.device import bf16_native, check_device, resolve_device
+from peract_model.optim import check_finite
 from peract_model.peract.config import DEFAULT_PRESET
 from peract_model.registry import METHODS, get_method
 
@@ -108,9 +108,7 @@ class TrainConfig:
         option_int(self.seed, "--seed", 0, SEED_MAX)
         option_int(self.threads, "--threads", 0)
         for name in FLOAT_FIELDS:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ArtifactError(f"--{name.replace('_', '-')} must be a finite number, got {value!r}")
+            check_finite(getattr(self, name), name)
         if self.augment_yaw_degrees > 180:
             raise ArtifactError(f"--augment-yaw-degrees must be <= 180 (a full turn either way), got {self.augment_yaw_degrees}")
         if self.augment_translation < 0 or self.augment_yaw_degrees < 0:

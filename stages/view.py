@@ -310,7 +310,6 @@ def load_checkpoint_for(checkpoint: str | os.PathLike, shards, what: str):
     """(PerActPolicy, checkpoint meta) of ``checkpoint``, after checking that its data contract
     matches the voxels artifact ``shards`` (a ``VoxelShards``): voxel size, scene bounds, language
     encoder, … (``check_contract``; one-line ArtifactError naming every mismatching field)."""
-
     ckpt = resolve_checkpoint(checkpoint)
     meta = read_checkpoint_meta(ckpt)
     check_contract(meta["data_contract"], voxels_contract(shards), what)
