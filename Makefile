@@ -10,7 +10,7 @@ LEROBOT_CHECK_OUT ?= runs/lerobot-check
 WITH_TCMALLOC := tc=$$(ls /usr/lib/*-linux-gnu/libtcmalloc_minimal.so.4 2>/dev/null | head -n1); \
 	if [ -n "$$tc" ]; then export LD_PRELOAD=$$tc; fi;
 
-.PHONY: install test pipeline reproduce bench gpu-check lerobot-check clean
+.PHONY: install test pipeline reproduce reproduce-rvt bench gpu-check lerobot-check clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -40,6 +40,11 @@ pipeline: $(STAMP)
 # The paper's experiment: every registered task, one multi-task agent, Table 1's layout (about 2 h).
 reproduce: $(STAMP)
 	$(WITH_TCMALLOC) $(VENV)/bin/peract pipeline --recipe suite --out $(SUITE_OUT)
+
+# The same experiment with RVT, PerAct's successor, on the same demos and keyframes (made here when
+# `make reproduce` has not made them): SUITE_OUT/run-rvt, SUITE_OUT/results-rvt.md.
+reproduce-rvt: $(STAMP)
+	$(WITH_TCMALLOC) $(VENV)/bin/peract pipeline --recipe suite_rvt --out $(SUITE_OUT)
 
 bench: $(STAMP)
 	$(WITH_TCMALLOC) $(PY) bench/generate.py

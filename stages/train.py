@@ -30,6 +30,7 @@ import secrets
 import shutil
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -382,17 +383,21 @@ def _train(method, shards_path, shards, contract: dict, model_cfg, overrides, ru
     def autocast():
         return torch.autocast(device.type, dtype=torch.bfloat16, enabled=bool(config.bf16))
 
+    def make_batch(step: int):
+        idx = sampler.draw(np.random.default_rng(_step_seed(config.seed, rank, step, 0)))
+        batch = method.batch(shards, idx, model_cfg, augment, np.random.default_rng(_step_seed(config.seed, rank, step, 1)))
+        if config.no_language:
+            _zero_language(batch)
+        return idx, batch
+
     row: dict = {}
     saved_step = start.step if mode.resume else None
     model.train()
+    batches = _BatchesAhead(make_batch, start.step, config.iterations)
     try:
         for step in range(start.step, config.iterations):
             t0 = time.perf_counter()
-            idx = sampler.draw(np.random.default_rng(_step_seed(config.seed, rank, step, 0)))
-            batch = method.batch(shards, idx, model_cfg, augment,
-                                 np.random.default_rng(_step_seed(config.seed, rank, step, 1)))
-            if config.no_language:
-                _zero_language(batch)
+            idx, batch = batches.take(step)
             t1 = time.perf_counter()
             torch.manual_seed(_step_seed(config.seed, rank, step, 2))
             lr = model_cfg.optimizer.learning_rate(step, config.iterations)
@@ -420,6 +425,7 @@ def _train(method, shards_path, shards, contract: dict, model_cfg, overrides, ru
             row["replica_max_diff"] = _replica_max_diff(model)
             row["last_indices"] = [int(i) for i in idx]
     finally:
+        batches.close()
         if log is not None:
             log.close()
         if ddp:
@@ -429,6 +435,25 @@ def _train(method, shards_path, shards, contract: dict, model_cfg, overrides, ru
     if log is not None and not log.plotted:
         plot_loss_curve(run / "metrics.jsonl", run / "loss.png")
     return row
+
+
+class _BatchesAhead:
+    """Each step's batch, made by ``make(step)`` one step ahead in a background thread while the
+    current step trains. A batch depends on its step's seeds alone, so this changes no number of a
+    run (nor its resume); the data time left in the metrics is the wait for it."""
+
+    def __init__(self, make, start: int, stop: int):
+        self._make, self._stop = make, stop
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="peract-batch")
+        self._next = self._pool.submit(make, start) if start < stop else None
+
+    def take(self, step: int):
+        made = self._next.result()
+        self._next = self._pool.submit(self._make, step + 1) if step + 1 < self._stop else None
+        return made
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _build(method, model_cfg, seed: int, device, checkpoint: Path | None, ddp: bool):

@@ -4,6 +4,7 @@ import hashlib
 import json
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -182,3 +183,46 @@ def test_a_batch_renders_the_augmented_cloud_with_its_target(frames):
     assert not torch.equal(plain["trans_coord"], moved["trans_coord"])
     again = m.batch(fs, np.array([0, 1]), cfg, AugmentConfig(), np.random.default_rng(0))
     assert torch.equal(again["views"], moved["views"])                       # deterministic from the rng
+
+
+def test_heldout_measures_rvt_as_its_closed_loop_acts_and_its_test_result_compacts(frames, tmp_path):
+    """tools/heldout.py's batch route gives the actions RVTPolicy takes on the same observation; a
+    test result compacts to docs/results' summary, which tools/table1.py reads back."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    from compact_results import compact
+    from heldout import FramesActor, per_task_accuracy
+    from table1 import find_test_results
+
+    from peract_data.observation import fused_point_cloud
+    from peract_model.registry import load_policy
+
+    _train(frames, tmp_path / "run")
+    ckpt = tmp_path / "run/checkpoints/step-0000004"
+    actor = FramesActor(ckpt, frames)
+    b = actor.data.batch(np.array([0, 1]))
+    acts = actor.act(b, b["lang_tokens"], b["lang_mask"])
+    policy = load_policy(ckpt)
+    for s in range(2):
+        cloud = fused_point_cloud(*([b[f"{c}_{k}"][s] for c in actor.data.cameras]
+                                    for k in ("depth", "intrinsics", "extrinsics", "rgb")))
+        policy._lang["goal"] = (b["lang_tokens"][s:s + 1], b["lang_mask"][s:s + 1])  # the sample's own features
+        res = policy.act_on_goal(cloud, b["proprio"][s:s + 1], "goal")
+        np.testing.assert_array_equal(res["trans_index"].numpy()[0], acts["index"][s])
+        np.testing.assert_array_equal(res["rot_bins"].numpy()[0], acts["rot_bins"][s])
+        np.testing.assert_allclose(res["position"][0], acts["position"][s])
+    acc = per_task_accuracy(ckpt, frames, grid=40)[TASK]
+    assert acc["keyframes"] == len(actor.data) and 0 <= acc["trans_1vox"] <= 1 and 0 <= acc["rot_within_1bin"] <= 1
+
+    r = CliRunner().invoke(cli, ["eval", "--checkpoint", str(ckpt), "--recipe", "smoke", "--split", "test",
+                                 "--episodes", "1", "--episode-length", "2", "--out", str(tmp_path / "eval"),
+                                 "--no-progress"])
+    assert r.exit_code == 0, r.output
+    summary = compact(tmp_path / "eval/results.json")
+    assert "per_episode" not in summary and summary["per_task"][TASK]["per_variation"]
+    assert summary["training"]["samples_seen"] == 4 * 2 and summary["training"]["samples_per_s"] > 0
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results/rvt-seed0.json").write_text(json.dumps(summary))
+    (tmp_path / "results/notes.json").write_text("{}")                        # not a result: left out
+    assert [r["method"] for r in find_test_results([str(tmp_path / "results")])] == ["rvt"]

@@ -399,3 +399,32 @@ def test_loss_figure_has_titles_labels_and_every_curve(shards, tmp_path):
     assert [t.get_text() for t in loss_ax.get_legend().get_texts()] == list(LOSS_CURVES.values())
     assert [t.get_text() for t in acc_ax.get_legend().get_texts()] == list(ACCURACY_CURVES.values())
     plt.close(fig)
+
+
+def test_batches_made_ahead_are_each_steps_own_and_fail_at_their_step():
+    """The loop's background batches: take(step) is make(step), made in step order one ahead, and
+    a batch that cannot be made raises when its step takes it, not while the step before trains."""
+    import threading
+
+    from stages.train import _BatchesAhead
+
+    made, threads = [], set()
+
+    def make(step):
+        threads.add(threading.get_ident())
+        made.append(step)
+        if step == 3:
+            raise ArtifactError("shard 3 is damaged")
+        return step * 10
+
+    ahead = _BatchesAhead(make, 1, 5)
+    try:
+        assert ahead.take(1) == 10 and ahead.take(2) == 20        # step 3's is being made now
+        with pytest.raises(ArtifactError, match="shard 3"):
+            ahead.take(3)
+    finally:
+        ahead.close()
+    assert made == [1, 2, 3] and threading.get_ident() not in threads
+    empty = _BatchesAhead(make, 5, 5)                             # a resumed run that is already done
+    empty.close()
+    assert made == [1, 2, 3]

@@ -5,8 +5,10 @@ closed-loop episodes a task (a script, not a timed test).
 
 For every run it evaluates each checkpoint on the keyframes (the paper's heuristic, no demo
 augmentation) of ``--demos`` new demos per task from the *val* seed range, rendered the way the
-run's training demos were (data contract ``robot_visual_meshes``) and voxelized like its training
-voxels: translation within one voxel, the median distance from the acted position to the target
+run's training demos were (data contract ``robot_visual_meshes``) and made into its method's
+samples (PerAct: voxelized like its training voxels; RVT: a frames artifact): translation within
+one voxel of a ``--grid``^3 lattice over the scene (40: the suite PerAct's voxels, so methods of
+other resolutions are measured at the same metric distance), the median distance from the acted position to the target
 and the share within 2 cm, all three rotation bins exact, the median yaw error and the share with
 every rotation bin within one of the target's (and both to the nearer of the target and its half
 turn about the hand's axis, the same grasp), gripper state; and the translation again
@@ -28,10 +30,12 @@ import torch
 from peract_data.actions import ActionSpace, half_turn_rotation_bins
 from peract_data.dataset import VoxelShards
 from peract_data.episodes import record_demo
+from peract_data.frames import FrameSamples
 from peract_data.sim.world import SimConfig, sim_config_of
-from peract_data.voxels import voxel_center
+from peract_data.voxels import point_to_voxel_index, voxel_center
 from peract_model.checkpoint import read_checkpoint_meta
-from peract_model.registry import load_policy
+from peract_model.registry import get_method, load_model, load_policy
+from stages.frames import FramesConfig, extract_frames
 from stages.generate import GenerateConfig, generate_demos
 from stages.keyframe import KeyframeStageConfig, extract_keyframes
 from stages.voxelize import VoxelizeConfig, voxelize_demos
@@ -51,18 +55,64 @@ def record_visual(task: str, seed: int, image_size: int):
     return _record(task, seed, image_size, "visual")
 
 
-def heldout_voxels(out: Path, contract: dict, demos: int, workers: int) -> Path:
+def heldout_samples(out: Path, contract: dict, demos: int, workers: int, kind: str) -> Path:
+    """The held-out samples of a checkpoint's contract, ``kind`` voxels or frames: made once, then reused."""
     meshes = sim_config_of(contract).robot_visual_meshes
-    folder = out / f"{meshes}-{contract['voxel_size']}-{contract['language_encoder']}-{demos}"
-    if not (folder / "voxels").exists():
-        generate_demos(GenerateConfig(tasks=tuple(contract["tasks"]), episodes=demos, split="val", workers=workers,
-                                      image_size=int(contract["image_size"])),
-                       folder / "demos", recorder=f"heldout:record_{meshes}", resume=True, progress=False)
-        extract_keyframes(folder / "demos", folder / "keyframes", KeyframeStageConfig(every_n=0), overwrite=True)
-        voxelize_demos(folder / "demos", folder / "keyframes", folder / "voxels",
-                       VoxelizeConfig(voxel_size=int(contract["voxel_size"]), language_encoder=contract["language_encoder"],
-                                      episode_length=int(contract["episode_length"]), workers=workers), overwrite=True)
-    return folder / "voxels"
+    folder = out / f"{meshes}-{contract.get('voxel_size', 'frames')}-{contract['language_encoder']}-{demos}"
+    if kind == "frames":
+        folder = out / f"{meshes}-{contract['image_size']}-{contract['language_encoder']}-{demos}"
+    if not (folder / kind).exists():
+        if not (folder / "keyframes").exists():
+            generate_demos(GenerateConfig(tasks=tuple(contract["tasks"]), episodes=demos, split="val", workers=workers,
+                                          image_size=int(contract["image_size"])),
+                           folder / "demos", recorder=f"heldout:record_{meshes}", resume=True, progress=False)
+            extract_keyframes(folder / "demos", folder / "keyframes", KeyframeStageConfig(every_n=0), overwrite=True)
+        if kind == "voxels":
+            voxelize_demos(folder / "demos", folder / "keyframes", folder / "voxels",
+                           VoxelizeConfig(voxel_size=int(contract["voxel_size"]),
+                                          language_encoder=contract["language_encoder"],
+                                          episode_length=int(contract["episode_length"]), workers=workers),
+                           overwrite=True)
+        else:
+            extract_frames(folder / "demos", folder / "keyframes", folder / "frames",
+                           FramesConfig(cameras=tuple(contract["cameras"]), language_encoder=contract["language_encoder"],
+                                        episode_length=int(contract["episode_length"])), overwrite=True)
+    return folder / kind
+
+
+class VoxelActor:
+    """PerAct's acts on a batch of held-out voxel samples."""
+
+    def __init__(self, checkpoint: Path, data: Path):
+        self.agent = load_policy(checkpoint, method="peract")
+        self.data = VoxelShards(data)
+        self.grid, self.bins = int(self.data.attrs["voxel_size"]), int(self.agent.cfg.rotation_bins)
+
+    def act(self, b: dict, tokens, mask) -> dict:
+        res = self.agent.act(b["voxels"], b["proprio"], tokens, mask)
+        return {"position": voxel_center(res["trans_coord"].double().numpy(), self.data.bounds, self.grid),
+                "index": res["trans_index"].numpy(), "rot_bins": res["rot_bins"].numpy(), "grip": res["grip"].numpy()}
+
+
+class FramesActor:
+    """RVT's acts on a batch of held-out frames samples: its training batch (no augmentation),
+    the lattice readout and the heads at it."""
+
+    def __init__(self, checkpoint: Path, data: Path):
+        self.model, meta = load_model(checkpoint)
+        self.method = get_method(meta["train_config"]["method"])
+        if self.method.name != "rvt":
+            raise SystemExit(f"{checkpoint}: held-out keyframes measure PerAct and RVT, not {self.method.name}")
+        self.data = FrameSamples(data)
+        self.grid, self.bins = int(self.model.cfg.image_size), int(self.model.cfg.rotation_bins)
+
+    def act(self, b: dict, tokens, mask) -> dict:
+        batch = self.method.batch(self.data, b["index"].numpy(), self.model.cfg, None, np.random.default_rng(0))
+        with torch.no_grad():
+            out = self.model(batch["views"], batch["proprio"], tokens, mask)
+        index = out["trans_index"].numpy()
+        return {"position": voxel_center(index, self.data.bounds, self.grid), "index": index,
+                "rot_bins": out["rot"].argmax(-1).numpy(), "grip": out["grip"].argmax(-1).numpy()}
 
 
 def _other_goal(lang_index: np.ndarray, task_goals: np.ndarray) -> np.ndarray:
@@ -76,10 +126,10 @@ def _circular_bin_distance(a: np.ndarray, b: np.ndarray, bins: int) -> np.ndarra
     return np.minimum(d, bins - d)
 
 
-def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[str, dict]:
-    agent = load_policy(checkpoint, method="peract")
-    ds = VoxelShards(voxels)
-    n = int(ds.attrs["voxel_size"])
+def per_task_accuracy(checkpoint: Path, samples: Path, grid: int = 40, batch: int = 8) -> dict[str, dict]:
+    actor = (VoxelActor if samples.name == "voxels" else FramesActor)(checkpoint, samples)
+    ds, bins = actor.data, actor.bins
+    same_grid = actor.grid == grid                     # the model's own indices (PerAct at 40^3: as before)
     out = {}
     for t, task in enumerate(ds.attrs["tasks"]):
         idx = np.flatnonzero(ds.columns["task"] == t)
@@ -88,26 +138,28 @@ def per_task_accuracy(checkpoint: Path, voxels: Path, batch: int = 8) -> dict[st
         errors = []                                    # metres from the acted position to the target
         rot_errors = []                                # bins per Euler axis, circular
         half_turn_errors = []                          # the same to the nearer of the label and its half turn
-        bins = int(agent.cfg.rotation_bins)
         for start in range(0, len(idx), batch):
             b = ds.batch(idx[start:start + batch])
+            target = b["target_pose"][:, :3].numpy()
+            target_index = (b["translation"].numpy() if same_grid and "translation" in b
+                            else point_to_voxel_index(target, ds.bounds, grid))
             other = torch.from_numpy(_other_goal(b["lang_index"].numpy(), task_goals))
             none_tokens, none_mask = torch.zeros_like(b["lang_tokens"]), torch.zeros_like(b["lang_mask"])
             none_mask[:, 0] = True                            # as training and evaluation with --no-language
             for key, tokens, mask in (("", b["lang_tokens"], b["lang_mask"]), ("_no_goal", none_tokens, none_mask),
                                       ("_other_goal", ds.lang_tokens[other], ds.lang_mask[other])):
-                res = agent.act(b["voxels"], b["proprio"], tokens, mask)
-                hits["trans_1vox" + key] += int(((res["trans_index"] - b["translation"]).abs().amax(1) <= 1).sum())
+                res = actor.act(b, tokens, mask)
+                index = res["index"] if same_grid else point_to_voxel_index(res["position"], ds.bounds, grid)
+                hits["trans_1vox" + key] += int((np.abs(index - target_index).max(1) <= 1).sum())
                 if not key:
-                    acted = voxel_center(res["trans_coord"].double().numpy(), ds.bounds, n)
-                    errors += np.linalg.norm(acted - b["target_pose"][:, :3].numpy(), axis=1).tolist()
-                    hits["rot_exact"] += int((res["rot_bins"] == b["rotation"]).all(1).sum())
-                    acted, label = res["rot_bins"].numpy(), b["rotation"].numpy()
+                    errors += np.linalg.norm(res["position"] - target, axis=1).tolist()
+                    acted, label = res["rot_bins"], b["rotation"].numpy()
+                    hits["rot_exact"] += int((acted == label).all(1).sum())
                     rot_errors.append(_circular_bin_distance(acted, label, bins))
                     d = _circular_bin_distance(acted, half_turn_rotation_bins(label, ActionSpace(rotation_bins=bins)), bins)
                     nearer = d.max(1) < rot_errors[-1].max(1)
                     half_turn_errors.append(np.where(nearer[:, None], d, rot_errors[-1]))
-                    hits["grip"] += int((res["grip"] == b["gripper_open"]).sum())
+                    hits["grip"] += int((res["grip"] == b["gripper_open"].numpy()).sum())
         out[task] = {k: v / len(idx) for k, v in hits.items()} | {
             "keyframes": int(len(idx)), "goals": int(len(task_goals)),
             "position_error_cm_median": float(np.median(errors) * 100),
@@ -125,6 +177,7 @@ def main() -> None:
     ap.add_argument("--demos", type=int, default=8, help="held-out demos per task")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="runs/heldout")
+    ap.add_argument("--grid", type=int, default=40, help="lattice of the translation-within-one-voxel measure")
     args = ap.parse_args()
     torch.set_num_threads(2)
     print(f"{'run':24s} {'step':>5}  task: translation within 1 voxel / rotation exact / gripper (keyframes); "
@@ -133,9 +186,10 @@ def main() -> None:
           f"keyframes with every Euler bin within one of the target's")
     for run in map(Path, args.runs):
         for ckpt in sorted((run / "checkpoints").glob("step-*")):
-            contract = read_checkpoint_meta(ckpt)["data_contract"]
-            voxels = heldout_voxels(Path(args.out), contract, args.demos, args.workers)
-            acc = per_task_accuracy(ckpt, voxels)
+            meta = read_checkpoint_meta(ckpt)
+            kind = get_method(meta["train_config"]["method"]).data_kind
+            samples = heldout_samples(Path(args.out), meta["data_contract"], args.demos, args.workers, kind)
+            acc = per_task_accuracy(ckpt, samples, args.grid)
             cells = "  ".join(f"{t[:12]} {a['trans_1vox']:.2f}/{a['rot_exact']:.2f}/{a['grip']:.2f} ({a['keyframes']}); "
                               f"{a['trans_1vox_no_goal']:.2f}/{a['trans_1vox_other_goal']:.2f}; "
                               f"{a['position_error_cm_median']:.1f} cm, {a['within_2cm']:.2f} <= 2 cm; "

@@ -6,6 +6,10 @@ and ``eval/test-nolang``). Several training seeds of one configuration get a row
     python tools/table1.py runs/pipeline
     python tools/table1.py runs/pipeline/run/eval/test/results.json runs/c2farm/eval/test/results.json
     python tools/table1.py runs/suite runs/suite-seed1          # two training seeds of the suite
+    python tools/table1.py docs/results                         # the reported rows' compact summaries
+
+A folder's ``*.json`` files that hold test results (the compact summaries of
+``tools/compact_results.py``) count too.
 """
 from __future__ import annotations
 
@@ -21,9 +25,11 @@ def find_test_results(paths: list[str]) -> list[dict]:
     """The test-split results.json files at or under ``paths``."""
     found = []
     for p in map(Path, paths):
-        files = [p] if p.is_file() else sorted(p.glob("**/eval/test*/results.json"))
+        files = [p] if p.is_file() else sorted(p.glob("**/eval/test*/results.json")) + sorted(p.glob("*.json"))
         for f in files:
             r = json.loads(f.read_text())
+            if not {"per_task", "config"} <= set(r):
+                continue
             if "config_id" not in r.get("run", {}):   # written before results named their training configuration
                 r["run"] = run_identity(read_checkpoint_meta(f.parent / r["checkpoint"]))   # read off the checkpoint
             found.append(r)

@@ -114,12 +114,13 @@ def lattice_readout(heatmaps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
     each cell scored by the sum of the views' softmax probabilities at its projections."""
     b, v, n, _ = heatmaps.shape
     prob = heatmaps.float().flatten(2).softmax(-1).view(b, v, n, n)
-    scores = heatmaps.new_zeros((b, n, n, n), dtype=torch.float32)
+    scores = None                                   # the planes broadcast: two n^3 sums, not three
     for i, (_, (ra, ca), _) in enumerate(VIEWS):
         shape = [b, 1, 1, 1]
         shape[1 + ra], shape[1 + ca] = n, n
-        scores = scores + prob[:, i].reshape(shape)
-    return unflatten_voxel_index(scores.view(b, -1).argmax(1), n), scores
+        plane = prob[:, i].reshape(shape)
+        scores = plane if scores is None else scores + plane
+    return unflatten_voxel_index(scores.reshape(b, -1).argmax(1), n), scores
 
 
 # ----------------------------------------------------------------------------------------------
