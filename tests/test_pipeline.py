@@ -11,6 +11,7 @@ from safetensors.torch import load_file
 
 from peract_cli.main import cli
 from peract_model.peract.config import PRESETS as MODEL_PRESETS
+from peract_model.registry import get_method
 from stages.recipes import load_recipe, recipe_names
 
 STAGES = Path(__file__).resolve().parents[1] / "stages"
@@ -36,11 +37,13 @@ def test_every_shipped_recipe_loads_and_names_known_parts():
     assert {"default", "paper", "smoke"} <= set(names)
     for name in names:
         r = load_recipe(name)
-        assert r.train.model in MODEL_PRESETS, name
-        r.train.validated()      # a bad lr, schedule or augmentation range raises
+        method = get_method(r.train.validated().method)   # a bad lr, schedule or augmentation range raises
+        assert r.train.model in method.presets, name
         r.voxelize.validated()
-        model = MODEL_PRESETS[r.train.model]
-        assert (r.voxelize.voxel_size, r.voxelize.patch_size) == (model.voxel_size, model.patch_size), name
+        r.frames.validated()
+        if method.name == "peract":
+            model = MODEL_PRESETS[r.train.model]
+            assert (r.voxelize.voxel_size, r.voxelize.patch_size) == (model.voxel_size, model.patch_size), name
         assert len(r.description.split(". ")) <= 2, f"{name}: the description is at most two sentences"
     paper = load_recipe("paper").train
     preset = MODEL_PRESETS[paper.model]
@@ -194,3 +197,20 @@ def test_suite_recipe_at_smoke_size_runs_the_same_code_path(tmp_path):
     for stage, seconds in report["timings"].items():                       # ...and reports the time the work took
         assert again["timings"][stage] >= seconds
     assert report["timings"]["train"] > 0
+
+    # make reproduce-rvt: the suite_rvt recipe into the same folder trains RVT on the suite's demos
+    rvt = load_recipe("suite_rvt")
+    assert (rvt.train.method, rvt.test_episodes, rvt.eval.variations) == ("rvt", 25, "balanced")
+    assert (rvt.tasks, rvt.generate, rvt.keyframe) == (suite.tasks, suite.generate, suite.keyframe)
+    demos_id = json.loads((tmp_path / "suite/demos_train/manifest.json").read_text())["content_id"]
+    peract_report = (tmp_path / "suite/results.md").read_text()
+    small_rvt = dataclasses.replace(
+        small, train=dataclasses.replace(rvt.train, model="smoke", iterations=2, checkpoint_every=2, batch_size=2,
+                                         bf16=False),
+        frames=dataclasses.replace(rvt.frames, language_encoder="hash"))
+    report_rvt = run_pipeline(small_rvt, tmp_path / "suite", progress=False)
+    assert json.loads((tmp_path / "suite/demos_train/manifest.json").read_text())["content_id"] == demos_id
+    assert report_rvt["timings"]["generate"] == again["timings"]["generate"]   # the demos were not made again
+    assert report_rvt["test"]["method"] == "rvt" and (tmp_path / "suite/run-rvt/best").exists()
+    assert "| RVT |" in (tmp_path / "suite/results-rvt.md").read_text()
+    assert (tmp_path / "suite/results.md").read_text() == peract_report       # PerAct's report left as it was
