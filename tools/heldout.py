@@ -8,8 +8,8 @@ augmentation) of ``--demos`` new demos per task from the *val* seed range, rende
 run's training demos were (data contract ``robot_visual_meshes``) and made into its method's
 samples (PerAct: voxelized like its training voxels; RVT: a frames artifact): translation within
 one voxel of a ``--grid``^3 lattice over the scene (40: the suite PerAct's voxels, so methods of
-other resolutions are measured at the same metric distance), the median distance from the acted position to the target
-and the share within 2 cm, all three rotation bins exact, the median yaw error and the share with
+other resolutions are measured at the same metric distance), the median distance from the
+acted position to the target and the share within 2 cm, all three rotation bins exact, the median yaw error and the share with
 every rotation bin within one of the target's (and both to the nearer of the target and its half
 turn about the hand's axis, the same grasp), gripper state; and the translation again
 with the goal's features zeroed (as ``--no-language``) and with the goal of another variation of
@@ -58,9 +58,8 @@ def record_visual(task: str, seed: int, image_size: int):
 def heldout_samples(out: Path, contract: dict, demos: int, workers: int, kind: str) -> Path:
     """The held-out samples of a checkpoint's contract, ``kind`` voxels or frames: made once, then reused."""
     meshes = sim_config_of(contract).robot_visual_meshes
-    folder = out / f"{meshes}-{contract.get('voxel_size', 'frames')}-{contract['language_encoder']}-{demos}"
-    if kind == "frames":
-        folder = out / f"{meshes}-{contract['image_size']}-{contract['language_encoder']}-{demos}"
+    grid = contract["voxel_size"] if kind == "voxels" else f"frames{contract['image_size']}"
+    folder = out / f"{meshes}-{grid}-{contract['language_encoder']}-{demos}"
     if not (folder / kind).exists():
         if not (folder / "keyframes").exists():
             generate_demos(GenerateConfig(tasks=tuple(contract["tasks"]), episodes=demos, split="val", workers=workers,
