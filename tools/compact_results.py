@@ -1,4 +1,4 @@
-"""A reported row's test result as a compact summary for ``docs/results/`` (a few kB, committed):
+"""A reported row's test result as a compact summary for ``docs/results/`` (~14 kB for the suite, committed):
 ``results.json`` without its episodes (their per-step actions), keeping ``method``, ``step``,
 ``run`` (``config_id``, ``seed``, ...), ``config``, ``per_task`` (with the per-variation rates) and
 ``aggregated``, plus ``training``: the samples seen and the training samples per second, read off
