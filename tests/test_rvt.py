@@ -202,7 +202,7 @@ def test_heldout_measures_rvt_as_its_closed_loop_acts_and_its_test_result_compac
     ckpt = tmp_path / "run/checkpoints/step-0000004"
     actor = FramesActor(ckpt, frames)
     b = actor.data.batch(np.array([0, 1]))
-    acts = actor.act(b, b["lang_tokens"], b["lang_mask"])
+    acts = actor.act(actor.observe(b), b["lang_tokens"], b["lang_mask"])
     policy = load_policy(ckpt)
     for s in range(2):
         cloud = fused_point_cloud(*([b[f"{c}_{k}"][s] for c in actor.data.cameras]

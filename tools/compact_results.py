@@ -14,6 +14,8 @@ import json
 import sys
 from pathlib import Path
 
+from peract_data.storage import write_atomic
+
 KEPT = ("method", "step", "run", "config", "per_task", "aggregated", "wall_s")
 """The fields of results.json a compact summary keeps (``per_episode`` and the checkpoint path go)."""
 
@@ -35,7 +37,8 @@ def training_figures(results_file: Path, results: dict) -> dict:
         rows = [r for r in rows if r.get("step", 0) <= int(meta["step"]) and "step_time" in r]
         seconds = sum(r["step_time"] + r.get("data_time", 0.0) for r in rows)
         if rows and seconds > 0:
-            out |= {"train_s": round(seconds, 1), "samples_per_s": round(len(rows) * samples / int(meta["step"]) / seconds, 2)}
+            per_step = samples / int(meta["step"])
+            out |= {"train_s": round(seconds, 1), "samples_per_s": round(len(rows) * per_step / seconds, 2)}
     return out
 
 
@@ -77,9 +80,7 @@ def main(argv=None) -> None:
     if out.exists():
         raise SystemExit(f"{out} exists; remove it first or choose another --out")
     text = to_text(compact(Path(args.results)))
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(out)
+    write_atomic(out, text)
     print(f"wrote {out} ({len(text) / 1024:.1f} kB)", file=sys.stderr)
 
 

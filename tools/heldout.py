@@ -9,12 +9,12 @@ run's training demos were (data contract ``robot_visual_meshes``) and made into 
 samples (PerAct: voxelized like its training voxels; RVT: a frames artifact): translation within
 one voxel of a ``--grid``^3 lattice over the scene (40: the suite PerAct's voxels, so methods of
 other resolutions are measured at the same metric distance), the median distance from the
-acted position to the target and the share within 2 cm, all three rotation bins exact, the median yaw error and the share with
-every rotation bin within one of the target's (and both to the nearer of the target and its half
-turn about the hand's axis, the same grasp), gripper state; and the translation again
-with the goal's features zeroed (as ``--no-language``) and with the goal of another variation of
-the same task, to see whether the model reads the goal at all and whether it reads more of it than
-the task. The held-out artifacts are made once per rendering under ``--out`` and reused.
+acted position to the target and the share within 2 cm, all three rotation bins exact, the median
+yaw error and the share with every rotation bin within one of the target's (and both to the nearer
+of the target and its half turn about the hand's axis, the same grasp), gripper state; and the
+translation again with the goal's features zeroed (as ``--no-language``) and with the goal of
+another variation of the same task, to see whether the model reads the goal at all and whether it
+reads more of it than the task. The held-out artifacts are made once per rendering under ``--out`` and reused.
 """
 from __future__ import annotations
 
@@ -80,12 +80,15 @@ def heldout_samples(out: Path, contract: dict, demos: int, workers: int, kind: s
 
 
 class VoxelActor:
-    """PerAct's acts on a batch of held-out voxel samples."""
+    """PerAct's acts on a batch of held-out voxel samples: ``act(observe(batch), tokens, mask)``."""
 
     def __init__(self, checkpoint: Path, data: Path):
         self.agent = load_policy(checkpoint, method="peract")
         self.data = VoxelShards(data)
         self.grid, self.bins = int(self.data.attrs["voxel_size"]), int(self.agent.cfg.rotation_bins)
+
+    def observe(self, b: dict) -> dict:
+        return b
 
     def act(self, b: dict, tokens, mask) -> dict:
         res = self.agent.act(b["voxels"], b["proprio"], tokens, mask)
@@ -105,8 +108,11 @@ class FramesActor:
         self.data = FrameSamples(data)
         self.grid, self.bins = int(self.model.cfg.image_size), int(self.model.cfg.rotation_bins)
 
-    def act(self, b: dict, tokens, mask) -> dict:
-        batch = self.method.batch(self.data, b["index"].numpy(), self.model.cfg, None, np.random.default_rng(0))
+    def observe(self, b: dict) -> dict:
+        """The batch's rendered views (once for all the goals it is acted on with)."""
+        return self.method.batch(self.data, b["index"].numpy(), self.model.cfg, None, np.random.default_rng(0))
+
+    def act(self, batch: dict, tokens, mask) -> dict:
         with torch.no_grad():
             out = self.model(batch["views"], batch["proprio"], tokens, mask)
         index = out["trans_index"].numpy()
@@ -145,9 +151,10 @@ def per_task_accuracy(checkpoint: Path, samples: Path, grid: int = 40, batch: in
             other = torch.from_numpy(_other_goal(b["lang_index"].numpy(), task_goals))
             none_tokens, none_mask = torch.zeros_like(b["lang_tokens"]), torch.zeros_like(b["lang_mask"])
             none_mask[:, 0] = True                            # as training and evaluation with --no-language
+            observed = actor.observe(b)
             for key, tokens, mask in (("", b["lang_tokens"], b["lang_mask"]), ("_no_goal", none_tokens, none_mask),
                                       ("_other_goal", ds.lang_tokens[other], ds.lang_mask[other])):
-                res = actor.act(b, tokens, mask)
+                res = actor.act(observed, tokens, mask)
                 index = res["index"] if same_grid else point_to_voxel_index(res["position"], ds.bounds, grid)
                 hits["trans_1vox" + key] += int((np.abs(index - target_index).max(1) <= 1).sum())
                 if not key:
