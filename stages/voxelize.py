@@ -5,8 +5,8 @@
 For every sample of a keyframes artifact (``stages.keyframe``) this stage
 
 * reads the input frame's cameras (every camera of the demos store: rgb, depth, K, T), back-projects
-  them into one world-frame point cloud and voxelizes it over ``SCENE_BOUNDS``
-  (``peract_data.scene``) straight into sparse voxels (``peract_data.voxels.sparse_from_points``:
+  them into one world-frame point cloud and voxelizes it over ``VoxelizeConfig.scene_bounds``
+  (``peract_data.scene.SCENE_BOUNDS`` by default) straight into sparse voxels (``peract_data.voxels.sparse_from_points``:
   flat index + quantised point-mean offset + RGB, 10 bytes per occupied voxel);
 * computes the proprioception of the input frame;
 * takes the target action from the **target** keyframe of the same episode: its ``gripper_pose``
@@ -70,7 +70,7 @@ DEFAULT_MODEL = MODEL_PRESETS[DEFAULT_PRESET]
 @dataclass(frozen=True)
 class VoxelizeConfig:
     voxel_size: int = DEFAULT_MODEL.voxel_size
-    """V: voxels per axis over SCENE_BOUNDS (100 -> 1 cm, the paper's grid); a recipe's is its model
+    """V: voxels per axis over ``scene_bounds`` (100 -> 1 cm, the paper's grid); a recipe's is its model
     preset's, the default the default preset's. Must be a multiple of ``patch_size``."""
     augment_copies: int = 0
     """K: SE(3)-augmented copies stored per sample besides the original (0 = none; on-the-fly
@@ -90,6 +90,8 @@ class VoxelizeConfig:
     """The model's patch size; only checked (``voxel_size % patch_size == 0``)."""
     episode_length: int = EPISODE_LENGTH
     """Action budget used to normalise the proprio time: ``(1 - t / (episode_length - 1)) * 2 - 1``."""
+    scene_bounds: tuple[float, ...] = SCENE_BOUNDS
+    """The box the grid covers, world frame: x, y, z min then max, metres (``peract_data.scene.SCENE_BOUNDS``)."""
 
     def validated(self) -> "VoxelizeConfig":
         """A normalised copy; ArtifactError (one line, naming the fix) for a bad value."""
@@ -119,7 +121,7 @@ class VoxelizeConfig:
                 raise ArtifactError(f"invalid augmentation settings: {e}") from None
         return VoxelizeConfig(voxel_size=v, augment_copies=k, shard_size=s, workers=w,
                               language_encoder=self.language_encoder.strip(), augment=aug, seed=seed,
-                              patch_size=p, episode_length=el)
+                              patch_size=p, episode_length=el, scene_bounds=_scene_bounds(self.scene_bounds))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -131,6 +133,20 @@ class VoxelizeConfig:
         if isinstance(kw.get("augment"), Mapping):
             kw["augment"] = AugmentConfig(**kw["augment"])
         return cls(**kw)
+
+
+def _scene_bounds(value) -> tuple[float, ...]:
+    """Six floats, each min below its max; ArtifactError naming the fix otherwise."""
+    fix = "give --scene-bounds as six numbers XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX in metres"
+    try:
+        b = tuple(float(x) for x in value)
+    except (TypeError, ValueError):
+        raise ArtifactError(f"--scene-bounds {value!r} is not a list of numbers; {fix}") from None
+    if len(b) != 6 or not all(np.isfinite(b)):
+        raise ArtifactError(f"--scene-bounds needs 6 finite numbers, got {','.join(map(str, b))}; {fix}")
+    if not all(lo < hi for lo, hi in zip(b[:3], b[3:])):
+        raise ArtifactError(f"--scene-bounds {','.join(map(str, b))}: each minimum must be below its maximum; {fix}")
+    return b
 
 
 # ---------------------------------------------------------------------------------------------
@@ -261,7 +277,7 @@ def _jobs(demos_path: str, demos_id: str, kf, reader, config: VoxelizeConfig) ->
     order = np.argsort(ep, kind="stable")  # keyframe artifacts list samples by episode already
     jobs = []
     cfg = config.to_dict()
-    bounds = list(SCENE_BOUNDS)
+    bounds = list(config.scene_bounds)
     for e in np.unique(ep):
         rows = order[ep[order] == e]
         jobs.append({
@@ -342,7 +358,7 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     V = config.voxel_size
     resolved = config.to_dict()
     robot_meshes = robot_visual_meshes_of(demos_manifest)
-    resolved.update({"scene_bounds": list(SCENE_BOUNDS), "cameras": list(reader.cameras),
+    resolved.update({"scene_bounds": list(config.scene_bounds), "cameras": list(reader.cameras),
                      "robot_visual_meshes": robot_meshes,
                      "rotation_bins": ROTATION_BINS, "rotation_convention": ROTATION_CONVENTION,
                      "language_dim": int(encoder.dim),
@@ -375,7 +391,7 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
         counts = np.diff(np.concatenate([[0], columns["voxel_ends"]]))
         g.update_attributes({
             "format": FORMAT, "schema_version": SCHEMA_VERSION, "voxel_size": V,
-            "scene_bounds": list(SCENE_BOUNDS), "tasks": list(reader.tasks), "cameras": list(reader.cameras),
+            "scene_bounds": list(config.scene_bounds), "tasks": list(reader.tasks), "cameras": list(reader.cameras),
             "image_size": int(reader.image_size), "robot_visual_meshes": robot_meshes, "goals": list(goals),
             "language_encoder": encoder.name, "language_dim": int(encoder.dim),
             "max_tokens": int(encoder.max_tokens), "rotation_bins": ROTATION_BINS,

@@ -271,3 +271,36 @@ def test_default_grid_is_the_default_models():
 
     model = MODEL_PRESETS[TrainConfig().model]
     assert (VoxelizeConfig().voxel_size, VoxelizeConfig().patch_size) == (model.voxel_size, model.patch_size)
+
+
+def test_scene_bounds_are_the_grids_box(inputs, voxels, tmp_path):
+    """--scene-bounds moves the grid: the voxels are those of the frame over the new box, the box
+    travels in the data contract (training and evaluation read it there), the content id changes;
+    a bad box is refused in one line and nothing is written."""
+    from peract_data.dataset import VoxelShards, voxels_contract
+    from peract_data.voxels import CH_OCC, voxelize_cameras
+
+    demos, kf = inputs
+    shifted = SCENE_BOUNDS[:2] + (SCENE_BOUNDS[2] + 0.025,) + SCENE_BOUNDS[3:5] + (SCENE_BOUNDS[5] + 0.025,)
+    out = tmp_path / "shifted"
+    m = voxelize_demos(demos, kf, out, VoxelizeConfig(voxel_size=V, language_encoder="hash", scene_bounds=shifted))
+    assert m["content_id"] != voxels[1]["content_id"]
+    ds = VoxelShards(out)
+    assert tuple(voxels_contract(ds)["scene_bounds"]) == pytest.approx(shifted)
+    r = DemoReader(demos)
+    e, f = int(ds.columns["episode"][0]), int(ds.columns["frame"][0])
+    names = [f"{cam}_{n}" for cam in r.cameras for n in ("rgb", "depth", "intrinsics", "extrinsics")]
+    fr = r.read_frames([r.episode_starts[e] + f], names)
+    stack = lambda n: np.stack([fr[f"{cam}_{n}"][0] for cam in r.cameras])[None]  # noqa: E731
+    occupancy = lambda b: voxelize_cameras(stack("rgb"), stack("depth"), stack("intrinsics"),  # noqa: E731
+                                           stack("extrinsics"), b, V)[0].numpy()[CH_OCC]
+    np.testing.assert_array_equal(ds[0]["voxels"].numpy()[CH_OCC], occupancy(shifted))
+    assert not np.array_equal(occupancy(shifted), occupancy(SCENE_BOUNDS))
+
+    run = lambda *a: CliRunner().invoke(cli, [str(x) for x in a], catch_exceptions=False)  # noqa: E731
+    bad = tmp_path / "bad"
+    _one_line_error(run("voxelize", demos, kf, "--out", bad, "--voxel-size", V, "--language-encoder", "hash",
+                        "--scene-bounds", "0,0,0,1,1"), "needs 6 finite numbers")
+    _one_line_error(run("voxelize", demos, kf, "--out", bad, "--voxel-size", V, "--language-encoder", "hash",
+                        "--scene-bounds", "0,0,0.5,1,1,0.2"), "minimum must be below")
+    assert siblings(bad) == []

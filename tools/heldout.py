@@ -31,6 +31,7 @@ from peract_data.actions import ActionSpace, half_turn_rotation_bins
 from peract_data.dataset import VoxelShards
 from peract_data.episodes import record_demo
 from peract_data.frames import FrameSamples
+from peract_data.scene import SCENE_BOUNDS
 from peract_data.sim.world import SimConfig, sim_config_of
 from peract_data.voxels import point_to_voxel_index, voxel_center
 from peract_model.checkpoint import read_checkpoint_meta
@@ -60,23 +61,26 @@ def heldout_samples(out: Path, contract: dict, demos: int, workers: int, kind: s
     meshes = sim_config_of(contract).robot_visual_meshes
     grid = contract["voxel_size"] if kind == "voxels" else f"frames{contract['image_size']}"
     folder = out / f"{meshes}-{grid}-{contract['language_encoder']}-{demos}"
-    if not (folder / kind).exists():
+    bounds = tuple(float(b) for b in contract.get("scene_bounds", SCENE_BOUNDS))
+    name = kind if kind == "frames" or bounds == SCENE_BOUNDS else f"voxels-bounds{'_'.join(f'{b:g}' for b in bounds)}"
+    if not (folder / name).exists():
         if not (folder / "keyframes").exists():
             generate_demos(GenerateConfig(tasks=tuple(contract["tasks"]), episodes=demos, split="val", workers=workers,
                                           image_size=int(contract["image_size"])),
                            folder / "demos", recorder=f"heldout:record_{meshes}", resume=True, progress=False)
             extract_keyframes(folder / "demos", folder / "keyframes", KeyframeStageConfig(every_n=0), overwrite=True)
         if kind == "voxels":
-            voxelize_demos(folder / "demos", folder / "keyframes", folder / "voxels",
+            voxelize_demos(folder / "demos", folder / "keyframes", folder / name,
                            VoxelizeConfig(voxel_size=int(contract["voxel_size"]),
                                           language_encoder=contract["language_encoder"],
-                                          episode_length=int(contract["episode_length"]), workers=workers),
+                                          episode_length=int(contract["episode_length"]), workers=workers,
+                                          scene_bounds=bounds),
                            overwrite=True)
         else:
             extract_frames(folder / "demos", folder / "keyframes", folder / "frames",
                            FramesConfig(cameras=tuple(contract["cameras"]), language_encoder=contract["language_encoder"],
                                         episode_length=int(contract["episode_length"])), overwrite=True)
-    return folder / kind
+    return folder / name
 
 
 class VoxelActor:

@@ -109,7 +109,7 @@ def _section(cls, values: dict, where: str, **defaults):
     kw = {**defaults, **values}
     if isinstance(kw.get("task_module"), str):   # one file: "task_module": "my_tasks.py"
         kw["task_module"] = (kw["task_module"],)
-    for name in ("tasks", "shard", "cameras", "task_module"):
+    for name in ("tasks", "shard", "cameras", "task_module", "scene_bounds"):
         if isinstance(kw.get(name), list):
             kw[name] = tuple(kw[name])
     for f in dataclasses.fields(cls):   # a nested group saved as an object (a pipeline's recipe.json)
