@@ -63,7 +63,7 @@ def variation_table(results: dict) -> str:
 
 def run_identity(meta: dict) -> dict:
     """Which training run a results file evaluated (from its checkpoint's metadata): ``run_id``,
-    ``seed``, ``iterations`` and ``config_id``, a hash of the training settings but the seed and
+    ``seed``, ``iterations``, ``model`` (the method's preset) and ``config_id``, a hash of the training settings but the seed and
     those that only say where it ran (``peract_model.checkpoint.training_settings``), so that tables tell
     training seeds of one configuration from other configurations."""
     from peract_model.checkpoint import training_settings  # noqa: PLC0415 - imports torch: only when asked
@@ -72,7 +72,7 @@ def run_identity(meta: dict) -> dict:
     settings = {k: v for k, v in training_settings(train, meta.get("model_config", {})).items() if k != "seed"}
     config_id = canonical_sha256(settings)[:12] if train else None
     return {"run_id": meta.get("run_id"), "seed": train.get("seed"), "iterations": train.get("iterations"),
-            "config_id": config_id}
+            "model": train.get("model"), "config_id": config_id}
 
 
 def mean_of_results(results: Sequence[dict]) -> dict:
@@ -88,13 +88,17 @@ def paper_table(results: Sequence[dict], paper: bool = False) -> str:
     """One Table 1 of several ``results.json`` (same tasks), rows in the paper's order: Image-BC (CNN),
     Image-BC (ViT), C2F-ARM-BC, PerAct w/o Lang, PerAct; each named by its method. Several training
     seeds of one configuration (``run.config_id``) get a row a seed and one for their mean; several
-    configurations of one method are told apart by their steps (or config id). ``paper`` adds the
+    configurations of one method are told apart by their model presets, else their steps, else their
+    config ids. ``paper`` adds the
     paper's 10-demo row and PerAct's distance to it (to the last PerAct configuration's seed mean; the
     last row's when there is no PerAct)."""
     from peract_model.registry import PAPER_ORDER, method_title  # noqa: PLC0415 - imports torch: only when asked
 
     def run(r):
         return r.get("run") or {}
+
+    def model_of(r):
+        return run(r).get("model") or "?"
 
     def rank(r):
         m = r.get("method", "peract")
@@ -113,8 +117,12 @@ def paper_table(results: Sequence[dict], paper: bool = False) -> str:
         title = method_title(group[0].get("method", "peract"), not key[1])
         siblings = configs_of[key[:2]]
         if len(siblings) > 1:
+            models = {model_of(groups[k][0]) for k in siblings}
             steps = {k[2] for k in siblings}
-            title += f", {key[2]} steps" if len(steps) == len(siblings) else f", config {key[3]}"
+            if len(models) == len(siblings):
+                title += f" `{model_of(group[0])}`"
+            else:
+                title += f", {key[2]} steps" if len(steps) == len(siblings) else f", config {key[3]}"
         if len(group) > 1:
             named += [(f"{title}, seed {run(r).get('seed')}", r) for r in group]
             named.append((f"{title}, mean of {len(group)} seeds", mean_of_results(group)))

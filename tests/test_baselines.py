@@ -183,6 +183,15 @@ def test_table_1_gives_each_training_seed_a_row_and_measures_the_distance_from_t
     assert rows == ["PerAct (peract), 5000 steps, seed 0", "PerAct (peract), 5000 steps, seed 1",
                     "PerAct (peract), 5000 steps, mean of 2 seeds", "PerAct (peract), 8000 steps"]
 
+    # two model presets at the same steps: their rows say the preset
+    paper_cpu = res("peract", 20.0, 0)
+    paper_cpu["run"].update(iterations=5000, config_id="c", model="paper_cpu")
+    for r in shorter:
+        r["run"]["model"] = "cpu"
+    rows = [line.split("|")[1].strip() for line in paper_table([paper_cpu, *shorter]).splitlines()[2:]]
+    assert rows == ["PerAct (peract) `cpu`, seed 0", "PerAct (peract) `cpu`, seed 1",
+                    "PerAct (peract) `cpu`, mean of 2 seeds", "PerAct (peract) `paper_cpu`"]
+
 
 def test_cli_frames_and_train_with_a_method(small_demos, small_keyframes, tmp_path):
     r = CliRunner().invoke(cli, ["frames", str(small_demos), str(small_keyframes), "--out", str(tmp_path / "fr"),

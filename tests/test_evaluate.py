@@ -122,6 +122,7 @@ def test_test_split_writes_results_like_lerobot(run, tmp_path):
     meta = json.loads((run / "checkpoints/last/checkpoint.json").read_text())
     assert saved["run"]["run_id"] == meta["run_id"] and saved["run"]["seed"] == meta["train_config"]["seed"]
     assert saved["run"]["iterations"] == meta["train_config"]["iterations"] and len(saved["run"]["config_id"]) == 12
+    assert saved["run"]["model"] == meta["train_config"]["model"]
     seeds = [e["seed"] for e in saved["per_episode"]]
     assert seeds == [2_000_000, 2_000_001], "test episodes draw from the test seed range"
     assert {"seed", "variation", "goal", "success", "steps", "failure_reason", "wall_s"} <= set(saved["per_episode"][0])

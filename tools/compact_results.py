@@ -50,6 +50,9 @@ def compact(results_file: Path) -> dict:
     if results["config"].get("split") != "test":
         raise SystemExit(f"{results_file} is a {results['config'].get('split')} result; docs/results holds test results")
     out = {k: results[k] for k in KEPT if k in results}
+    meta_file = (results_file.parent / results.get("checkpoint", "")).resolve() / "checkpoint.json"
+    if "model" not in out["run"] and meta_file.exists():   # evaluated before results named the model preset
+        out["run"] = {**out["run"], "model": json.loads(meta_file.read_text()).get("train_config", {}).get("model")}
     training = training_figures(results_file, results)
     if training:
         out["training"] = training
