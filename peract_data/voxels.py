@@ -64,9 +64,11 @@ Bounds = Sequence[float]
 # ----------------------------------------------------------------------------------------------
 
 def _bounds_np(bounds: Bounds) -> tuple[np.ndarray, np.ndarray]:
-    b = np.asarray(bounds, np.float64).reshape(6)
-    lo, hi = b[:3], b[3:]
-    if np.any(hi <= lo):
+    """(lo, hi) of one box (6 numbers) or of one box per point ((..., 6), broadcast against the points)."""
+    b = np.asarray(bounds, np.float64)
+    b = b.reshape(6) if b.size == 6 else b
+    lo, hi = b[..., :3], b[..., 3:]
+    if b.shape[-1:] != (6,) or np.any(hi <= lo):
         raise ValueError(f"bounds must be (xmin, ymin, zmin, xmax, ymax, zmax) with max > min: {bounds}")
     return lo, hi
 
