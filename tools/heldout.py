@@ -35,6 +35,7 @@ from peract_data.sim.world import SimConfig, sim_config_of
 from peract_data.voxels import point_to_voxel_index, voxel_center
 from peract_model.checkpoint import read_checkpoint_meta
 from peract_model.registry import get_method, load_model, load_policy
+from peract_model.rvt.modeling import fused_clouds, render_views
 from stages.frames import FramesConfig, extract_frames
 from stages.generate import GenerateConfig, generate_demos
 from stages.keyframe import KeyframeStageConfig, extract_keyframes
@@ -97,27 +98,29 @@ class VoxelActor:
 
 
 class FramesActor:
-    """RVT's acts on a batch of held-out frames samples: its training batch (no augmentation),
-    the lattice readout and the heads at it."""
+    """RVT's acts on a batch of held-out frames samples: the model's ``act`` on their fused clouds,
+    as :class:`~peract_model.rvt.modeling.RVTPolicy` acts (with the zoom, both stages)."""
 
     def __init__(self, checkpoint: Path, data: Path):
         self.model, meta = load_model(checkpoint)
-        self.method = get_method(meta["train_config"]["method"])
-        if self.method.name != "rvt":
-            raise SystemExit(f"{checkpoint}: held-out keyframes measure PerAct and RVT, not {self.method.name}")
+        method = get_method(meta["train_config"]["method"])
+        if method.name != "rvt":
+            raise SystemExit(f"{checkpoint}: held-out keyframes measure PerAct and RVT, not {method.name}")
         self.data = FrameSamples(data)
         self.grid, self.bins = int(self.model.cfg.image_size), int(self.model.cfg.rotation_bins)
 
     def observe(self, b: dict) -> dict:
-        """The batch's rendered views (once for all the goals it is acted on with)."""
-        return self.method.batch(self.data, b["index"].numpy(), self.model.cfg, None, np.random.default_rng(0))
+        """The batch's fused clouds and their views of the scene (rendered once for all the goals it is acted on with)."""
+        points, rgb = (torch.stack(x) for x in zip(*fused_clouds(b, self.data.cameras)))
+        points = points.float()
+        return {"points": points, "rgb": rgb, "proprio": b["proprio"],
+                "views": render_views(points, rgb, self.data.bounds, self.grid)}
 
-    def act(self, batch: dict, tokens, mask) -> dict:
-        with torch.no_grad():
-            out = self.model(batch["views"], batch["proprio"], tokens, mask)
-        index = out["trans_index"].numpy()
-        return {"position": voxel_center(index, self.data.bounds, self.grid), "index": index,
-                "rot_bins": out["rot"].argmax(-1).numpy(), "grip": out["grip"].argmax(-1).numpy()}
+    def act(self, observed: dict, tokens, mask) -> dict:
+        res = self.model.act(observed["points"], observed["rgb"], self.data.bounds, observed["proprio"], tokens, mask,
+                             views=observed["views"])
+        return {"position": res["position"], "index": res["trans_index"].numpy(), "rot_bins": res["rot_bins"].numpy(),
+                "grip": res["grip"].numpy()}
 
 
 def _other_goal(lang_index: np.ndarray, task_goals: np.ndarray) -> np.ndarray:

@@ -6,6 +6,7 @@
            layers with 2x MLPs (sized for the budget of 5x the samples per second of PerAct's ``cpu``),
            trained the same way at a 2-core CPU's batch.
 ``smoke``  toy size for tests.
+``cpu_zoom``, ``smoke_zoom``  ``cpu`` and ``smoke`` with RVT-2's second, zoomed stage (a 0.25 m cube: x4).
 """
 from __future__ import annotations
 
@@ -17,6 +18,19 @@ from peract_model.optim import Optimizer
 
 VIEW_CHANNELS = 9
 """Channels of a rendered view: RGB, workspace xyz, depth, the pixel's 2-d location code."""
+
+
+@dataclass(frozen=True)
+class Zoom:
+    """RVT-2's coarse-to-fine second stage: a second network renders the cloud inside a cube around
+    the first stage's point (training: around the target, offset) for a finer translation and the
+    rotation, gripper and collision heads; the first stage then predicts translation only."""
+
+    size: float = 0.0
+    """Side in metres of the second stage's cube (0: one stage, RVT)."""
+    jitter: float = 0.05
+    """Training: the cube's centre is the target plus a uniform offset of up to this many metres per
+    axis, so the second stage learns to correct the first (RVT-2: 5 cm of a 1 m scene)."""
 
 
 @dataclass(frozen=True)
@@ -57,6 +71,8 @@ class RVTConfig(MethodConfig):
     """Bins per Euler axis (72 = 5 degrees)."""
     optimizer: Optimizer = field(default_factory=lambda: Optimizer(lr=2.4e-3, lr_schedule="warmup_cosine"))
     """LAMB and its schedule (:class:`~peract_model.optim.Optimizer`)."""
+    zoom: Zoom = field(default_factory=Zoom)
+    """RVT-2's second stage (:class:`Zoom`; off by default)."""
 
     @property
     def grid_size(self) -> int:
@@ -75,6 +91,14 @@ class RVTConfig(MethodConfig):
         if not (self.heatmap_sigma > 0 and self.heatmap_truncate > 0):
             raise ValueError(f"RVTConfig.heatmap_sigma and heatmap_truncate must be > 0, got "
                              f"{self.heatmap_sigma} and {self.heatmap_truncate}")
+        zoom = self.zoom
+        for name in ("size", "jitter"):
+            v = getattr(zoom, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < float("inf"):
+                raise ValueError(f"RVTConfig.zoom.{name} must be a number of metres >= 0, got {v!r}")
+        if zoom.size and zoom.jitter >= zoom.size / 2:
+            raise ValueError(f"RVTConfig.zoom.jitter ({zoom.jitter}) must be below half of zoom.size ({zoom.size}): "
+                             f"the target must stay inside its cube")
         self.optimizer.validate()
         return self
 
@@ -84,6 +108,9 @@ CPU = PAPER.replace(image_size=64, patch_size=8, dim=128, view_layers=1, joint_l
                     decoder_channels=8, head_hidden=256, optimizer=Optimizer(lr=2e-3, lr_schedule="warmup_cosine"))
 SMOKE = CPU.replace(image_size=32, patch_size=8, dim=32, view_layers=1, joint_layers=1, heads=2, ff_mult=2,
                     decoder_channels=8, head_hidden=32, lang_dim=64)
-PRESETS: dict[str, RVTConfig] = {"paper": PAPER, "cpu": CPU, "smoke": SMOKE}
+CPU_ZOOM = CPU.replace(zoom=Zoom(size=0.25))
+SMOKE_ZOOM = SMOKE.replace(zoom=Zoom(size=0.25))
+PRESETS: dict[str, RVTConfig] = {"paper": PAPER, "cpu": CPU, "smoke": SMOKE, "cpu_zoom": CPU_ZOOM,
+                                 "smoke_zoom": SMOKE_ZOOM}
 
-__all__ = ["RVTConfig", "PRESETS", "PAPER", "CPU", "SMOKE", "VIEW_CHANNELS"]
+__all__ = ["RVTConfig", "Zoom", "PRESETS", "PAPER", "CPU", "SMOKE", "CPU_ZOOM", "SMOKE_ZOOM", "VIEW_CHANNELS"]

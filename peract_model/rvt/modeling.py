@@ -18,7 +18,12 @@ Data flow (``n = image_size``, ``p = patch_size``, ``g = n / p``, ``D = dim``)::
 
 The point is the target in training and the readout when acting: the n^3 lattice of voxel
 centres over the scene bounds, scored by the sum of the views' softmax probabilities at its
-three projections (:func:`lattice_readout`). Deviations from RVT / RVT-2: docs/stages.md.
+three projections (:func:`lattice_readout`).
+
+With RVT-2's zoom (``RVTConfig.zoom``, :class:`CoarseToFineTransformer`) a first network's heatmaps
+over the scene give only a point; a second renders the cloud inside a cube around it
+(:func:`zoom_bounds`; training: around the target, offset) and gives the action as above, over the
+cube. Deviations from RVT / RVT-2: docs/stages.md.
 """
 from __future__ import annotations
 
@@ -29,6 +34,7 @@ from torch import nn
 
 from peract_data.actions import ActionSpace, quaternion_to_rotation_bins, rotation_bins_to_quaternion
 from peract_data.augmentation import augment_sample
+from peract_data.errors import ArtifactError
 from peract_data.observation import fused_point_cloud
 from peract_data.voxels import normalize_rgb, point_to_voxel_coordinate, point_to_voxel_index, voxel_center
 from peract_model.attention import Block
@@ -51,14 +57,15 @@ _EMPTY = torch.iinfo(torch.int64).max
 
 def render_views(points: torch.Tensor, rgb: torch.Tensor, bounds, n: int) -> torch.Tensor:
     """(B, P, 3) world points (NaN or outside ``bounds``: dropped) and their uint8 RGB (B, P, 3) ->
-    (B, 3, 9, n, n) orthographic views (:data:`VIEWS`), each pixel the point nearest its camera:
+    (B, 3, 9, n, n) orthographic views (:data:`VIEWS`) of ``bounds`` (6 numbers, or (B, 6): a box
+    per sample), each pixel the point nearest its camera:
     RGB in [-1, 1], workspace xyz in [-1, 1] over ``bounds``, depth from the view's face as a
     fraction of the cube (-1 where the pixel saw nothing; RGB and xyz 0 there) and the pixel's
     (row, column) centre in [-1, 1]. One ``scatter_reduce(amin)`` over (depth, point) keys."""
     b, p, _ = points.shape
     dev = points.device
-    lo = torch.tensor(bounds[:3], dtype=torch.float32, device=dev)
-    hi = torch.tensor(bounds[3:], dtype=torch.float32, device=dev)
+    box = torch.as_tensor(bounds, dtype=torch.float32, device=dev)
+    lo, hi = box[..., None, :3], box[..., None, 3:]
     u = (points.float() - lo) / (hi - lo)                                   # [0, 1] inside the cube
     inside = ((u >= 0) & (u <= 1)).all(-1)                                  # NaN -> False
     u = torch.where(inside[..., None], u, torch.zeros((), device=dev))
@@ -123,6 +130,20 @@ def lattice_readout(heatmaps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
     return unflatten_voxel_index(scores.reshape(b, -1).argmax(1), n), scores
 
 
+def zoom_bounds(centres: np.ndarray, size: float, bounds) -> np.ndarray:
+    """(B, 3) world points -> (B, 6) cubes of side ``size`` around them, each moved inside the scene
+    ``bounds``: the second stage sees what the first saw, and its lattice stays in the scene."""
+    lo, hi = np.asarray(bounds[:3], np.float64), np.asarray(bounds[3:], np.float64)
+    c = np.clip(np.asarray(centres, np.float64), lo + size / 2, hi - size / 2)
+    return np.concatenate([c - size / 2, c + size / 2], -1)
+
+
+def translation_loss(heatmaps: torch.Tensor, coord: torch.Tensor, cfg: RVTConfig) -> torch.Tensor:
+    """:func:`heatmap_loss` of (B, 3, n, n) logits against the Gaussians at (B, 3) lattice coordinates."""
+    target = heatmap_target(view_coordinates(coord), cfg.image_size, cfg.heatmap_sigma, cfg.heatmap_truncate)
+    return heatmap_loss(heatmaps, target)
+
+
 # ----------------------------------------------------------------------------------------------
 # The network
 # ----------------------------------------------------------------------------------------------
@@ -138,21 +159,17 @@ def trim_language(tokens: torch.Tensor, mask: torch.Tensor | None):
     return tokens[:, :keep], mask[:, :keep]
 
 
-class MultiViewTransformer(nn.Module):
-    """RVT's network. ``forward(views, proprio, lang_tokens, lang_mask, point=None, rot_teacher=None)``
-    returns ``heatmaps`` (B, 3, n, n) logits, ``rot`` (B, 3, bins), ``grip`` and ``collide`` (B, 2),
-    the heads read at ``point`` (B, 3) lattice coordinates (training: the target's) or, when it is
-    None, at the readout, returned as ``trans_index`` (B, 3) with its ``scores`` (B, n, n, n).
-    ``rot_teacher`` (B, 3) bins: the roll and pitch the later rotation heads are conditioned on
-    (teacher forcing); None: their own argmax."""
+class HeatmapTransformer(nn.Module):
+    """RVT's network up to its translation heatmaps (RVT-2's first stage with the zoom).
+    ``forward(views, proprio, lang_tokens, lang_mask)`` returns ``heatmaps`` (B, 3, n, n) logits and
+    their readout ``trans_index`` (B, 3) with its ``scores`` (B, n, n, n)."""
 
     def __init__(self, cfg: RVTConfig):
         super().__init__()
         self.cfg = cfg.validate()
         d, g, p, h = cfg.dim, cfg.grid_size, cfg.patch_size, cfg.decoder_channels
-        views = len(VIEWS)
         self.patchify = nn.Conv2d(VIEW_CHANNELS, d, p, stride=p)
-        self.view_pos = nn.Parameter(torch.randn(views, g * g, d) * 0.02)
+        self.view_pos = nn.Parameter(torch.randn(len(VIEWS), g * g, d) * 0.02)
         self.proprio = nn.Linear(cfg.proprio_dim, d) if cfg.proprio_dim else None
         self.lang_proj = nn.Linear(cfg.lang_dim, d)
         self.lang_pos = nn.Parameter(torch.randn(cfg.lang_tokens, d) * 0.02)
@@ -163,21 +180,9 @@ class MultiViewTransformer(nn.Module):
         self.upsample = nn.Linear(d, p * p * h)
         self.view_conv = nn.Conv2d(VIEW_CHANNELS, h, 1)
         self.heatmap = nn.Conv2d(h, 1, 1)
-        bins, hid = cfg.rotation_bins, cfg.head_hidden
-        self.head_mlp = nn.Sequential(nn.Linear(2 * views * d, hid), nn.ReLU(), nn.Linear(hid, hid), nn.ReLU())
-        self.rot_heads = nn.ModuleList([nn.Linear(hid + i * bins, bins) for i in range(3)])
-        self.grip = nn.Linear(hid, 2)
-        self.collide = nn.Linear(hid, 2)
 
-    def forward(self, views, proprio, lang_tokens, lang_mask=None, point=None, rot_teacher=None):
-        features, heatmaps = self.encode(views, proprio, lang_tokens, lang_mask)
-        out = {"heatmaps": heatmaps}
-        if point is None:
-            with torch.no_grad():
-                point, out["scores"] = lattice_readout(heatmaps)
-            out["trans_index"] = point
-        out.update(self.action_heads(features, view_coordinates(point.float()), rot_teacher))
-        return out
+    def forward(self, views, proprio, lang_tokens, lang_mask=None):
+        return _with_readout({"heatmaps": self.encode(views, proprio, lang_tokens, lang_mask)[1]})
 
     def encode(self, views, proprio, lang_tokens, lang_mask):
         """(token features (B, 3, D, g, g), heatmap logits (B, 3, n, n))."""
@@ -207,6 +212,51 @@ class MultiViewTransformer(nn.Module):
         features = tok.transpose(1, 2).reshape(b, v, d, g, g)
         return features, heatmaps
 
+
+def _with_readout(out: dict) -> dict:
+    """``out`` with the lattice readout of its ``heatmaps``: ``trans_index`` and ``scores`` (no grad)."""
+    with torch.no_grad():
+        out["trans_index"], out["scores"] = lattice_readout(out["heatmaps"])
+    return out
+
+
+class MultiViewTransformer(HeatmapTransformer):
+    """RVT's network. ``forward(views, proprio, lang_tokens, lang_mask, point=None, rot_teacher=None)``
+    returns ``heatmaps`` (B, 3, n, n) logits, ``rot`` (B, 3, bins), ``grip`` and ``collide`` (B, 2),
+    the heads read at ``point`` (B, 3) lattice coordinates (training: the target's) or, when it is
+    None, at the readout, returned as ``trans_index`` (B, 3) with its ``scores`` (B, n, n, n).
+    ``rot_teacher`` (B, 3) bins: the roll and pitch the later rotation heads are conditioned on
+    (teacher forcing); None: their own argmax. :meth:`act`: the action on point clouds."""
+
+    def __init__(self, cfg: RVTConfig):
+        super().__init__(cfg)
+        bins, hid = cfg.rotation_bins, cfg.head_hidden
+        self.head_mlp = nn.Sequential(nn.Linear(2 * len(VIEWS) * cfg.dim, hid), nn.ReLU(), nn.Linear(hid, hid), nn.ReLU())
+        self.rot_heads = nn.ModuleList([nn.Linear(hid + i * bins, bins) for i in range(3)])
+        self.grip = nn.Linear(hid, 2)
+        self.collide = nn.Linear(hid, 2)
+
+    def forward(self, views, proprio, lang_tokens, lang_mask=None, point=None, rot_teacher=None):
+        features, heatmaps = self.encode(views, proprio, lang_tokens, lang_mask)
+        out = {"heatmaps": heatmaps}
+        if point is None:
+            point = _with_readout(out)["trans_index"]
+        out.update(self.action_heads(features, view_coordinates(point.float()), rot_teacher))
+        return out
+
+    @torch.no_grad()
+    def act(self, points, rgb, bounds, proprio, lang_tokens, lang_mask, views=None) -> dict:
+        """The action on (B, P, 3) clouds and their RGB in ``bounds`` (6 numbers or (B, 6));
+        ``views``: their views, when already rendered. On the CPU: ``position`` (B, 3) float64
+        world metres, the centre of the lattice cell ``trans_index`` (B, 3); ``rot_bins`` (B, 3),
+        ``grip``, ``collide`` (B,) and the lattice ``scores`` (B, n, n, n)."""
+        n = self.cfg.image_size
+        out = self(render_views(points, rgb, bounds, n) if views is None else views, proprio, lang_tokens, lang_mask)
+        index = out["trans_index"].cpu()
+        return {"position": voxel_center(index.numpy(), bounds, n), "trans_index": index,
+                "rot_bins": out["rot"].argmax(-1).cpu(), "grip": out["grip"].argmax(-1).cpu(),
+                "collide": out["collide"].argmax(-1).cpu(), "scores": out["scores"].cpu()}
+
     def action_heads(self, features, coords, rot_teacher=None):
         """``rot``, ``grip``, ``collide`` from the (B, 3, D, g, g) features sampled at the point's
         (B, 3, 2) pixel coordinates (bilinear, on the token grid) and each view's max-pool."""
@@ -226,12 +276,44 @@ class MultiViewTransformer(nn.Module):
         return {"rot": torch.stack(logits, 1), "grip": self.grip(h), "collide": self.collide(h)}
 
 
+class CoarseToFineTransformer(nn.Module):
+    """RVT-2's two stages, each its own weights: ``coarse`` (:class:`HeatmapTransformer`) on the
+    views of the scene, ``fine`` (:class:`MultiViewTransformer`) on the views of a cube around a
+    point. ``forward(views, fine_views, proprio, lang_tokens, lang_mask, point=None,
+    rot_teacher=None)``: the fine stage's outputs (``point`` in the cube's lattice) and the coarse
+    stage's ``coarse_heatmaps`` with their readout ``coarse_index``. :meth:`act` as
+    :meth:`MultiViewTransformer.act`, its ``trans_index`` the acted position's cell of the scene's lattice."""
+
+    def __init__(self, cfg: RVTConfig):
+        super().__init__()
+        self.cfg = cfg.validate()
+        self.coarse = HeatmapTransformer(cfg)
+        self.fine = MultiViewTransformer(cfg)
+
+    def forward(self, views, fine_views, proprio, lang_tokens, lang_mask=None, point=None, rot_teacher=None):
+        coarse = self.coarse(views, proprio, lang_tokens, lang_mask)
+        out = self.fine(fine_views, proprio, lang_tokens, lang_mask, point, rot_teacher)
+        return {**out, "coarse_heatmaps": coarse["heatmaps"], "coarse_index": coarse["trans_index"]}
+
+    @torch.no_grad()
+    def act(self, points, rgb, bounds, proprio, lang_tokens, lang_mask, views=None) -> dict:
+        """Stage 1's readout over the scene ``bounds``, the cube around it, stage 2's action in it."""
+        n = self.cfg.image_size
+        views = render_views(points, rgb, bounds, n) if views is None else views
+        coarse = self.coarse(views, proprio, lang_tokens, lang_mask)["trans_index"].cpu().numpy()
+        cube = zoom_bounds(voxel_center(coarse, bounds, n), self.cfg.zoom.size, bounds)
+        res = self.fine.act(points, rgb, cube, proprio, lang_tokens, lang_mask)
+        res["trans_index"] = torch.from_numpy(point_to_voxel_index(res["position"], bounds, n))
+        return res
+
+
 # ----------------------------------------------------------------------------------------------
 # The policy
 # ----------------------------------------------------------------------------------------------
 
 class RVTPolicy(PointCloudPolicy):
-    """RVT in the closed loop: render the observed cloud, read the lattice point, then its heads."""
+    """RVT in the closed loop: the model's ``act`` on the observed cloud (render the views, read
+    the lattice point, then its heads; with the zoom, both stages)."""
 
     @torch.no_grad()
     def act_on_goal(self, cloud, proprio, goal: str) -> dict:
@@ -240,67 +322,105 @@ class RVTPolicy(PointCloudPolicy):
         self.model.eval()
         dev = next(self.model.parameters()).device
         bounds = tuple(float(x) for x in self.contract["scene_bounds"])
-        views = render_views(pts[None].to(dev), rgb[None].to(dev), bounds, self.cfg.image_size)
-        out = self.model(views, proprio.to(dev), tokens.to(dev), mask.to(dev))
-        index, rot = out["trans_index"].cpu(), out["rot"].argmax(-1).cpu()
-        grip, coll = out["grip"].argmax(-1).cpu(), out["collide"].argmax(-1).cpu()
-        quat = rotation_bins_to_quaternion(rot[0].numpy(), ActionSpace(rotation_bins=self.cfg.rotation_bins))
-        return {"position": voxel_center(index.numpy(), bounds, self.cfg.image_size), "quaternion": quat[None],
-                "gripper_open": grip.numpy(), "ignore_collisions": coll.numpy(), "trans_index": index,
-                "rot_bins": rot, "q_trans": out["scores"].cpu()}
+        res = self.model.act(pts[None].to(dev), rgb[None].to(dev), bounds, proprio.to(dev), tokens.to(dev), mask.to(dev))
+        quat = rotation_bins_to_quaternion(res["rot_bins"][0].numpy(), ActionSpace(rotation_bins=self.cfg.rotation_bins))
+        return {"position": res["position"], "quaternion": quat[None], "gripper_open": res["grip"].numpy(),
+                "ignore_collisions": res["collide"].numpy(), "trans_index": res["trans_index"],
+                "rot_bins": res["rot_bins"], "q_trans": res["scores"]}
 
 
 # ----------------------------------------------------------------------------------------------
 # The method: trained on frames, each batch rendered after its augmentation
 # ----------------------------------------------------------------------------------------------
 
+def fused_clouds(b: dict, cameras) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Each sample's fused point cloud (points (P, 3), RGB (P, 3)) of a frames batch ``b``."""
+    return [fused_point_cloud(*([b[f"{c}_{k}"][s] for c in cameras] for k in ("depth", "intrinsics", "extrinsics", "rgb")))
+            for s in range(len(b["index"]))]
+
+
+def render_targets(points, rgb, positions: np.ndarray, bounds, cfg: RVTConfig, rng: np.random.Generator) -> dict:
+    """The views and translation targets of clouds (B, P, 3) + RGB whose targets are at
+    ``positions`` (B, 3) metres: ``views``, ``trans_coord`` and ``trans_index`` over the scene
+    ``bounds``; with the zoom also ``fine_views``, ``fine_trans_coord`` and ``fine_bounds`` (B, 6)
+    over each sample's cube, centred at its target plus a uniform offset of up to ``zoom.jitter``
+    per axis (drawn from ``rng``), and the scene's ``bounds``."""
+    n = cfg.image_size
+    out = {"views": render_views(points, rgb, bounds, n),
+           "trans_coord": torch.from_numpy(point_to_voxel_coordinate(positions, bounds, n).astype(np.float32)),
+           "trans_index": torch.from_numpy(point_to_voxel_index(positions, bounds, n))}
+    if cfg.zoom.size:
+        cube = zoom_bounds(positions + rng.uniform(-cfg.zoom.jitter, cfg.zoom.jitter, positions.shape), cfg.zoom.size,
+                           bounds)
+        out |= {"fine_views": render_views(points, rgb, cube, n), "fine_bounds": torch.from_numpy(cube),
+                "fine_trans_coord": torch.from_numpy(point_to_voxel_coordinate(positions, cube, n).astype(np.float32)),
+                "bounds": tuple(bounds)}
+    return out
+
+
 class RVTMethod(FramesMethod):
     name, title = "rvt", "RVT"
     config_class, presets = RVTConfig, PRESETS
 
     def build(self, cfg):
-        return MultiViewTransformer(cfg)
+        return CoarseToFineTransformer(cfg) if cfg.zoom.size else MultiViewTransformer(cfg)
+
+    def model_config(self, preset, contract):
+        cfg = super().model_config(preset, contract)
+        lo, hi = np.asarray(contract["scene_bounds"][:3]), np.asarray(contract["scene_bounds"][3:])
+        if cfg.zoom.size > float(np.min(hi - lo)):
+            raise ArtifactError(f"RVTConfig.zoom.size ({cfg.zoom.size} m) exceeds the scene's smallest side "
+                                f"({float(np.min(hi - lo))} m): use a smaller cube")
+        return cfg
 
     def batch(self, data, indices, cfg, augment, rng):
-        """The samples' fused clouds, each moved with its target by one SE(3) draw, rendered; the
-        target in lattice coordinates and its rotation bins."""
+        """The samples' fused clouds, each moved with its target by one SE(3) draw, rendered (with
+        the zoom, also around the target: :func:`render_targets`); the target in lattice
+        coordinates and its rotation bins."""
         b = data.batch(indices)
-        cams = data.cameras
         poses = b["target_pose"].numpy()
         clouds, colours = [], []
         positions, quats = np.zeros((len(poses), 3)), np.zeros((len(poses), 4))
-        for s, pose in enumerate(poses):
-            p, rgb = fused_point_cloud(*([b[f"{c}_{k}"][s] for c in cams] for k in ("depth", "intrinsics",
-                                                                                    "extrinsics", "rgb")))
+        for s, ((p, rgb), pose) in enumerate(zip(fused_clouds(b, data.cameras), poses)):
             pos, quat = pose[:3], pose[3:]
             if augment is not None:
                 p, pos, quat, _ = augment_sample(p, pos, quat, rng, augment, data.bounds)
             clouds.append(p.float())
             colours.append(rgb)
             positions[s], quats[s] = pos, quat
-        n = cfg.image_size
         bins = quaternion_to_rotation_bins(quats, ActionSpace(rotation_bins=cfg.rotation_bins))
-        return {"views": render_views(torch.stack(clouds), torch.stack(colours), data.bounds, n),
+        return {**render_targets(torch.stack(clouds), torch.stack(colours), positions, data.bounds, cfg, rng),
                 "proprio": b["proprio"], "lang_tokens": b["lang_tokens"], "lang_mask": b["lang_mask"],
-                "trans_coord": torch.from_numpy(point_to_voxel_coordinate(positions, data.bounds, n).astype(np.float32)),
-                "trans_index": torch.from_numpy(point_to_voxel_index(positions, data.bounds, n)),
                 "rot_bins": torch.from_numpy(bins), "grip": b["gripper_open"], "collide": b["ignore_collisions"],
                 "index": b["index"]}
 
     def losses(self, net, batch, cfg, device, autocast, channels_last):
-        coord, rot_bins = batch["trans_coord"].to(device), batch["rot_bins"].to(device)
+        """The heatmap, rotation, gripper and collision losses; with the zoom the heatmaps are the
+        fine stage's and the coarse stage's heatmap loss is added. ``acc_trans_1vox``: the acted
+        cell within one of the target's on the scene's n^3 lattice (the zoom's fine readout too)."""
+        zoom = bool(cfg.zoom.size)
+        views = [batch[k].to(device) for k in (("views", "fine_views") if zoom else ("views",))]
+        coord, rot_bins = batch["fine_trans_coord" if zoom else "trans_coord"].to(device), batch["rot_bins"].to(device)
         with autocast():
-            out = net(batch["views"].to(device), batch["proprio"].to(device), batch["lang_tokens"].to(device),
+            out = net(*views, batch["proprio"].to(device), batch["lang_tokens"].to(device),
                       batch["lang_mask"].to(device), point=coord, rot_teacher=rot_bins)
-        target = heatmap_target(view_coordinates(coord), cfg.image_size, cfg.heatmap_sigma, cfg.heatmap_truncate)
         grip, collide = batch["grip"].to(device).long(), batch["collide"].to(device).long()
-        res = {"loss_trans": heatmap_loss(out["heatmaps"], target), "loss_rot": rotation_loss(out["rot"], rot_bins),
+        res = {"loss_trans": translation_loss(out["heatmaps"], coord, cfg), "loss_rot": rotation_loss(out["rot"], rot_bins),
                "loss_grip": F.cross_entropy(out["grip"].float(), grip),
                "loss_collide": F.cross_entropy(out["collide"].float(), collide)}
         res["loss"] = res["loss_trans"] + res["loss_rot"] + res["loss_grip"] + res["loss_collide"]
+        if zoom:
+            res["loss_trans_coarse"] = translation_loss(out["coarse_heatmaps"], batch["trans_coord"].to(device), cfg)
+            res["loss"] = res["loss"] + res["loss_trans_coarse"]
         with torch.no_grad():
+            target = batch["trans_index"].to(device)
             index, _ = lattice_readout(out["heatmaps"])
-            err = (index - batch["trans_index"].to(device)).abs()
+            if zoom:                                   # the fine cell's centre on the scene's lattice
+                n = cfg.image_size
+                position = voxel_center(index.cpu().numpy(), batch["fine_bounds"].numpy(), n)
+                index = torch.from_numpy(point_to_voxel_index(position, batch["bounds"], n)).to(device)
+                res["acc_trans_coarse_1vox"] = ((out["coarse_index"] - target).abs().amax(-1) <= 1).float().mean()
+            err = (index - target).abs()
             res["acc_trans_1vox"] = (err.amax(-1) <= 1).float().mean()
             res["trans_err_vox"] = err.float().norm(dim=-1).mean()
             res["acc_rot"] = (out["rot"].argmax(-1) == rot_bins).all(-1).float().mean()
@@ -312,5 +432,6 @@ class RVTMethod(FramesMethod):
         return RVTPolicy(model, meta["data_contract"], no_language)
 
 
-__all__ = ["MultiViewTransformer", "RVTPolicy", "RVTMethod", "VIEWS", "render_views", "view_coordinates",
-           "heatmap_target", "heatmap_loss", "lattice_readout"]
+__all__ = ["HeatmapTransformer", "MultiViewTransformer", "CoarseToFineTransformer", "RVTPolicy", "RVTMethod", "VIEWS",
+           "render_views", "view_coordinates", "heatmap_target", "heatmap_loss", "lattice_readout", "zoom_bounds",
+           "translation_loss", "fused_clouds", "render_targets"]
