@@ -23,7 +23,9 @@ The other methods (``--methods``, ``peract_model.registry``: the baselines and R
 train step (forward + their loss + backward + LAMB) and inference (eval forward) on synthetic inputs
 shaped as the ``default`` recipe's data, at ``--method-preset`` (cpu), and a table of ratios against
 PerAct's ``cpu`` preset measured in the same run (on ``--device`` too), with the training samples per
-second; RVT's per-batch rendering of its views is timed too and counted in its samples per second.
+second; RVT's per-batch rendering of its views (with the zoom, both stages') is timed too and counted
+in its samples per second, and its inference is its ``act`` on a cloud whose views are rendered
+(with the zoom: both stages, the cube's rendering included).
 
 Variants: fp32 vs bf16 autocast (``torch.autocast(device type, torch.bfloat16)``), contiguous vs
 ``channels_last_3d`` (model and voxel grid), glibc malloc vs tcmalloc (``LD_PRELOAD`` of
@@ -226,30 +228,32 @@ def _method_batch(method: str, cfg, batch: int, g) -> dict:
 
 def _rvt_batch(cfg, batch: int, g) -> dict:
     """RVT's inputs: the fused clouds of the default recipe's cameras (4 x 128^2 points, 70 % in the
-    scene bounds) rendered to its views, and its targets."""
+    scene bounds) rendered to its views (``peract_model.rvt.modeling.render_targets``), and its targets."""
+    import numpy as np
     import torch
     from peract_data.scene import SCENE_BOUNDS
-    from peract_model.rvt.modeling import render_views
+    from peract_model.rvt.modeling import render_targets
 
     cams, side = len(BENCH_CONTRACT["cameras"]), BENCH_CONTRACT["image_size"]
     lo, hi = torch.tensor(SCENE_BOUNDS[:3]), torch.tensor(SCENE_BOUNDS[3:])
     points = lo + (torch.rand(batch, cams * side * side, 3, generator=g) * 1.2 - 0.1) * (hi - lo)
     rgb = torch.randint(0, 256, points.shape, generator=g, dtype=torch.uint8)
-    coord = torch.rand(batch, 3, generator=g) * (cfg.image_size - 1)
-    return {"cloud": (points, rgb, SCENE_BOUNDS, cfg.image_size), "views": render_views(points, rgb, SCENE_BOUNDS, cfg.image_size),
-            "trans_coord": coord, "trans_index": coord.round().long()}
+    positions = (lo + torch.rand(batch, 3, generator=g) * (hi - lo)).double().numpy()
+    return {"cloud": (points, rgb, positions, SCENE_BOUNDS),
+            **render_targets(points, rgb, positions, SCENE_BOUNDS, cfg, np.random.default_rng(0))}
 
 
 def run_method_worker(spec: dict) -> dict:
     """A baseline's train step (forward + its loss + backward + LAMB) and inference (eval forward,
     no grad; C2F-ARM's on-the-fly voxelization not included), as :func:`run_worker` for PerAct."""
     import torch
+    from peract_data.scene import SCENE_BOUNDS
     from peract_model.registry import count_parameters, get_method
 
     torch.set_num_threads(spec["threads"])
     torch.manual_seed(0)
     method = get_method(spec["method"])
-    cfg = method.model_config(spec["method_preset"], {**BENCH_CONTRACT, "tasks": []})
+    cfg = method.model_config(spec["method_preset"], {**BENCH_CONTRACT, "tasks": [], "scene_bounds": SCENE_BOUNDS})
     device = spec.get("device", "cpu")
     dev = torch.device(device)
     model = method.build(cfg).to(dev)
@@ -262,21 +266,29 @@ def run_method_worker(spec: dict) -> dict:
     first = [g.to(dev) for g in batch["grids"]] if "grids" in batch else batch.get("views", batch.get("image")).to(dev)
     inputs = [first, batch["proprio"].to(dev), batch["lang_tokens"].to(dev), batch["lang_mask"].to(dev)]
     model.eval()
+    cloud = batch.get("cloud")                   # RVT acts on the cloud (with the zoom, its cube is rendered)
+    if cloud is not None:
+        points, rgb, positions, bounds = cloud
+        points, rgb = points.to(dev), rgb.to(dev)
 
     def infer_call():
         with torch.no_grad(), autocast():
-            model(*inputs)
+            if cloud is None:
+                model(*inputs)
+            else:
+                model.act(points, rgb, bounds, *inputs[1:], views=first)
 
     infer, infer_cpu, _ = _time_calls(infer_call, spec, device)
     rss_infer = _rss_mb()
     train, train_cpu, losses = _time_training(   # channels_last grids for C2F-ARM, as training
         model, lambda: method.losses(model, batch, cfg, dev, autocast, True)["loss"], spec, device)
     render = None
-    if "cloud" in batch:                         # RVT renders every sample's views: timed on its own
-        from peract_model.rvt.modeling import render_views
+    if cloud is not None:                        # RVT renders every batch's views: timed on its own
+        import numpy as np
+        from peract_model.rvt.modeling import render_targets
 
-        points, rgb, bounds, n = batch["cloud"]
-        render = _time_calls(lambda: render_views(points.to(dev), rgb.to(dev), bounds, n), spec, device)[0]
+        render = _time_calls(lambda: render_targets(points, rgb, positions, bounds, cfg, np.random.default_rng(0)),
+                             spec, device)[0]
     return {**spec, "params": count_parameters(model), "train_all": train, "infer_all": infer, "render_all": render,
             "train_cpu_all": train_cpu, "infer_cpu_all": infer_cpu, "rss_infer_mb": rss_infer,
             "rss_peak_mb": _rss_mb(), "loss_first": losses[0], "loss_last": losses[-1],
