@@ -95,7 +95,7 @@ def test_the_views_of_a_cube_see_the_points_inside_it_and_nothing_outside():
     g = np.random.default_rng(3)
     clouds = lo + g.uniform(-0.1, 1.1, (2, 3000, 3)) * (hi - lo)
     clouds[:, ::23] = np.nan
-    clouds[0, 0], clouds[0, 1] = [0.2, 0.0, 1.02], [0.2, 0.0, 0.76]         # in the cube, at its top; below it, in the scene
+    clouds[0, 0], clouds[0, 1] = [0.2, 0.0, 1.02], [0.2, 0.0, 0.76]          # at the cube's top; below it, in the scene
     colours = g.integers(0, 256, (2, 3000, 3), dtype=np.uint8)
     colours[0, :2] = [[255, 255, 255], [0, 0, 0]]
     n = 8
@@ -404,4 +404,5 @@ def test_a_zoom_checkpoint_trains_and_acts_in_its_cube_through_the_policy_and_he
                                  "--no-progress"])
     assert r.exit_code == 0, r.output
     step = json.loads((tmp_path / "eval/results.json").read_text())["per_episode"][0]["actions"][0]
-    assert np.all(np.array(step["position"]) >= np.array(bounds[:3])) and np.all(np.array(step["position"]) <= np.array(bounds[3:]))
+    acted = np.array(step["position"])
+    assert np.all(acted >= np.array(bounds[:3])) and np.all(acted <= np.array(bounds[3:]))

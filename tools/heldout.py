@@ -110,7 +110,8 @@ class FramesActor:
         self.grid, self.bins = int(self.model.cfg.image_size), int(self.model.cfg.rotation_bins)
 
     def observe(self, b: dict) -> dict:
-        """The batch's fused clouds and their views of the scene (rendered once for all the goals it is acted on with)."""
+        """The batch's fused clouds and their views of the scene (rendered once for all the goals it
+        is acted on with)."""
         points, rgb = (torch.stack(x) for x in zip(*fused_clouds(b, self.data.cameras)))
         points = points.float()
         return {"points": points, "rgb": rgb, "proprio": b["proprio"],

@@ -231,7 +231,8 @@ class MultiViewTransformer(HeatmapTransformer):
     def __init__(self, cfg: RVTConfig):
         super().__init__(cfg)
         bins, hid = cfg.rotation_bins, cfg.head_hidden
-        self.head_mlp = nn.Sequential(nn.Linear(2 * len(VIEWS) * cfg.dim, hid), nn.ReLU(), nn.Linear(hid, hid), nn.ReLU())
+        self.head_mlp = nn.Sequential(nn.Linear(2 * len(VIEWS) * cfg.dim, hid), nn.ReLU(), nn.Linear(hid, hid),
+                                      nn.ReLU())
         self.rot_heads = nn.ModuleList([nn.Linear(hid + i * bins, bins) for i in range(3)])
         self.grip = nn.Linear(hid, 2)
         self.collide = nn.Linear(hid, 2)
@@ -322,8 +323,10 @@ class RVTPolicy(PointCloudPolicy):
         self.model.eval()
         dev = next(self.model.parameters()).device
         bounds = tuple(float(x) for x in self.contract["scene_bounds"])
-        res = self.model.act(pts[None].to(dev), rgb[None].to(dev), bounds, proprio.to(dev), tokens.to(dev), mask.to(dev))
-        quat = rotation_bins_to_quaternion(res["rot_bins"][0].numpy(), ActionSpace(rotation_bins=self.cfg.rotation_bins))
+        res = self.model.act(pts[None].to(dev), rgb[None].to(dev), bounds, proprio.to(dev), tokens.to(dev),
+                             mask.to(dev))
+        quat = rotation_bins_to_quaternion(res["rot_bins"][0].numpy(),
+                                           ActionSpace(rotation_bins=self.cfg.rotation_bins))
         return {"position": res["position"], "quaternion": quat[None], "gripper_open": res["grip"].numpy(),
                 "ignore_collisions": res["collide"].numpy(), "trans_index": res["trans_index"],
                 "rot_bins": res["rot_bins"], "q_trans": res["scores"]}
@@ -335,8 +338,8 @@ class RVTPolicy(PointCloudPolicy):
 
 def fused_clouds(b: dict, cameras) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Each sample's fused point cloud (points (P, 3), RGB (P, 3)) of a frames batch ``b``."""
-    return [fused_point_cloud(*([b[f"{c}_{k}"][s] for c in cameras] for k in ("depth", "intrinsics", "extrinsics", "rgb")))
-            for s in range(len(b["index"]))]
+    return [fused_point_cloud(*([b[f"{c}_{k}"][s] for c in cameras]
+                                for k in ("depth", "intrinsics", "extrinsics", "rgb"))) for s in range(len(b["index"]))]
 
 
 def render_targets(points, rgb, positions: np.ndarray, bounds, cfg: RVTConfig, rng: np.random.Generator) -> dict:
