@@ -224,8 +224,8 @@ def _parameters(weights: Path) -> int | None:
 
 
 def _metrics_brief(m: dict | None) -> dict:
-    keys = ("loss", "loss_trans", "loss_rot", "loss_grip", "loss_collide", "acc_trans_1vox", "acc_rot", "acc_grip",
-            "acc_collide", "lr")
+    keys = ("loss", "loss_trans", "loss_trans_coarse", "loss_rot", "loss_grip", "loss_collide", "acc_trans_1vox",
+            "acc_trans_coarse_1vox", "acc_rot", "acc_grip", "acc_collide", "lr")
     return {k: m[k] for k in keys if m and k in m}
 
 

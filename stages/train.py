@@ -573,10 +573,12 @@ def read_metrics(path: str | os.PathLike) -> list[dict]:
 
 LOSS_CURVES = {"loss": "total", "loss_trans": "translation", "loss_rot": "rotation", "loss_grip": "gripper",
                "loss_collide": "collision"}
-BASELINE_LOSS_CURVES = {"loss_pos": "position (Image-BC, MSE)"}
-"""Curves only a baseline's metrics have (drawn after PerAct's where present)."""
+OTHER_METHODS_LOSS_CURVES = {"loss_pos": "position (Image-BC, MSE)",
+                             "loss_trans_coarse": "translation, first stage (RVT zoom)"}
+"""Curves only another method's metrics have (drawn after PerAct's where present)."""
 ACCURACY_CURVES = {"acc_trans_1vox": "translation within 1 voxel", "acc_rot": "rotation (3 axes exact)",
                    "acc_grip": "gripper", "acc_collide": "collision"}
+OTHER_METHODS_ACCURACY_CURVES = {"acc_trans_coarse_1vox": "translation within 1 cell, first stage (RVT zoom)"}
 
 
 def _smooth(values: list[float], window: int) -> np.ndarray:
@@ -599,8 +601,9 @@ def loss_figure(rows: list[dict], title: str = ""):
     steps = [r["step"] for r in rows]
     window = max(1, len(rows) // 20)
     fig, (ax_loss, ax_acc) = plt.subplots(1, 2, figsize=(12, 4.5))
-    for ax, curves, ylabel in ((ax_loss, {**LOSS_CURVES, **BASELINE_LOSS_CURVES}, "loss (cross-entropy)"),
-                               (ax_acc, ACCURACY_CURVES, "accuracy on the training batch")):
+    for ax, curves, ylabel in ((ax_loss, {**LOSS_CURVES, **OTHER_METHODS_LOSS_CURVES}, "loss (cross-entropy)"),
+                               (ax_acc, {**ACCURACY_CURVES, **OTHER_METHODS_ACCURACY_CURVES},
+                                "accuracy on the training batch")):
         for i, (key, label) in enumerate(curves.items()):
             if key not in rows[0]:
                 continue
