@@ -358,7 +358,7 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     V = config.voxel_size
     resolved = config.to_dict()
     robot_meshes = robot_visual_meshes_of(demos_manifest)
-    resolved.update({"scene_bounds": list(config.scene_bounds), "cameras": list(reader.cameras),
+    resolved.update({"cameras": list(reader.cameras),
                      "robot_visual_meshes": robot_meshes,
                      "rotation_bins": ROTATION_BINS, "rotation_convention": ROTATION_CONVENTION,
                      "language_dim": int(encoder.dim),

@@ -20,14 +20,16 @@ KEPT = ("method", "step", "run", "config", "per_task", "aggregated", "wall_s")
 """The fields of results.json a compact summary keeps (``per_episode`` and the checkpoint path go)."""
 
 
-def training_figures(results_file: Path, results: dict) -> dict:
-    """``samples_seen`` (steps x batch x ranks) and ``samples_per_s`` over the logged step and data
-    times of the evaluated checkpoint's run (checkpoint writes excluded); {} where the run is gone."""
+def checkpoint_of(results_file: Path, results: dict) -> tuple[Path, dict | None]:
+    """The evaluated checkpoint's folder and its checkpoint.json (None where the run is gone)."""
     ckpt = (results_file.parent / results.get("checkpoint", "")).resolve()
     meta_file = ckpt / "checkpoint.json"
-    if not meta_file.exists():
-        return {}
-    meta = json.loads(meta_file.read_text())
+    return ckpt, json.loads(meta_file.read_text()) if meta_file.exists() else None
+
+
+def training_figures(ckpt: Path, meta: dict) -> dict:
+    """``samples_seen`` (steps x batch x ranks) and ``samples_per_s`` over the logged step and data
+    times of the checkpoint's run (checkpoint writes excluded), from its checkpoint.json ``meta``."""
     train = meta.get("train_config", {})
     samples = int(meta["step"]) * int(train.get("batch_size", 0)) * int(meta.get("world_size", 1))
     out = {"samples_seen": samples, "batch_size": train.get("batch_size"), "steps": meta["step"]}
@@ -50,12 +52,11 @@ def compact(results_file: Path) -> dict:
     if results["config"].get("split") != "test":
         raise SystemExit(f"{results_file} is a {results['config'].get('split')} result; docs/results holds test results")
     out = {k: results[k] for k in KEPT if k in results}
-    meta_file = (results_file.parent / results.get("checkpoint", "")).resolve() / "checkpoint.json"
-    if "model" not in out["run"] and meta_file.exists():   # evaluated before results named the model preset
-        out["run"] = {**out["run"], "model": json.loads(meta_file.read_text()).get("train_config", {}).get("model")}
-    training = training_figures(results_file, results)
-    if training:
-        out["training"] = training
+    ckpt, meta = checkpoint_of(results_file, results)
+    if meta is not None:
+        if "model" not in out["run"]:   # evaluated before results named the model preset
+            out["run"] = {**out["run"], "model": meta.get("train_config", {}).get("model")}
+        out["training"] = training_figures(ckpt, meta)
     return out
 
 

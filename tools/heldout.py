@@ -140,7 +140,8 @@ def _circular_bin_distance(a: np.ndarray, b: np.ndarray, bins: int) -> np.ndarra
 
 
 def per_task_accuracy(checkpoint: Path, samples: Path, grid: int = 40, batch: int = 8) -> dict[str, dict]:
-    actor = (VoxelActor if samples.name.startswith("voxels") else FramesActor)(checkpoint, samples)
+    kind = get_method(read_checkpoint_meta(checkpoint)["train_config"]["method"]).data_kind
+    actor = (VoxelActor if kind == "voxels" else FramesActor)(checkpoint, samples)
     ds, bins = actor.data, actor.bins
     same_grid = actor.grid == grid                     # the model's own indices (PerAct at 40^3: as before)
     out = {}
