@@ -15,7 +15,6 @@ from peract_data.sim.executor import MotionExecutor
 from peract_data.sim.recorder import FrameRecorder
 from peract_data.sim.world import SimConfig, World
 from peract_data.tasks import TASKS
-from peract_data.tasks.base import Task
 
 
 def make_task(name: str):
@@ -81,19 +80,6 @@ def colour_counterfactuals(task: str, seed: int, variation: int,
             first = next(iter(t.oracle(world)))
             goal = t.rename_first_target(colour)
             out.append((goal, first, next(iter(t.oracle(world)))))
-    return out
-
-
-def demos_colour_counterfactuals(reader, robot_visual_meshes: str) -> dict[int, list[tuple[str, Waypoint, Waypoint]]]:
-    """:func:`colour_counterfactuals` of every episode of a demos store (``DemoReader``) whose task
-    is registered and has colour counterfactuals, in scenes as its robot meshes; episode -> its list."""
-    sim_config = SimConfig(robot_visual_meshes=robot_visual_meshes)
-    out = {}
-    for e in range(reader.num_episodes):
-        m = reader.episode_meta(e)
-        cls = TASKS.get(m["task"])
-        if cls is not None and cls.first_target_colours is not Task.first_target_colours:
-            out[e] = colour_counterfactuals(m["task"], m["seed"], m["variation"], sim_config)
     return out
 
 

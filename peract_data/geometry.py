@@ -37,15 +37,6 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     ])
 
 
-def carried_pose(pose: np.ndarray, before: tuple, after: tuple) -> np.ndarray:
-    """``pose`` (xyz, xyzw) carried by the rigid motion that takes pose ``before`` to ``after``
-    (each ``(position, xyzw)``), its quaternion with w >= 0."""
-    rel = quat_multiply(after[1], np.asarray(before[1], np.float64) * [-1, -1, -1, 1])
-    quat = quat_normalize(quat_multiply(rel, pose[3:]))
-    quat = -quat if quat[3] < 0 else quat
-    return np.concatenate([np.asarray(after[0]) + quat_to_matrix(rel) @ (np.asarray(pose[:3]) - before[0]), quat])
-
-
 def quat_angle_between(a: np.ndarray, b: np.ndarray) -> float:
     """Rotation angle (rad) taking orientation a to b; q and -q are the same rotation."""
     d = abs(float(np.dot(quat_normalize(a), quat_normalize(b))))

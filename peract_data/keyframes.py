@@ -27,8 +27,6 @@ from peract_data.storage import (check_attributes, check_no_overlap, chunk_error
 
 KIND = "keyframes"
 """Manifest kind of a keyframes artifact (``stages.keyframe``)."""
-COUNTERFACTUAL_KIND = 2
-"""``kind`` of a colour counterfactual training sample (voxels, frames; 0 keyframe pair, 1 demo augmentation)."""
 SCHEMA_VERSION = 1
 STORE = "keyframes.zarr"
 

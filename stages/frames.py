@@ -23,8 +23,9 @@ from peract_data.dataset import RaggedArrayWriter
 from peract_data.demo_store import robot_visual_meshes_of, task_modules_of
 from peract_data.errors import ArtifactError, option_int
 from peract_data.frames import FORMAT, IMAGE_ARRAYS, IMAGE_SHARD, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, STORE
-from peract_data.geometry import carried_pose, quat_normalize
-from peract_data.keyframes import COUNTERFACTUAL_KIND, open_samples
+from peract_data.demos import Waypoint
+from peract_data.geometry import quat_multiply, quat_normalize, quat_to_matrix
+from peract_data.keyframes import open_samples
 from peract_data.language import encode_unique, stage_encoder
 from peract_data.observation import EPISODE_LENGTH, PROPRIO_FIELDS, proprio_vector
 from peract_data.scene import SCENE_BOUNDS
@@ -60,6 +61,34 @@ class FramesConfig:
                             episode_length=int(self.episode_length), colour_counterfactuals=self.colour_counterfactuals)
 
 
+COUNTERFACTUAL_KIND = 2
+"""``kind`` of a colour counterfactual sample (0 keyframe pair, 1 demo augmentation)."""
+
+
+def _moved(pose: np.ndarray, before: Waypoint, after: Waypoint) -> np.ndarray:
+    """``pose`` (xyz, xyzw) carried by the rigid motion that takes waypoint ``before`` to ``after``."""
+    rel = quat_multiply(after.quaternion, before.quaternion * [-1, -1, -1, 1])
+    quat = quat_normalize(quat_multiply(rel, pose[3:]))
+    quat = -quat if quat[3] < 0 else quat
+    return np.concatenate([after.position + quat_to_matrix(rel) @ (pose[:3] - before.position), quat])
+
+
+def _counterfactuals(reader, robot_meshes: str) -> dict[int, list[tuple[str, Waypoint, Waypoint]]]:
+    """Per episode, its first action's colour counterfactuals (registered tasks only)."""
+    from peract_data.episodes import colour_counterfactuals  # noqa: PLC0415 - these import the simulator
+    from peract_data.sim.world import SimConfig  # noqa: PLC0415
+    from peract_data.tasks import TASKS  # noqa: PLC0415
+    from peract_data.tasks.base import Task  # noqa: PLC0415
+    out = {}
+    for e in range(reader.num_episodes):
+        m = reader.episode_meta(e)
+        cls = TASKS.get(m["task"])
+        if cls is not None and cls.first_target_colours is not Task.first_target_colours:
+            out[e] = colour_counterfactuals(m["task"], m["seed"], m["variation"],
+                                            SimConfig(robot_visual_meshes=robot_meshes))
+    return out
+
+
 def _counterfactual_rows(cols: dict, cfs: list, goal_indices: np.ndarray) -> dict:
     """Rows of the episode's first keyframe pair, one per counterfactual, with its goal and target."""
     first = np.flatnonzero((cols["frame"] == 0) & (cols["keyframe_step"] == 0) & (cols["kind"] == 0))
@@ -69,8 +98,7 @@ def _counterfactual_rows(cols: dict, cfs: list, goal_indices: np.ndarray) -> dic
     space = ActionSpace(rotation_bins=ROTATION_BINS)
     rows = {name: np.repeat(cols[name][r:r + 1], len(cfs), axis=0) for name in cols}
     for k, (_, before, after) in enumerate(cfs):
-        pose = carried_pose(np.asarray(cols["target_pose"][r], np.float64), (before.position, before.quaternion),
-                            (after.position, after.quaternion))
+        pose = _moved(np.asarray(cols["target_pose"][r], np.float64), before, after)
         rows["target_pose"][k] = pose
         rows["rotation"][k] = quaternion_to_rotation_bins(pose[3:], space)
     rows["kind"][:] = COUNTERFACTUAL_KIND
@@ -119,10 +147,7 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     out_path = check_output(out, overwrite=overwrite)
     encoder = stage_encoder(config.language_encoder)
     robot_meshes = robot_visual_meshes_of(demos_manifest)
-    counterfactuals = {}
-    if config.colour_counterfactuals:
-        from peract_data.episodes import demos_colour_counterfactuals  # noqa: PLC0415 - it runs the simulator
-        counterfactuals = demos_colour_counterfactuals(reader, robot_meshes)
+    counterfactuals = _counterfactuals(reader, robot_meshes) if config.colour_counterfactuals else {}
     cf_goals = [g for e in sorted(counterfactuals) for g, _, _ in counterfactuals[e]]
     goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals) + cf_goals, encoder)
     cf_start, n_cf = {}, reader.num_episodes

@@ -40,8 +40,7 @@ from peract_data.dataset import (FORMAT, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, S
                                   RaggedArrayWriter)
 from peract_data.demo_store import DemoReader, robot_visual_meshes_of, task_modules_of
 from peract_data.errors import ArtifactError, option_int
-from peract_data.geometry import carried_pose
-from peract_data.keyframes import COUNTERFACTUAL_KIND, open_samples
+from peract_data.keyframes import open_samples
 from peract_data.language import encode_with_paraphrases
 from peract_data.language import stage_encoder as _encoder
 from peract_data.observation import EPISODE_LENGTH, PROPRIO_FIELDS, fused_point_cloud, proprio_vector
@@ -93,9 +92,6 @@ class VoxelizeConfig:
     """Action budget used to normalise the proprio time: ``(1 - t / (episode_length - 1)) * 2 - 1``."""
     scene_bounds: tuple[float, ...] = SCENE_BOUNDS
     """The box the grid covers, world frame: x, y, z min then max, metres (``peract_data.scene.SCENE_BOUNDS``)."""
-    colour_counterfactuals: bool = False
-    """Add the first action's colour counterfactuals, as the frames stage's option of that name
-    (``kind`` 2, no augmented copies). A deviation from the paper."""
 
     def validated(self) -> "VoxelizeConfig":
         """A normalised copy; ArtifactError (one line, naming the fix) for a bad value."""
@@ -123,18 +119,12 @@ class VoxelizeConfig:
                 aug = AugmentConfig(**aug)
             except (TypeError, ValueError) as e:
                 raise ArtifactError(f"invalid augmentation settings: {e}") from None
-        if not isinstance(self.colour_counterfactuals, bool):
-            raise ArtifactError(f"colour_counterfactuals must be true or false, got {self.colour_counterfactuals!r}")
         return VoxelizeConfig(voxel_size=v, augment_copies=k, shard_size=s, workers=w,
                               language_encoder=self.language_encoder.strip(), augment=aug, seed=seed,
-                              patch_size=p, episode_length=el, scene_bounds=_scene_bounds(self.scene_bounds),
-                              colour_counterfactuals=self.colour_counterfactuals)
+                              patch_size=p, episode_length=el, scene_bounds=_scene_bounds(self.scene_bounds))
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        if not self.colour_counterfactuals:   # off, an artifact keeps the content id it had before the option
-            del d["colour_counterfactuals"]
-        return d
+        return asdict(self)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "VoxelizeConfig":
@@ -213,11 +203,7 @@ def _voxelize_episode(job: Mapping[str, Any]) -> dict:
     low, cams, row_of = _episode_inputs(reader, e, frames, targets, cameras)
     clouds: dict[int, tuple] = {}
     original: dict[int, Any] = {}
-    moves = job.get("counterfactuals", [])
-    first = [s for s in range(len(frames)) if frames[s] == 0 and kinds[s] == 0
-             and int(np.searchsorted(keyframes, targets[s])) == 0][:1] if moves else []
-    moves = moves if first else []
-    n_out = len(frames) * (1 + cfg.augment_copies) + len(moves)
+    n_out = len(frames) * (1 + cfg.augment_copies)
     cols = {name: np.zeros((n_out,) + shape, dtype) for name, (dtype, shape) in SAMPLE_COLUMNS.items()
             if name not in ("voxel_ends", "task", "variation", "lang_index", "episode")}
     parts_index, parts_xyz, parts_rgb, counts = [], [], [], []
@@ -260,21 +246,6 @@ def _voxelize_episode(job: Mapping[str, Any]) -> dict:
             parts_rgb.append(sv.rgb)
             counts.append(len(sv))
             r += 1
-        if first and s == first[0]:   # the first keyframe pair's colour counterfactuals, right after it
-            for before, after in moves:
-                p_q = carried_pose(np.asarray(pose, np.float64), (np.asarray(before[:3]), np.asarray(before[3:])),
-                                   (np.asarray(after[:3]), np.asarray(after[3:])))
-                a = discretize(p_q[:3], p_q[3:], g_open, collide, space)
-                for name in cols:
-                    cols[name][r] = cols[name][r - 1 - cfg.augment_copies]
-                cols["kind"][r] = COUNTERFACTUAL_KIND
-                cols["translation"][r], cols["rotation"][r] = a.translation, a.rotation
-                cols["target_pose"][r] = p_q
-                parts_index.append(original[f].indices)
-                parts_xyz.append(original[f].xyz)
-                parts_rgb.append(original[f].rgb)
-                counts.append(len(original[f]))
-                r += 1
     cat = (lambda parts, shape, dt: np.concatenate(parts) if parts else np.zeros(shape, dt))
     return {
         "episode": e,
@@ -297,8 +268,7 @@ def _worker_init() -> None:
 # The stage
 # ---------------------------------------------------------------------------------------------
 
-def _jobs(demos_path: str, demos_id: str, kf, reader, config: VoxelizeConfig,
-          counterfactuals: Mapping[int, list] = {}) -> list[dict]:
+def _jobs(demos_path: str, demos_id: str, kf, reader, config: VoxelizeConfig) -> list[dict]:
     samples = kf.samples
     ep = np.asarray(samples["episode"], np.int64)
     if len(ep) and (ep.min() < 0 or ep.max() >= reader.num_episodes):
@@ -315,8 +285,6 @@ def _jobs(demos_path: str, demos_id: str, kf, reader, config: VoxelizeConfig,
             "source": rows.tolist(), "frame": samples["frame"][rows].tolist(),
             "target": samples["target"][rows].tolist(), "kind": samples["kind"][rows].tolist(),
             "keyframes": np.asarray(kf.keyframes(int(e)), np.int64).tolist(),
-            "counterfactuals": [([*b.position, *b.quaternion], [*a.position, *a.quaternion])
-                                for _, b, a in counterfactuals.get(int(e), [])],
         })
     return jobs
 
@@ -336,11 +304,9 @@ def _results(jobs: list[dict], config: VoxelizeConfig, progress: bool) -> Iterab
 
 
 def _gather(results: Iterable[dict], writers: dict, task_index: np.ndarray, variation: np.ndarray,
-            goal_index: np.ndarray, cf_goal_index: Mapping[int, np.ndarray] = {},
-            ) -> tuple[dict[str, np.ndarray], int, tuple[int, int, int]]:
+            goal_index: np.ndarray) -> tuple[dict[str, np.ndarray], int, tuple[int, int, int]]:
     """Append every episode's voxels (in order) to ``writers``; return the per-sample columns, the
-    number of voxels and the augmentation counts (draws, gave up, targets outside the bounds).
-    ``cf_goal_index``: per episode, the goals of its colour counterfactual rows, in order."""
+    number of voxels and the augmentation counts (draws, gave up, targets outside the bounds)."""
     cols: dict[str, list[np.ndarray]] = {name: [] for name in SAMPLE_COLUMNS}
     tries = gave_up = clipped = 0
     total = 0
@@ -353,10 +319,7 @@ def _gather(results: Iterable[dict], writers: dict, task_index: np.ndarray, vari
         total += int(res["counts"].sum())
         cols["task"].append(np.full(n, task_index[e], np.int32))
         cols["variation"].append(np.full(n, variation[e], np.int32))
-        lang = np.full(n, goal_index[e], np.int32)
-        cf = res["columns"]["kind"] == COUNTERFACTUAL_KIND
-        lang[cf] = cf_goal_index.get(e, np.zeros(0, np.int32))[:int(cf.sum())]
-        cols["lang_index"].append(lang)
+        cols["lang_index"].append(np.full(n, goal_index[e], np.int32))
         cols["episode"].append(np.full(n, e, np.int64))
         for name in ("index", "xyz", "rgb"):
             writers[name].append(res[name])
@@ -388,21 +351,13 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     demos_manifest, kf_manifest, reader, kf = open_samples(demos, keyframes, out)
     out_path = check_output(out, overwrite=overwrite)
     demos_path = str(Path(os.path.abspath(os.fspath(demos))))
-    robot_meshes = robot_visual_meshes_of(demos_manifest)
-    counterfactuals = {}
-    if config.colour_counterfactuals:
-        from peract_data.episodes import demos_colour_counterfactuals  # noqa: PLC0415 - it runs the simulator
-        counterfactuals = demos_colour_counterfactuals(reader, robot_meshes)
-    jobs = _jobs(demos_path, demos_manifest["content_id"], kf, reader, config, counterfactuals)
+    jobs = _jobs(demos_path, demos_manifest["content_id"], kf, reader, config)
     encoder = _encoder(config.language_encoder)
-    cf_goals = [g for e in sorted(counterfactuals) for g, _, _ in counterfactuals[e]]
     goals, tokens, mask, pooled, goal_index, paraphrase_rows = encode_with_paraphrases(
-        [*reader.goals, *cf_goals], [*reader.goal_paraphrases, *((g,) for g in cf_goals)], encoder)
-    cf_goal_index, n = {}, reader.num_episodes
-    for e in sorted(counterfactuals):
-        cf_goal_index[e], n = np.asarray(goal_index[n:n + len(counterfactuals[e])], np.int32), n + len(counterfactuals[e])
+        reader.goals, reader.goal_paraphrases, encoder)
     V = config.voxel_size
     resolved = config.to_dict()
+    robot_meshes = robot_visual_meshes_of(demos_manifest)
     resolved.update({"cameras": list(reader.cameras),
                      "robot_visual_meshes": robot_meshes,
                      "rotation_bins": ROTATION_BINS, "rotation_convention": ROTATION_CONVENTION,
@@ -427,7 +382,7 @@ def voxelize_demos(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
             "rgb": RaggedArrayWriter(vg, "rgb", np.uint8, (3,), VOXEL_CHUNK, VOXEL_SHARD_CHUNKS),
         }
         columns, total, (tries, gave_up, clipped) = _gather(_results(jobs, config, progress), writers, task_index,
-                                                            variation, goal_index, cf_goal_index)
+                                                            variation, goal_index)
         S = len(columns["voxel_ends"])
         _write_table(g.create_group("samples"), columns, max(1, min(config.shard_size, S)))
         language = {"tokens": tokens.astype(np.float32), "mask": mask.astype(bool),
@@ -489,8 +444,6 @@ def _summary(columns: dict, counts: np.ndarray, reader, config: VoxelizeConfig, 
                          "mean_draws": round(tries / n_copies, 3) if n_copies else 0.0, "gave_up": int(gave_up)},
         "targets_outside_bounds": int(clipped),
         "tasks": per_task,
-        **({"colour_counterfactuals": int((columns["kind"] == COUNTERFACTUAL_KIND).sum())}
-           if config.colour_counterfactuals else {}),
     }
 
 

@@ -2,21 +2,15 @@
 the frames stage's ``colour_counterfactuals`` samples, on real scenes and demos."""
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
-from peract_data.dataset import VoxelShards
 from peract_data.episodes import colour_counterfactuals, record_demo, seeded_episode
 from peract_data.frames import FrameSamples
-from peract_data.geometry import carried_pose
 from peract_data.sim.world import SimConfig
 from peract_data.tasks.push_buttons import NUM_BUTTONS, sequence
-from peract_data.keyframes import COUNTERFACTUAL_KIND
-from stages.frames import FramesConfig, extract_frames
+from stages.frames import COUNTERFACTUAL_KIND, FramesConfig, _moved, extract_frames
 from stages.generate import GenerateConfig, generate_demos
-from stages.voxelize import VoxelizeConfig, voxelize_demos
 from stages.keyframe import extract_keyframes
 
 
@@ -33,8 +27,7 @@ def test_the_counterfactual_target_is_the_oracles_for_the_other_colour(task, see
         scene = {n: world.body_pose(n)[0] for n in world.bodies}
     for goal, first, other in cfs:
         assert np.array_equal(first.position, demo.waypoints[0].position)      # the demo's own first target
-        moved = carried_pose(np.concatenate([first.position, first.quaternion]), (first.position, first.quaternion),
-                             (other.position, other.quaternion))
+        moved = _moved(np.concatenate([first.position, first.quaternion]), first, other)
         assert np.allclose(moved[:3], other.position) and abs(abs(moved[3:] @ other.quaternion) - 1) < 1e-9
         assert goal != demo.goal and goal.split()[:1] == demo.goal.split()[:1]
         colour = next(w for w in goal.replace(",", " ").split() if w not in demo.goal.split())
@@ -45,31 +38,20 @@ def test_the_counterfactual_target_is_the_oracles_for_the_other_colour(task, see
     assert colour_counterfactuals("open_drawer", 1, 0) == []
 
 
-@pytest.fixture(scope="module")
-def buttons(tmp_path_factory):
-    """Two real push_buttons demos at 32 px and their keyframes."""
-    out = tmp_path_factory.mktemp("buttons")
-    demos, kf = out / "demos", out / "kf"
+def test_frames_add_a_counterfactual_first_sample_per_other_colour(tmp_path):
+    demos, kf = tmp_path / "demos", tmp_path / "kf"
     generate_demos(GenerateConfig(tasks=("push_buttons",), episodes=2, split="train", variations="balanced",
-                                  image_size=32), demos, progress=False)
+                                  image_size=32),
+                   demos, progress=False)
     extract_keyframes(demos, kf)
-    return demos, kf
-
-
-def _others(cols) -> int:
-    """Colours a goal of these episodes' variations leaves to name: 3 - n for a goal of n buttons."""
-    variations = dict(zip(cols["episode"].tolist(), cols["variation"].tolist()))
-    return sum(NUM_BUTTONS - len(sequence(v)) for v in variations.values())
-
-
-def test_frames_add_a_counterfactual_first_sample_per_other_colour(buttons, tmp_path):
-    demos, kf = buttons
     plain = extract_frames(demos, kf, tmp_path / "plain", FramesConfig(language_encoder="hash"))
     m = extract_frames(demos, kf, tmp_path / "cf", FramesConfig(language_encoder="hash", colour_counterfactuals=True))
     assert "colour_counterfactuals" not in plain["config"] and m["content_id"] != plain["content_id"]
     samples = FrameSamples(tmp_path / "cf")
     cols, goals = samples.columns, samples.attrs["goals"]
-    others = _others(cols)
+    # a goal of n of the 3 buttons leaves 3 - n others to name
+    variations = dict(zip(cols["episode"].tolist(), cols["variation"].tolist()))
+    others = sum(NUM_BUTTONS - len(sequence(v)) for v in variations.values())
     assert m["summary"]["colour_counterfactuals"] == others == m["summary"]["samples"] - plain["summary"]["samples"]
     assert others > 0
     for r in np.flatnonzero(cols["kind"] == COUNTERFACTUAL_KIND):
@@ -79,26 +61,3 @@ def test_frames_add_a_counterfactual_first_sample_per_other_colour(buttons, tmp_
         assert goals[cols["lang_index"][r]] != goals[cols["lang_index"][orig]]
         assert cols["target_pose"][r][2] == pytest.approx(cols["target_pose"][orig][2])   # above another button
         assert np.linalg.norm(cols["target_pose"][r][:2] - cols["target_pose"][orig][:2]) > 0.1
-
-
-def test_voxelize_adds_the_same_counterfactuals_over_the_first_frames_voxels(buttons, tmp_path):
-    demos, kf = buttons
-    config = VoxelizeConfig(voxel_size=20, patch_size=5, language_encoder="hash", augment_copies=1)
-    plain = voxelize_demos(demos, kf, tmp_path / "plain", config)
-    m = voxelize_demos(demos, kf, tmp_path / "cf", dataclasses.replace(config, colour_counterfactuals=True))
-    assert "colour_counterfactuals" not in plain["config"] and m["content_id"] != plain["content_id"]
-    frames = extract_frames(demos, kf, tmp_path / "frames", FramesConfig(language_encoder="hash",
-                                                                        colour_counterfactuals=True))
-    vox, fr = VoxelShards(tmp_path / "cf"), FrameSamples(tmp_path / "frames")
-    cols = vox.columns
-    cf = np.flatnonzero(cols["kind"] == COUNTERFACTUAL_KIND)
-    assert len(cf) == m["summary"]["colour_counterfactuals"] == frames["summary"]["colour_counterfactuals"] == _others(cols)
-    fr_cf = np.flatnonzero(fr.columns["kind"] == COUNTERFACTUAL_KIND)
-    assert np.allclose(cols["target_pose"][cf], fr.columns["target_pose"][fr_cf])      # the same targets as frames'
-    assert [vox.attrs["goals"][i] for i in cols["lang_index"][cf]] == [fr.attrs["goals"][i] for i in fr.columns["lang_index"][fr_cf]]
-    for r in cf:
-        orig = np.flatnonzero((cols["episode"] == cols["episode"][r]) & (cols["kind"] == 0) & (cols["frame"] == 0)
-                              & (cols["copy"] == 0))[0]
-        same, first = vox.sparse([r, orig])
-        assert np.array_equal(same.indices, first.indices)                           # the first frame's voxels
-        assert cols["copy"][r] == 0 and not np.array_equal(cols["translation"][r], cols["translation"][orig])
