@@ -64,25 +64,6 @@ def record_demo(task: str, seed: int, image_size: int = 128, sim_config: SimConf
                              success=success, waypoints=waypoints, frames=recorder.arrays())
 
 
-def colour_counterfactuals(task: str, seed: int, variation: int,
-                           sim_config: SimConfig | None = None) -> list[tuple[str, Waypoint, Waypoint]]:
-    """The first action's colour counterfactuals of an episode: for each other colour its first
-    target could have had (``Task.first_target_colours``), ``(goal naming it, the oracle's first
-    waypoint, the oracle's first waypoint for that goal)``, both from the episode's start scene.
-    A demo's first frame with such a goal and target teaches what 10 demos cannot: the same scene,
-    another colour named, another target. Empty for a task whose first target has no colour."""
-    cfg = sim_config or SimConfig()
-    with seeded_episode(task, seed, cfg, variation) as (t, _, _, _):
-        colours = t.first_target_colours()
-    out = []
-    for colour in colours:
-        with seeded_episode(task, seed, cfg, variation) as (t, _, world, _):
-            first = next(iter(t.oracle(world)))
-            goal = t.rename_first_target(colour)
-            out.append((goal, first, next(iter(t.oracle(world)))))
-    return out
-
-
 @contextmanager
 def seeded_episode(task: str, seed: int, sim_config: SimConfig, variation: int | None = None):
     """The start that a demo, an evaluation episode and a replay of the same seed share: the task,

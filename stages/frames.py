@@ -23,8 +23,7 @@ from peract_data.dataset import RaggedArrayWriter
 from peract_data.demo_store import robot_visual_meshes_of, task_modules_of
 from peract_data.errors import ArtifactError, option_int
 from peract_data.frames import FORMAT, IMAGE_ARRAYS, IMAGE_SHARD, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, STORE
-from peract_data.demos import Waypoint
-from peract_data.geometry import quat_multiply, quat_normalize, quat_to_matrix
+from peract_data.geometry import quat_normalize
 from peract_data.keyframes import open_samples
 from peract_data.language import encode_unique, stage_encoder
 from peract_data.observation import EPISODE_LENGTH, PROPRIO_FIELDS, proprio_vector
@@ -46,64 +45,13 @@ class FramesConfig:
     """Language encoder for the goals, as voxelize's (minilm, hash, hash:DIM, clip:PATH)."""
     episode_length: int = EPISODE_LENGTH
     """Action budget used to normalise the proprio time, as voxelize's."""
-    colour_counterfactuals: bool = False
-    """Add, for each demo whose first target has a colour, a sample per other colour it could have
-    had: the demo's first frame, the goal naming that colour and the oracle's first target for it
-    (``kind`` 2; ``peract_data.episodes.colour_counterfactuals``). A deviation from the paper."""
 
     def validated(self) -> "FramesConfig":
         option_int(self.episode_length, "episode length", 2)
         if not isinstance(self.language_encoder, str) or not self.language_encoder.strip():
             raise ArtifactError("--language-encoder must be a name (minilm, hash, hash:DIM or clip:PATH)")
-        if not isinstance(self.colour_counterfactuals, bool):
-            raise ArtifactError(f"colour_counterfactuals must be true or false, got {self.colour_counterfactuals!r}")
         return FramesConfig(cameras=tuple(self.cameras), language_encoder=self.language_encoder.strip(),
-                            episode_length=int(self.episode_length), colour_counterfactuals=self.colour_counterfactuals)
-
-
-COUNTERFACTUAL_KIND = 2
-"""``kind`` of a colour counterfactual sample (0 keyframe pair, 1 demo augmentation)."""
-
-
-def _moved(pose: np.ndarray, before: Waypoint, after: Waypoint) -> np.ndarray:
-    """``pose`` (xyz, xyzw) carried by the rigid motion that takes waypoint ``before`` to ``after``."""
-    rel = quat_multiply(after.quaternion, before.quaternion * [-1, -1, -1, 1])
-    quat = quat_normalize(quat_multiply(rel, pose[3:]))
-    quat = -quat if quat[3] < 0 else quat
-    return np.concatenate([after.position + quat_to_matrix(rel) @ (pose[:3] - before.position), quat])
-
-
-def _counterfactuals(reader, robot_meshes: str) -> dict[int, list[tuple[str, Waypoint, Waypoint]]]:
-    """Per episode, its first action's colour counterfactuals (registered tasks only)."""
-    from peract_data.episodes import colour_counterfactuals  # noqa: PLC0415 - these import the simulator
-    from peract_data.sim.world import SimConfig  # noqa: PLC0415
-    from peract_data.tasks import TASKS  # noqa: PLC0415
-    from peract_data.tasks.base import Task  # noqa: PLC0415
-    out = {}
-    for e in range(reader.num_episodes):
-        m = reader.episode_meta(e)
-        cls = TASKS.get(m["task"])
-        if cls is not None and cls.first_target_colours is not Task.first_target_colours:
-            out[e] = colour_counterfactuals(m["task"], m["seed"], m["variation"],
-                                            SimConfig(robot_visual_meshes=robot_meshes))
-    return out
-
-
-def _counterfactual_rows(cols: dict, cfs: list, goal_indices: np.ndarray) -> dict:
-    """Rows of the episode's first keyframe pair, one per counterfactual, with its goal and target."""
-    first = np.flatnonzero((cols["frame"] == 0) & (cols["keyframe_step"] == 0) & (cols["kind"] == 0))
-    if not len(first) or not cfs:
-        return {}
-    r = int(first[0])
-    space = ActionSpace(rotation_bins=ROTATION_BINS)
-    rows = {name: np.repeat(cols[name][r:r + 1], len(cfs), axis=0) for name in cols}
-    for k, (_, before, after) in enumerate(cfs):
-        pose = _moved(np.asarray(cols["target_pose"][r], np.float64), before, after)
-        rows["target_pose"][k] = pose
-        rows["rotation"][k] = quaternion_to_rotation_bins(pose[3:], space)
-    rows["kind"][:] = COUNTERFACTUAL_KIND
-    rows["lang_index"] = goal_indices
-    return rows
+                            episode_length=int(self.episode_length))
 
 
 def _episode_samples(reader, kf, e: int, rows: np.ndarray, episode_length: int) -> dict:
@@ -146,19 +94,12 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
         raise ArtifactError(f"--cameras {','.join(unknown)}: the demos have {', '.join(reader.cameras)}")
     out_path = check_output(out, overwrite=overwrite)
     encoder = stage_encoder(config.language_encoder)
+    goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals), encoder)
     robot_meshes = robot_visual_meshes_of(demos_manifest)
-    counterfactuals = _counterfactuals(reader, robot_meshes) if config.colour_counterfactuals else {}
-    cf_goals = [g for e in sorted(counterfactuals) for g, _, _ in counterfactuals[e]]
-    goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals) + cf_goals, encoder)
-    cf_start, n_cf = {}, reader.num_episodes
-    for e in sorted(counterfactuals):
-        cf_start[e], n_cf = n_cf, n_cf + len(counterfactuals[e])
     resolved = {**asdict(config), "cameras": list(cameras), "scene_bounds": list(SCENE_BOUNDS),
                 "robot_visual_meshes": robot_meshes, "rotation_bins": ROTATION_BINS,
                 "rotation_convention": ROTATION_CONVENTION, "language_dim": int(encoder.dim),
                 "proprio": list(PROPRIO_FIELDS)}
-    if not config.colour_counterfactuals:   # off, an artifact keeps the content id it had before the option
-        del resolved["colour_counterfactuals"]
     task_modules = task_modules_of(demos_manifest)
     if task_modules:   # only then: the suite's own data keeps its config (and content id)
         resolved["task_modules"] = task_modules
@@ -188,12 +129,8 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
             cols["variation"][:] = reader.meta["variation"][e]
             cols["lang_index"][:] = goal_index[e]
             cols["episode"][:] = e
-            cfs = counterfactuals.get(e, [])
-            extra = _counterfactual_rows(cols, cfs, goal_index[cf_start.get(e, 0) + np.arange(len(cfs))])
             for name in SAMPLE_COLUMNS:
                 parts[name].append(cols[name])
-                if extra:
-                    parts[name].append(extra[name])
         for w in writers.values():
             w.close()
         S = int(sum(len(p) for p in parts["frame_row"]))
@@ -221,8 +158,6 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
                         "episodes": int(len(np.unique(columns["episode"][columns["task"] == i])))}
                     for i, t in enumerate(reader.tasks)}
         summary = {"samples": S, "frames": n_rows, "cameras": list(cameras), "image_size": int(H), "tasks": per_task}
-        if config.colour_counterfactuals:
-            summary["colour_counterfactuals"] = int((columns["kind"] == COUNTERFACTUAL_KIND).sum())
         manifest = make_manifest(KIND, resolved, schema_version=SCHEMA_VERSION, inputs=inputs, summary=summary,
                                  version=code_version(), store=Path(tmp) / STORE)
         write_manifest(tmp, manifest)

@@ -115,18 +115,6 @@ class Task:
         """The paper's success metric for this task, on the current state."""
         raise NotImplementedError
 
-    def first_target_colours(self) -> list[str]:
-        """The other colours this scene's first target could have had: the colours of the
-        distractors that a goal of this task could name where it names the first target's (the
-        first action's colour counterfactuals, ``peract_data.episodes.colour_counterfactuals``).
-        Empty where the first target has no colour."""
-        return []
-
-    def rename_first_target(self, colour: str) -> str:
-        """Make ``colour`` (one of ``first_target_colours``) the colour the goal names for the
-        first target, for the oracle and the success check; returns that goal."""
-        raise NotImplementedError(f"{self.name}: its first target has no colour")
-
     @classmethod
     def check_variation(cls, variation: int) -> None:
         if not 0 <= variation < cls.num_variations:

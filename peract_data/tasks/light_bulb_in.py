@@ -37,7 +37,7 @@ from peract_data.tasks import _motion
 from peract_data.tasks.assets import lamp
 from peract_data.tasks.assets.screw import (SCREW_THRESHOLD, SEATED_MARGIN, SEATED_MAX_TILT, SEATED_Z_TOL, TwistToSeat,
                                             screw_in_waypoints, yaw_and_tilt)
-from peract_data.tasks.base import COLOR_NAMES, COLORS, Task, fill_template, other_color
+from peract_data.tasks.base import COLOR_NAMES, COLORS, Task, other_color
 
 LAMP_REGION = ((0.45, 0.60), (-0.18, 0.18))
 HOLDER_REGION = ((0.36, 0.64), (-0.28, 0.28))
@@ -103,14 +103,6 @@ class LightBulbIn(Task):
         dock = world.body_pose("lamp_stand")[0]
         self.threads = {name: TwistToSeat(world, name, dock, lamp.CAP_BOTTOM, lamp.ENGAGED_Z, SEATED_RADIAL_TOL)
                         for name in (self.target_bulb, self.distractor_bulb)}
-
-    def first_target_colours(self) -> list[str]:
-        return [self.distractor]
-
-    def rename_first_target(self, colour: str) -> str:
-        self.color, self.distractor = colour, self.color
-        self.target_bulb, self.distractor_bulb = self.distractor_bulb, self.target_bulb
-        return fill_template(self.template, colour)
 
     # ---- state ----------------------------------------------------------------------------------
     def seated(self, world: World, bulb: str) -> bool:

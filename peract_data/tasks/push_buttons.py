@@ -45,11 +45,6 @@ def sequence(variation: int) -> list[str]:
     return [COLOR_NAMES[(variation + 7 * k) % len(COLOR_NAMES)] for k in range(n)]
 
 
-def _goal(colors: list[str]) -> str:
-    # The template's optional part repeats once per further button: more than blanks to fill.
-    return "push the " + ", then the ".join(f"{c} button" for c in colors)
-
-
 class PushButtons(Task):
     name = "push_buttons"
     num_variations = 50
@@ -58,8 +53,10 @@ class PushButtons(Task):
     paper_keyframes = 3.8
 
     def goal(self, variation: int) -> str:
+        # The template's optional part repeats once per further button: more than blanks to fill.
         self.check_variation(variation)
-        return _goal(sequence(variation))
+        colors = sequence(variation)
+        return "push the " + ", then the ".join(f"{c} button" for c in colors)
 
     def build_scene(self, world: World, rng: np.random.Generator) -> None:
         self.targets = sequence(self.variation)
@@ -109,13 +106,6 @@ class PushButtons(Task):
             yield Waypoint(top + [0.0, 0.0, ABOVE], quat, gripper_open=False, ignore_collisions=False)
             press = top + [0.0, 0.0, FINGERTIP_BELOW_TOOL - PRESS_DEPTH]
             yield Waypoint(press, quat, gripper_open=False, ignore_collisions=True)
-
-    def first_target_colours(self) -> list[str]:
-        return [c for c in self.button_names if c not in self.targets]
-
-    def rename_first_target(self, colour: str) -> str:
-        self.targets = [colour, *self.targets[1:]]
-        return _goal(self.targets)
 
     def first_presses(self) -> list[str]:
         """Colours in the order each button was first pressed."""

@@ -32,7 +32,7 @@ from peract_data.demos import Waypoint
 from peract_data.geometry import quat_from_axis_angle, quat_to_matrix, top_down_quat
 from peract_data.sim.world import World
 from peract_data.tasks import _motion
-from peract_data.tasks.base import COLOR_NAMES, COLORS, Task, fill_template, other_color
+from peract_data.tasks.base import COLOR_NAMES, COLORS, Task, other_color
 
 BLOCK_HALF = 0.025
 BLOCK_MASS = 0.1
@@ -119,15 +119,6 @@ class StackBlocks(Task):
         self.color, self.distractor = color, distractor
 
     # ---- geometry helpers ------------------------------------------------------------------------
-    def first_target_colours(self) -> list[str]:
-        return [self.distractor]
-
-    def rename_first_target(self, colour: str) -> str:
-        # 4 blocks of each colour: the distractors' colour is a goal of the same count
-        self.color, self.distractor = colour, self.color
-        self.target_blocks, self.distractor_blocks = self.distractor_blocks, self.target_blocks
-        return fill_template(self.template, (str(self.count), colour))
-
     def _platform(self, world: World) -> tuple[np.ndarray, np.ndarray]:
         pos, quat = world.body_pose("platform")
         return pos[:2], quat_to_matrix(quat)[:2, :2]
