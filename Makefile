@@ -3,6 +3,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PIPELINE_OUT ?= runs/pipeline
 SUITE_OUT ?= runs/suite
+SUITE_ZOOM_OUT ?= runs/suite-rvt-zoom
 LEROBOT_VENV ?= .venv-lerobot
 LEROBOT_CHECK_OUT ?= runs/lerobot-check
 # tcmalloc speeds CPU training (with glibc malloc the 3D convs spend long in page faults):
@@ -10,7 +11,7 @@ LEROBOT_CHECK_OUT ?= runs/lerobot-check
 WITH_TCMALLOC := tc=$$(ls /usr/lib/*-linux-gnu/libtcmalloc_minimal.so.4 2>/dev/null | head -n1); \
 	if [ -n "$$tc" ]; then export LD_PRELOAD=$$tc; fi;
 
-.PHONY: install test pipeline reproduce reproduce-rvt bench gpu-check lerobot-check clean
+.PHONY: install test pipeline reproduce reproduce-rvt reproduce-rvt-zoom bench gpu-check lerobot-check clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -45,6 +46,11 @@ reproduce: $(STAMP)
 # `make reproduce` has not made them): SUITE_OUT/run-rvt, SUITE_OUT/results-rvt.md.
 reproduce-rvt: $(STAMP)
 	$(WITH_TCMALLOC) $(VENV)/bin/peract pipeline --recipe suite_rvt --out $(SUITE_OUT)
+
+# The successor with RVT-2's coarse-to-fine zoom, the toolkit's best agent so far, in its own
+# folder (its run-rvt/ would clash with reproduce-rvt's): SUITE_ZOOM_OUT/results-rvt.md.
+reproduce-rvt-zoom: $(STAMP)
+	$(WITH_TCMALLOC) $(VENV)/bin/peract pipeline --recipe suite_rvt_zoom --out $(SUITE_ZOOM_OUT)
 
 bench: $(STAMP)
 	$(WITH_TCMALLOC) $(PY) bench/generate.py

@@ -202,6 +202,9 @@ def test_suite_recipe_at_smoke_size_runs_the_same_code_path(tmp_path):
     rvt = load_recipe("suite_rvt")
     assert (rvt.train.method, rvt.test_episodes, rvt.eval.variations) == ("rvt", 25, "balanced")
     assert (rvt.tasks, rvt.generate, rvt.keyframe) == (suite.tasks, suite.generate, suite.keyframe)
+    zoom = load_recipe("suite_rvt_zoom")      # the successor's zoom: the same demos, frames and protocol
+    assert (zoom.train.model, zoom.frames, zoom.eval, zoom.test_episodes) == ("cpu_zoom", rvt.frames, rvt.eval, 25)
+    assert (zoom.tasks, zoom.generate, zoom.keyframe) == (suite.tasks, suite.generate, suite.keyframe)
     demos_id = json.loads((tmp_path / "suite/demos_train/manifest.json").read_text())["content_id"]
     peract_report = (tmp_path / "suite/results.md").read_text()
     small_rvt = dataclasses.replace(
