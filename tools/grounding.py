@@ -1,5 +1,5 @@
 """Colour grounding of acted episodes, per task: how often the first coloured object an agent's
-actions reach has the colour its goal names first (issue 30, lever 6: a script, not a timed test).
+actions reach has the colour its goal names first (a script, not a timed test).
 
     python tools/grounding.py runs/suite-5k/run/eval/test/results.json --demos runs/suite/demos
 
