@@ -23,7 +23,7 @@ def test_the_oracle_reaches_the_named_button_first_and_a_distractor_reads_as_ano
 
     demo = record_demo("push_buttons", seed, render=False, variation=variation)
     assert named_colour(demo.goal) == goal_colour
-    oracle = [(wp.position) for wp in demo.waypoints]
+    oracle = [wp.position for wp in demo.waypoints]
     assert first_reached(oracle, bodies, radius=0.05) == goal_colour
 
     other = next(xy for c, xy in bodies.values() if c != goal_colour)

@@ -62,8 +62,10 @@ def measure(episodes, radius: float) -> dict[str, dict]:
     out: dict[str, dict] = defaultdict(lambda: {"episodes": 0, "named": 0, "other": 0, "none": 0, "chance": []})
     for task, seed, variation, goal, positions in episodes:
         colour = named_colour(goal)
+        if colour is None:   # no colour named: no scene to rebuild
+            continue
         bodies = coloured_bodies(task, seed, variation)
-        if colour is None or not bodies:
+        if not bodies:
             continue
         row = out[task]
         reached = first_reached(positions, bodies, radius)
