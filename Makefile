@@ -47,7 +47,7 @@ reproduce: $(STAMP)
 reproduce-rvt: $(STAMP)
 	$(WITH_TCMALLOC) $(VENV)/bin/peract pipeline --recipe suite_rvt --out $(SUITE_OUT)
 
-# The successor with RVT-2's coarse-to-fine zoom, the toolkit's best agent so far, in its own
+# The successor with RVT-2's coarse-to-fine zoom, in its own
 # folder (its run-rvt/ would clash with reproduce-rvt's): SUITE_ZOOM_OUT/results-rvt.md.
 reproduce-rvt-zoom: $(STAMP)
 	$(WITH_TCMALLOC) $(VENV)/bin/peract pipeline --recipe suite_rvt_zoom --out $(SUITE_ZOOM_OUT)
