@@ -21,10 +21,6 @@ Encoders (``get_encoder(name)``):
 ``"clip:PATH"`` - :class:`CLIPEncoder`
     A CLIP text tower from local weights at PATH (a Hugging Face ``transformers`` CLIP directory).
     The paper's encoder; nothing is downloaded.
-``"NAME+colour"`` - :class:`ColourWordEncoder`
-    Encoder NAME's features with four more per token: the RGB that the XKCD colour survey (as
-    shipped in matplotlib) gives the token's word, and a flag, 0 for words that name no colour.
-    A stand-in for what CLIP knows and MiniLM does not: how a colour word looks.
 
 ``encode_unique`` encodes each distinct goal once (a dataset has few distinct goals).
 """
@@ -105,10 +101,6 @@ class HashEncoder:
             self._cache[word] = v
         return v
 
-    def token_words(self, goal: str) -> list[str | None]:
-        """The word of each of ``goal``'s tokens (one token a word)."""
-        return self.words(goal)[:self.max_tokens]
-
     def encode(self, goals):
         goals = _check_goals(goals)
         B, L, D = len(goals), self.max_tokens, self.dim
@@ -187,10 +179,6 @@ class MiniLMEncoder:
         self.transformer = model[0].auto_model
         self.dim = int(self.transformer.config.hidden_size)
 
-    def token_words(self, goal: str) -> list[str | None]:
-        """The word of each of ``goal``'s tokens (None for ``[CLS]``, ``[SEP]``)."""
-        return _offset_words(self.tokenizer, goal, self.max_tokens)
-
     def encode(self, goals):
         import torch
 
@@ -251,10 +239,6 @@ class CLIPEncoder:
         self.name = f"clip:{path}"
         self.dim = int(self.model.config.hidden_size)
 
-    def token_words(self, goal: str) -> list[str | None]:
-        """The word of each of ``goal``'s tokens (None for the start and end tokens)."""
-        return _offset_words(self.tokenizer, goal, self.max_tokens)
-
     def encode(self, goals):
         import torch
 
@@ -270,85 +254,15 @@ class CLIPEncoder:
         return tokens.astype(np.float32), m.cpu().numpy(), pooled.astype(np.float32)
 
 
-def _offset_words(tokenizer, goal: str, max_tokens: int) -> list[str | None]:
-    """The lower-cased word (``\\w+``) that each token of a fast tokenizer's encoding of ``goal``
-    starts in; None for special tokens."""
-    offsets = tokenizer(goal, truncation=True, max_length=max_tokens, return_offsets_mapping=True)["offset_mapping"]
-    spans = [(m.start(), m.end(), m.group().lower()) for m in _WORD.finditer(goal)]
-    words: list[str | None] = []
-    for start, end in offsets:
-        words.append(None if end <= start else
-                     next((w for a, b, w in spans if a <= start < b), None))
-    return words
-
-
-# ----------------------------------------------------------------------------------------------
-# Colour words (the XKCD colour survey's names and RGB)
-# ----------------------------------------------------------------------------------------------
-
-COLOUR_SUFFIX = "+colour"
-COLOUR_FEATURES = 4
-"""Per token: r, g, b in [0, 1] and a flag, 1 for a word that names a colour."""
-
-_SPELLINGS = {"gray": "grey"}
-
-
-def colour_of_word(word: str | None) -> tuple[float, float, float] | None:
-    """The RGB of the one-word colour name ``word`` in the XKCD colour survey, or None."""
-    if not word:
-        return None
-    from matplotlib.colors import XKCD_COLORS, to_rgb  # noqa: PLC0415 - the table, loaded on use
-
-    hex_ = XKCD_COLORS.get("xkcd:" + _SPELLINGS.get(word, word))
-    return None if hex_ is None else tuple(float(c) for c in to_rgb(hex_))
-
-
-class ColourWordEncoder:
-    """A base encoder's features with :data:`COLOUR_FEATURES` more per token: the colour that the
-    token's word names (:func:`colour_of_word`) and a flag. ``pooled`` is the base's, and the mean
-    colour features of the colour tokens, L2-normalised together."""
-
-    def __init__(self, base: LanguageEncoder):
-        if not hasattr(base, "token_words"):
-            raise ValueError(f"the {base.name!r} encoder cannot name the word of a token, so takes no '{COLOUR_SUFFIX}'")
-        self.base = base
-        self.name = base.name + COLOUR_SUFFIX
-        self.dim = int(base.dim) + COLOUR_FEATURES
-        self.max_tokens = int(base.max_tokens)
-
-    def colour_features(self, goal: str) -> np.ndarray:
-        """(max_tokens, COLOUR_FEATURES) float32: each token's colour and flag; 0 past the tokens."""
-        out = np.zeros((self.max_tokens, COLOUR_FEATURES), np.float32)
-        for i, word in enumerate(self.base.token_words(goal)[:self.max_tokens]):
-            rgb = colour_of_word(word)
-            if rgb is not None:
-                out[i] = (*rgb, 1.0)
-        return out
-
-    def encode(self, goals):
-        goals = _check_goals(goals)
-        tokens, mask, pooled = self.base.encode(goals)
-        colour = np.stack([self.colour_features(g) for g in goals]) if goals else \
-            np.zeros((0, self.max_tokens, COLOUR_FEATURES), np.float32)
-        colour *= mask[..., None]
-        n = colour[..., 3:].sum(1)
-        mean_colour = colour.sum(1) / np.maximum(n, 1)
-        pooled = _normalize_rows(np.concatenate([pooled, mean_colour], 1))
-        return np.concatenate([tokens, colour], -1).astype(np.float32), mask, pooled
-
-
 # ----------------------------------------------------------------------------------------------
 # Factory and helpers
 # ----------------------------------------------------------------------------------------------
 
 def get_encoder(name: str = "minilm", device: str = "cpu") -> LanguageEncoder:
-    """"minilm" (default), "hash" / "hash:DIM", or "clip:PATH", each optionally with "+colour".
-    MiniLM missing raises :class:`LanguageEncoderUnavailable` with install instructions (no
-    silent fallback)."""
+    """"minilm" (default), "hash" / "hash:DIM", or "clip:PATH". MiniLM missing raises
+    :class:`LanguageEncoderUnavailable` with install instructions (no silent fallback)."""
     name = (name or "minilm").strip()
     low = name.lower()
-    if low.endswith(COLOUR_SUFFIX):
-        return ColourWordEncoder(get_encoder(name[:-len(COLOUR_SUFFIX)], device=device))
     if low == "minilm":
         if not minilm_available():
             raise LanguageEncoderUnavailable(MINILM_INSTALL_HINT)
@@ -359,8 +273,7 @@ def get_encoder(name: str = "minilm", device: str = "cpu") -> LanguageEncoder:
         return HashEncoder(dim=int(name.split(":", 1)[1]))
     if low == "clip" or low.startswith("clip:"):
         return CLIPEncoder(name.split(":", 1)[1] if ":" in name else None, device=device)
-    raise ValueError(f"unknown language encoder {name!r}: use 'minilm', 'hash', 'hash:DIM' or 'clip:PATH', "
-                     f"optionally with '{COLOUR_SUFFIX}'")
+    raise ValueError(f"unknown language encoder {name!r}: use 'minilm', 'hash', 'hash:DIM' or 'clip:PATH'")
 
 
 def encode_unique(goals: Sequence[str], encoder: LanguageEncoder):

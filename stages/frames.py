@@ -42,14 +42,14 @@ class FramesConfig:
     cameras: tuple[str, ...] = ()
     """Cameras whose images are kept (empty = every camera of the demos; Image-BC reads one, C2F-ARM-BC all)."""
     language_encoder: str = "minilm"
-    """Language encoder for the goals, as voxelize's (minilm, hash, hash:DIM, clip:PATH; each optionally +colour)."""
+    """Language encoder for the goals, as voxelize's (minilm, hash, hash:DIM, clip:PATH)."""
     episode_length: int = EPISODE_LENGTH
     """Action budget used to normalise the proprio time, as voxelize's."""
 
     def validated(self) -> "FramesConfig":
         option_int(self.episode_length, "episode length", 2)
         if not isinstance(self.language_encoder, str) or not self.language_encoder.strip():
-            raise ArtifactError("--language-encoder must be a name (minilm, hash, hash:DIM or clip:PATH, optionally +colour)")
+            raise ArtifactError("--language-encoder must be a name (minilm, hash, hash:DIM or clip:PATH)")
         return FramesConfig(cameras=tuple(self.cameras), language_encoder=self.language_encoder.strip(),
                             episode_length=int(self.episode_length))
 

@@ -81,7 +81,7 @@ class VoxelizeConfig:
     """Worker processes (spawn start method), parallel over episodes. Does not change the data."""
     language_encoder: str = "minilm"
     """Language encoder for the goals (``peract_data.language.get_encoder``): minilm, hash, hash:DIM,
-    clip:PATH; each optionally with +colour (the colour words' RGB beside their features)."""
+    clip:PATH."""
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     """Translation / yaw ranges of the stored augmented copies (Appendix E defaults)."""
     seed: int = 0
@@ -112,7 +112,7 @@ class VoxelizeConfig:
         seed = option_int(self.seed, "--seed", 0)
         el = option_int(self.episode_length, "episode length", 2)
         if not isinstance(self.language_encoder, str) or not self.language_encoder.strip():
-            raise ArtifactError("--language-encoder must be a name (minilm, hash, hash:DIM or clip:PATH, optionally +colour)")
+            raise ArtifactError("--language-encoder must be a name (minilm, hash, hash:DIM or clip:PATH)")
         aug = self.augment
         if isinstance(aug, Mapping):
             try:
