@@ -87,8 +87,8 @@ def _run_pipeline(recipe: Recipe, out: Path, progress: bool) -> dict:
     write_json_atomic(out / "recipe.json", recipe.to_dict())
     stages = _Stages(out)
     demos, kf = out / "demos_train", out / "keyframes"
-    stages.timed("generate", _key(asdict(recipe.generate)),
-                 lambda: generate_demos(recipe.generate, demos, resume=True, progress=progress))
+    stages.once("generate", _key(asdict(recipe.generate)),
+                lambda: generate_demos(recipe.generate, demos, resume=True, progress=progress), demos / "manifest.json")
     demos_id = read_manifest(demos)["content_id"]
 
     kf_config = recipe.keyframe.validated()
@@ -150,12 +150,17 @@ class _Stages:
         write_json_atomic(self.times_file, self.recorded)
         self.timings[stage] = round(seconds, 1)
 
-    def once(self, stage: str, key: str, fn: Callable[[], Any]) -> None:
-        """:meth:`timed` ``fn`` unless the stage's marker holds ``key``; then mark it."""
+    def once(self, stage: str, key: str, fn: Callable[[], Any], output: Path | None = None) -> None:
+        """:meth:`timed` ``fn`` unless the stage's marker holds ``key`` (and ``output`` exists, when
+        given): then the time recorded for it, the skip adding none; then mark it."""
+        if self.done(stage, key) and (output is None or output.exists()):
+            before = self.recorded.get(stage, {})
+            self.timings[stage] = round(before.get("seconds", 0.0) if before.get("key") == key else 0.0, 1)
+            return
+
         def run():
-            if not self.done(stage, key):
-                fn()
-                self.mark(stage, key)
+            fn()
+            self.mark(stage, key)
         self.timed(stage, key, run)
 
 
