@@ -137,14 +137,18 @@ class _Stages:
     def mark(self, marker: str, key: str) -> None:
         _mark(self.out, marker, key)
 
+    def recorded_seconds(self, marker: str, key: str) -> float:
+        """The wall time earlier runs spent on ``marker``'s stage with inputs ``key`` (0 for others)."""
+        before = self.recorded.get(marker, {})
+        return before.get("seconds", 0.0) if before.get("key") == key else 0.0
+
     def timed(self, stage: str, key: str, fn: Callable[[], Any], marker: str | None = None) -> None:
         """Run ``fn`` and add its wall time to what earlier runs of the same stage and inputs spent
         (recorded under ``marker``, default the stage's name)."""
         marker = marker or stage
         start = time.perf_counter()
         fn()
-        before = self.recorded.get(marker, {})
-        seconds = (before.get("seconds", 0.0) if before.get("key") == key else 0.0) + time.perf_counter() - start
+        seconds = self.recorded_seconds(marker, key) + time.perf_counter() - start
         self.recorded[marker] = {"key": key, "seconds": seconds}
         (self.out / ".done").mkdir(exist_ok=True)
         write_json_atomic(self.times_file, self.recorded)
@@ -154,8 +158,7 @@ class _Stages:
         """:meth:`timed` ``fn`` unless the stage's marker holds ``key`` (and ``output`` exists, when
         given): then the time recorded for it, the skip adding none; then mark it."""
         if self.done(stage, key) and (output is None or output.exists()):
-            before = self.recorded.get(stage, {})
-            self.timings[stage] = round(before.get("seconds", 0.0) if before.get("key") == key else 0.0, 1)
+            self.timings[stage] = round(self.recorded_seconds(stage, key), 1)
             return
 
         def run():
