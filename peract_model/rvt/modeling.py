@@ -61,30 +61,30 @@ def render_views(points: torch.Tensor, rgb: torch.Tensor, bounds, n: int) -> tor
     per sample), each pixel the point nearest its camera:
     RGB in [-1, 1], workspace xyz in [-1, 1] over ``bounds``, depth from the view's face as a
     fraction of the cube (-1 where the pixel saw nothing; RGB and xyz 0 there) and the pixel's
-    (row, column) centre in [-1, 1]. One ``scatter_reduce(amin)`` over (depth, point) keys."""
+    (row, column) centre in [-1, 1]. A ``scatter_reduce(amin)`` a view over the (depth, point) keys
+    of the points inside alone (a zoom's cube holds few of the cloud's)."""
     b, p, _ = points.shape
     dev = points.device
-    box = torch.as_tensor(bounds, dtype=torch.float32, device=dev)
-    lo, hi = box[..., None, :3], box[..., None, 3:]
-    u = (points.float() - lo) / (hi - lo)                                   # [0, 1] inside the cube
-    inside = ((u >= 0) & (u <= 1)).all(-1)                                  # NaN -> False
-    u = torch.where(inside[..., None], u, torch.zeros((), device=dev))
+    box = torch.as_tensor(bounds, dtype=torch.float32, device=dev).expand(b, 6)
+    lo, hi = box[:, None, :3], box[:, None, 3:]
+    u_all = (points.float() - lo) / (hi - lo)                               # [0, 1] inside the cube
+    inside = ((u_all >= 0) & (u_all <= 1)).all(-1)                          # NaN -> False
+    flat = inside.view(-1).nonzero().squeeze(1)                             # (M,) of B P, sample-major
+    sample, point = flat // max(p, 1), flat % max(p, 1)
+    u_all = u_all.view(-1, 3)
+    u = u_all.index_select(0, flat)
     cell = (u * n).long().clamp_(0, n - 1)
-    ids = torch.arange(p, device=dev)
-    keys, buckets = [], []
+    frame = sample * (len(VIEWS) * n * n)
+    size = b * len(VIEWS) * n * n
+    zbuf = torch.full((size,), _EMPTY, dtype=torch.int64, device=dev)
     for v, (_, (ra, ca), da) in enumerate(VIEWS):
-        depth = ((1.0 - u[..., da]) * (DEPTH_LEVELS - 1)).round().long()
-        keys.append(depth * p + ids)
-        frame = torch.arange(b, device=dev)[:, None] * len(VIEWS) + v
-        buckets.append((frame * n + cell[..., ra]) * n + cell[..., ca])
-    size = b * len(VIEWS) * n * n                                           # one extra bucket takes the dropped points
-    bucket = torch.where(inside[:, None, :], torch.stack(buckets, 1), size)  # (B, 3, P)
-    zbuf = torch.full((size + 1,), _EMPTY, dtype=torch.int64, device=dev)
-    zbuf.scatter_reduce_(0, bucket.reshape(-1), torch.stack(keys, 1).reshape(-1), "amin")
-    zbuf = zbuf[:size].view(b, len(VIEWS) * n * n)
+        depth = ((1.0 - u[:, da]) * (DEPTH_LEVELS - 1)).round().long()
+        zbuf.scatter_reduce_(0, frame + (v * n * n) + cell[:, ra] * n + cell[:, ca], depth * p + point, "amin")
+    zbuf = zbuf.view(b, len(VIEWS) * n * n)
     hit = zbuf != _EMPTY
-    winner = torch.where(hit, zbuf % max(p, 1), 0)[..., None].expand(-1, -1, 3)
-    px = torch.cat([normalize_rgb(rgb.to(dev).gather(1, winner)), u.gather(1, winner) * 2 - 1], -1)  # (B, 3 n^2, 6)
+    winner = (torch.where(hit, zbuf % max(p, 1), 0) + torch.arange(b, device=dev)[:, None] * p).view(-1)  # of B P
+    px = torch.cat([normalize_rgb(rgb.to(dev).reshape(-1, 3).index_select(0, winner)),
+                    u_all.index_select(0, winner) * 2 - 1], -1).view(b, -1, 6)             # (B, 3 n^2, 6)
     px = torch.where(hit[..., None], px, torch.zeros((), device=dev))
     depth = torch.where(hit, (zbuf // max(p, 1)).float() / (DEPTH_LEVELS - 1), torch.full((), -1.0, device=dev))
     centres = (torch.arange(n, dtype=torch.float32, device=dev) + 0.5) / n * 2 - 1
