@@ -254,6 +254,10 @@ def test_heldout_measures_rvt_as_its_closed_loop_acts_and_its_test_result_compac
     actor = _assert_heldout_acts_as_the_policy(ckpt, frames)[0]
     acc = per_task_accuracy(ckpt, frames, grid=40)[TASK]
     assert acc["keyframes"] == len(actor.data) and 0 <= acc["trans_1vox"] <= 1 and 0 <= acc["rot_within_1bin"] <= 1
+    shares = acc["by_keyframe"]
+    assert set(shares) == {"translation", "rotation", "right"} and all(0 <= x <= 1 for v in shares.values() for x in v)
+    assert all(r <= min(t, q) for r, t, q in zip(shares["right"], shares["translation"], shares["rotation"]))
+    assert 0 <= acc["demos_all_right"] <= min(shares["right"])
 
     r = CliRunner().invoke(cli, ["eval", "--checkpoint", str(ckpt), "--recipe", "smoke", "--split", "test",
                                  "--episodes", "1", "--episode-length", "2", "--out", str(tmp_path / "eval"),
@@ -406,3 +410,14 @@ def test_a_zoom_checkpoint_trains_and_acts_in_its_cube_through_the_policy_and_he
     step = json.loads((tmp_path / "eval/results.json").read_text())["per_episode"][0]["actions"][0]
     acted = np.array(step["position"])
     assert np.all(acted >= np.array(bounds[:3])) and np.all(acted <= np.array(bounds[3:]))
+
+
+def test_heldout_places_each_keyframe_in_its_demo_and_counts_demos_right_throughout():
+    """The share right at each keyframe's place follows the demo's frame order, not the samples'."""
+    from heldout import _by_keyframe
+
+    right = np.array([True, False, True, True, True])
+    episode = np.array([3, 3, 3, 7, 7])
+    target_frame = np.array([40, 10, 25, 5, 9])          # demo 3's order: 10 (wrong), 25, 40
+    got = _by_keyframe({"translation": np.ones(5, bool), "right": right}, episode, target_frame)
+    assert got == {"by_keyframe": {"translation": [1.0, 1.0, 1.0], "right": [0.5, 1.0, 1.0]}, "demos_all_right": 0.5}

@@ -14,7 +14,8 @@ yaw error and the share with every rotation bin within one of the target's (and 
 of the target and its half turn about the hand's axis, the same grasp), gripper state; and the
 translation again with the goal's features zeroed (as ``--no-language``) and with the goal of
 another variation of the same task, to see whether the model reads the goal at all and whether it
-reads more of it than the task. The held-out artifacts are made once per rendering under ``--out`` and reused.
+reads more of it than the task; and where in a demo its actions go wrong (the share right at each
+keyframe's place, and of demos right throughout). The held-out artifacts are made once per rendering under ``--out`` and reused.
 """
 from __future__ import annotations
 
@@ -139,6 +140,23 @@ def _circular_bin_distance(a: np.ndarray, b: np.ndarray, bins: int) -> np.ndarra
     return np.minimum(d, bins - d)
 
 
+def _by_keyframe(checks: dict[str, np.ndarray], episode: np.ndarray, target_frame: np.ndarray) -> dict:
+    """Per boolean check of each keyframe (``translation``: within 2 cm; ``rotation``: every bin
+    within one; ``right``: both and the gripper's state), the share at each keyframe's place in its
+    demo (``by_keyframe``: first, second, ...; as many places as the longest demo has), and the
+    share of demos whose every keyframe is ``right`` (``demos_all_right``: an open-loop bound)."""
+    places, demos = {name: {} for name in checks}, []
+    for e in np.unique(episode):
+        mine = np.flatnonzero(episode == e)
+        order = mine[np.argsort(target_frame[mine], kind="stable")]
+        for name, ok in checks.items():
+            for k, v in enumerate(ok[order]):
+                places[name].setdefault(k, []).append(bool(v))
+        demos.append(bool(checks["right"][order].all()))
+    return {"by_keyframe": {name: [float(np.mean(p[k])) for k in sorted(p)] for name, p in places.items()},
+            "demos_all_right": float(np.mean(demos))}
+
+
 def per_task_accuracy(checkpoint: Path, samples: Path, grid: int = 40, batch: int = 8) -> dict[str, dict]:
     kind = get_method(read_checkpoint_meta(checkpoint)["train_config"]["method"]).data_kind
     actor = (VoxelActor if kind == "voxels" else FramesActor)(checkpoint, samples)
@@ -152,6 +170,7 @@ def per_task_accuracy(checkpoint: Path, samples: Path, grid: int = 40, batch: in
         errors = []                                    # metres from the acted position to the target
         rot_errors = []                                # bins per Euler axis, circular
         half_turn_errors = []                          # the same to the nearer of the label and its half turn
+        grip_right = []                                # per keyframe, in idx's order
         for start in range(0, len(idx), batch):
             b = ds.batch(idx[start:start + batch])
             target = b["target_pose"][:, :3].numpy()
@@ -174,8 +193,12 @@ def per_task_accuracy(checkpoint: Path, samples: Path, grid: int = 40, batch: in
                     d = _circular_bin_distance(acted, half_turn_rotation_bins(label, ActionSpace(rotation_bins=bins)), bins)
                     nearer = d.max(1) < rot_errors[-1].max(1)
                     half_turn_errors.append(np.where(nearer[:, None], d, rot_errors[-1]))
-                    hits["grip"] += int((res["grip"] == b["gripper_open"].numpy()).sum())
-        out[task] = {k: v / len(idx) for k, v in hits.items()} | {
+                    grip_right.append(res["grip"] == b["gripper_open"].numpy())
+                    hits["grip"] += int(grip_right[-1].sum())
+        checks = {"translation": np.asarray(errors) <= 0.02, "rotation": np.concatenate(rot_errors).max(1) <= 1}
+        checks["right"] = checks["translation"] & checks["rotation"] & np.concatenate(grip_right)
+        placed = _by_keyframe(checks, ds.columns["episode"][idx], ds.columns["target_frame"][idx])
+        out[task] = {k: v / len(idx) for k, v in hits.items()} | placed | {
             "keyframes": int(len(idx)), "goals": int(len(task_goals)),
             "position_error_cm_median": float(np.median(errors) * 100),
             "rot_within_1bin": float(np.mean(np.concatenate(rot_errors).max(1) <= 1)),
@@ -198,7 +221,8 @@ def main() -> None:
     print(f"{'run':24s} {'step':>5}  task: translation within 1 voxel / rotation exact / gripper (keyframes); "
           f"translation with no goal / another variation's goal; median distance of the acted position "
           f"(sub-voxel where the model has it) to the target, share within 2 cm; median yaw error, share of "
-          f"keyframes with every Euler bin within one of the target's")
+          f"keyframes with every Euler bin within one of the target's; at each keyframe's place in its demo the "
+          f"share within 2 cm, with every bin within one, and right (both and the gripper's state); demos all right")
     for run in map(Path, args.runs):
         for ckpt in sorted((run / "checkpoints").glob("step-*")):
             meta = read_checkpoint_meta(ckpt)
@@ -210,12 +234,16 @@ def main() -> None:
                               f"{a['position_error_cm_median']:.1f} cm, {a['within_2cm']:.2f} <= 2 cm; "
                               f"yaw {a['yaw_error_deg_median']:.0f} deg, {a['rot_within_1bin']:.2f} within a bin "
                               f"(of either half turn: {a['yaw_error_deg_median_half_turn']:.0f} deg, "
-                              f"{a['rot_within_1bin_half_turn']:.2f})"
+                              f"{a['rot_within_1bin_half_turn']:.2f}); by keyframe "
+                              + ", ".join(f"{name} " + "/".join(f"{x:.1f}" for x in shares)
+                                          for name, shares in a["by_keyframe"].items())
+                              + f", every keyframe right in {a['demos_all_right']:.2f} of demos"
                               for t, a in acc.items())
             mean = np.mean([a["trans_1vox"] for a in acc.values()])
             rot = np.mean([a["rot_within_1bin"] for a in acc.values()])
+            demos = np.mean([a["demos_all_right"] for a in acc.values()])
             print(f"{str(run):24s} {int(ckpt.name.split('-')[1]):5d}  {cells}  mean translation {mean:.2f}, "
-                  f"rotation within a bin {rot:.2f}", flush=True)
+                  f"rotation within a bin {rot:.2f}, demos all right {demos:.2f}", flush=True)
             print(json.dumps({"run": str(run), "checkpoint": ckpt.name, "per_task": acc}), file=sys.stderr)
 
 
