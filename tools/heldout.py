@@ -15,7 +15,8 @@ of the target and its half turn about the hand's axis, the same grasp), gripper 
 translation again with the goal's features zeroed (as ``--no-language``) and with the goal of
 another variation of the same task, to see whether the model reads the goal at all and whether it
 reads more of it than the task; and where in a demo its actions go wrong (the share right at each
-keyframe's place, and of demos right throughout). The held-out artifacts are made once per rendering under ``--out`` and reused.
+keyframe's place, and of demos right throughout). The held-out artifacts are made once per
+rendering under ``--out`` and reused.
 """
 from __future__ import annotations
 
@@ -201,11 +202,11 @@ def per_task_accuracy(checkpoint: Path, samples: Path, grid: int = 40, batch: in
         out[task] = {k: v / len(idx) for k, v in hits.items()} | placed | {
             "keyframes": int(len(idx)), "goals": int(len(task_goals)),
             "position_error_cm_median": float(np.median(errors) * 100),
-            "rot_within_1bin": float(np.mean(np.concatenate(rot_errors).max(1) <= 1)),
+            "rot_within_1bin": float(np.mean(checks["rotation"])),
             "yaw_error_deg_median": float(np.median(np.concatenate(rot_errors)[:, 2]) * 360 / bins),
             "rot_within_1bin_half_turn": float(np.mean(np.concatenate(half_turn_errors).max(1) <= 1)),
             "yaw_error_deg_median_half_turn": float(np.median(np.concatenate(half_turn_errors)[:, 2]) * 360 / bins),
-            "within_1cm": float(np.mean(np.asarray(errors) <= 0.01)), "within_2cm": float(np.mean(np.asarray(errors) <= 0.02))}
+            "within_1cm": float(np.mean(np.asarray(errors) <= 0.01)), "within_2cm": float(np.mean(checks["translation"]))}
     return out
 
 
