@@ -313,6 +313,32 @@ def test_the_one_stage_presets_are_unchanged_and_a_bad_zoom_is_refused_in_one_li
         get_method("rvt").model_config("smoke_zoom", small_scene)
 
 
+def test_the_action_index_tells_each_action_apart_beyond_the_scalar_time():
+    """With ``action_index_steps`` the network tells action 0 from action 1 even where the scalar
+    time's own weights are zero (the one-hot reaches the tokens); off, the time's weights are the
+    only path. A config saved without the field loads with it off; without the time it is refused."""
+    from peract_data.observation import proprio_vector
+
+    n = PRESETS["smoke"].image_size
+    views, lang = torch.rand(2, 3, 9, n, n) * 2 - 1, torch.randn(2, 5, PRESETS["smoke"].lang_dim)
+    proprio = torch.from_numpy(np.stack([proprio_vector(True, (0.04, 0.04), step, 25) for step in (0, 1)]))
+    for steps, differ in ((25, True), (0, False)):
+        torch.manual_seed(0)
+        net = get_method("rvt").build(PRESETS["smoke"].replace(action_index_steps=steps)).eval()
+        assert net.proprio.in_features == 4 + steps
+        with torch.no_grad():
+            net.proprio.weight[:, 3] = 0                      # the scalar time's own path cut
+            out = net(views[:1].expand(2, -1, -1, -1, -1), proprio, lang[:1].expand(2, -1, -1))
+        assert (not torch.allclose(out["heatmaps"][0], out["heatmaps"][1])) is differ
+    assert PRESETS["cpu_zoom_action_index"] == PRESETS["cpu_zoom"].replace(action_index_steps=25)
+    saved = PRESETS["cpu_zoom"].to_dict()
+    del saved["action_index_steps"]
+    assert RVTConfig.from_dict(saved) == PRESETS["cpu_zoom"]
+    with pytest.raises(ValueError, match=r"^RVTConfig\.action_index_steps needs the time") as e:
+        PRESETS["smoke"].replace(proprio_dim=0, action_index_steps=25)
+    assert "\n" not in str(e.value)
+
+
 def test_a_zoom_batch_renders_a_jittered_cube_around_the_target(frames):
     from peract_data.augmentation import AugmentConfig
     from peract_data.frames import FrameSamples

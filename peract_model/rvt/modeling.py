@@ -38,6 +38,7 @@ from peract_data.errors import ArtifactError
 from peract_data.observation import fused_point_cloud
 from peract_data.voxels import normalize_rgb, point_to_voxel_coordinate, point_to_voxel_index, voxel_center
 from peract_model.attention import Block
+from peract_model.layers import action_index_one_hot
 from peract_model.losses import rotation_loss, unflatten_voxel_index
 from peract_model.method import FramesMethod
 from peract_model.policy import PointCloudPolicy
@@ -170,7 +171,7 @@ class HeatmapTransformer(nn.Module):
         d, g, p, h = cfg.dim, cfg.grid_size, cfg.patch_size, cfg.decoder_channels
         self.patchify = nn.Conv2d(VIEW_CHANNELS, d, p, stride=p)
         self.view_pos = nn.Parameter(torch.randn(len(VIEWS), g * g, d) * 0.02)
-        self.proprio = nn.Linear(cfg.proprio_dim, d) if cfg.proprio_dim else None
+        self.proprio = nn.Linear(cfg.proprio_dim + cfg.action_index_steps, d) if cfg.proprio_dim else None
         self.lang_proj = nn.Linear(cfg.lang_dim, d)
         self.lang_pos = nn.Parameter(torch.randn(cfg.lang_tokens, d) * 0.02)
         heads = (d, None, cfg.heads, d // cfg.heads, cfg.ff_mult, 0.0)
@@ -191,6 +192,8 @@ class HeatmapTransformer(nn.Module):
         flat_views = views.flatten(0, 1)                                     # (B 3, 9, n, n)
         tok = self.patchify(flat_views).flatten(2).transpose(1, 2).reshape(b, v, g * g, d) + self.view_pos
         if self.proprio is not None:
+            if cfg.action_index_steps:
+                proprio = torch.cat([proprio, action_index_one_hot(proprio, cfg.action_index_steps).to(proprio.dtype)], -1)
             tok = tok + self.proprio(proprio.to(tok.dtype))[:, None, None, :]
         tok = tok.reshape(b * v, g * g, d)
         for block in self.view_blocks:
