@@ -31,6 +31,8 @@ SCHEMA_VERSION = 1
 STORE = "frames.zarr"
 FORMAT = "peract-frames"
 IMAGE_ARRAYS = ("rgb", "depth", "intrinsics", "extrinsics")
+MASK_ARRAY = "mask"
+"""The optional per-camera segmentation (``images/<camera>_mask``, PyBullet body ids; ``peract frames --masks``)."""
 IMAGE_SHARD = 64
 """Frames per shard file of the ``images/<camera>_<array>`` arrays (one frame per inner chunk)."""
 
@@ -40,7 +42,7 @@ SAMPLE_COLUMNS = sample_columns("frame_row", "task", "variation", "lang_index", 
 """The frames artifact's ``samples/*`` columns (``peract_data.dataset.SAMPLE_FIELDS``)."""
 ID_COLUMNS = ("task", "variation", "lang_index", "episode", "frame", "target_frame", "kind")
 
-__all__ = ["FrameSamples", "KIND", "SAMPLE_COLUMNS", "IMAGE_ARRAYS", "frames_contract"]
+__all__ = ["FrameSamples", "KIND", "SAMPLE_COLUMNS", "IMAGE_ARRAYS", "MASK_ARRAY", "frames_contract"]
 
 
 class FrameSamples:
@@ -66,6 +68,7 @@ class FrameSamples:
         self.tasks: tuple[str, ...] = tuple(attrs["tasks"])
         self.cameras: tuple[str, ...] = tuple(attrs["cameras"])
         self.image_size = int(attrs["image_size"])
+        self.has_masks = bool(attrs.get("masks", False))
         self.columns = {name: np.asarray(a[...]) for name, a in g["samples"].arrays()}
         lg = g["language"]
         self.lang_tokens = torch.from_numpy(np.ascontiguousarray(lg["tokens"][...], np.float32))
@@ -120,7 +123,8 @@ class FrameSamples:
         (B, H, W) float32 metres, ``<cam>_intrinsics`` (B, 3, 3), ``<cam>_extrinsics`` (B, 4, 4)
         (numpy), and as torch tensors ``proprio`` (B, 4), ``lang_tokens`` (B, 77, D), ``lang_mask``
         (B, 77), ``target_pose`` (B, 7) float64, ``rotation`` (B, 3), ``gripper_open``,
-        ``ignore_collisions`` (B,) long, ``index`` and the id columns."""
+        ``ignore_collisions``, ``keyframe_step`` (B,) long, ``index`` and the id columns; with ``has_masks`` also
+        ``<cam>_mask`` (B, H, W) int16 body ids (numpy)."""
         idx = self._check(indices)
         cams = self.cameras if cameras is None else tuple(cameras)
         unknown = [c for c in cams if c not in self.cameras]
@@ -128,7 +132,8 @@ class FrameSamples:
             raise ArtifactError(f"{self.path} holds the cameras {list(self.cameras)}, not {unknown}: rerun "
                                 f"peract frames with --cameras {','.join(cams)} (or all cameras)")
         rows = self.columns["frame_row"][idx]
-        out: dict = {f"{c}_{n}": self._rows(f"{c}_{n}", rows) for c in cams for n in IMAGE_ARRAYS}
+        arrays = IMAGE_ARRAYS + ((MASK_ARRAY,) if self.has_masks else ())
+        out: dict = {f"{c}_{n}": self._rows(f"{c}_{n}", rows) for c in cams for n in arrays}
         cols = self.columns
         li = torch.from_numpy(cols["lang_index"][idx].astype(np.int64))
         out.update({
@@ -139,6 +144,7 @@ class FrameSamples:
             "rotation": torch.from_numpy(cols["rotation"][idx].astype(np.int64)),
             "gripper_open": torch.from_numpy(cols["gripper_open"][idx].astype(np.int64)),
             "ignore_collisions": torch.from_numpy(cols["ignore_collisions"][idx].astype(np.int64)),
+            "keyframe_step": torch.from_numpy(cols["keyframe_step"][idx].astype(np.int64)),
             "index": torch.from_numpy(idx.copy()),
         })
         for name in ID_COLUMNS:

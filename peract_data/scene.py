@@ -15,4 +15,8 @@ ROBOT_VISUAL_MESHES = ("collision", "visual")
 LEGACY_ROBOT_VISUAL_MESHES = "visual"
 """What demos, voxels and checkpoints made before ``SimConfig.robot_visual_meshes`` existed were drawn with."""
 
-__all__ = ["SCENE_BOUNDS", "ROBOT_VISUAL_MESHES", "LEGACY_ROBOT_VISUAL_MESHES"]
+TABLE_BODY, ROBOT_BODY = 0, 1
+"""PyBullet body ids in the cameras' segmentation masks: ``sim.world.World`` builds the table, then
+the robot; every body a task adds has a larger id (-1: background)."""
+
+__all__ = ["SCENE_BOUNDS", "ROBOT_VISUAL_MESHES", "LEGACY_ROBOT_VISUAL_MESHES", "TABLE_BODY", "ROBOT_BODY"]

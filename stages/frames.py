@@ -22,7 +22,7 @@ from peract_data.actions import ROTATION_BINS, ROTATION_CONVENTION, ActionSpace,
 from peract_data.dataset import RaggedArrayWriter
 from peract_data.demo_store import robot_visual_meshes_of, task_modules_of
 from peract_data.errors import ArtifactError, option_int
-from peract_data.frames import FORMAT, IMAGE_ARRAYS, IMAGE_SHARD, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, STORE
+from peract_data.frames import FORMAT, IMAGE_ARRAYS, IMAGE_SHARD, MASK_ARRAY, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, STORE
 from peract_data.geometry import quat_normalize
 from peract_data.keyframes import open_samples
 from peract_data.language import encode_unique, stage_encoder
@@ -45,13 +45,15 @@ class FramesConfig:
     """Language encoder for the goals, as voxelize's (minilm, hash, hash:DIM, clip:PATH)."""
     episode_length: int = EPISODE_LENGTH
     """Action budget used to normalise the proprio time, as voxelize's."""
+    masks: bool = False
+    """Also keep each camera's segmentation mask (PyBullet body ids): RVT's ``first_object_shift`` reads it."""
 
     def validated(self) -> "FramesConfig":
         option_int(self.episode_length, "episode length", 2)
         if not isinstance(self.language_encoder, str) or not self.language_encoder.strip():
             raise ArtifactError("--language-encoder must be a name (minilm, hash, hash:DIM or clip:PATH)")
         return FramesConfig(cameras=tuple(self.cameras), language_encoder=self.language_encoder.strip(),
-                            episode_length=int(self.episode_length))
+                            episode_length=int(self.episode_length), masks=bool(self.masks))
 
 
 def _episode_samples(reader, kf, e: int, rows: np.ndarray, episode_length: int) -> dict:
@@ -96,7 +98,10 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     encoder = stage_encoder(config.language_encoder)
     goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals), encoder)
     robot_meshes = robot_visual_meshes_of(demos_manifest)
-    resolved = {**asdict(config), "cameras": list(cameras), "scene_bounds": list(SCENE_BOUNDS),
+    settings = asdict(config)
+    if not config.masks:   # only then: frames without masks keep their config (and content id)
+        del settings["masks"]
+    resolved = {**settings, "cameras": list(cameras), "scene_bounds": list(SCENE_BOUNDS),
                 "robot_visual_meshes": robot_meshes, "rotation_bins": ROTATION_BINS,
                 "rotation_convention": ROTATION_CONVENTION, "language_dim": int(encoder.dim),
                 "proprio": list(PROPRIO_FIELDS)}
@@ -107,13 +112,17 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     ep = np.asarray(kf.samples["episode"], np.int64)
     H = reader.image_size
     specs = {"rgb": ("uint8", (H, H, 3)), "depth": ("float32", (H, H)), "intrinsics": ("float64", (3, 3)),
-             "extrinsics": ("float64", (4, 4))}
+             "extrinsics": ("float64", (4, 4)), MASK_ARRAY: ("int16", (H, H))}
+    arrays = IMAGE_ARRAYS + ((MASK_ARRAY,) if config.masks else ())
+    if config.masks and any(f"{c}_{MASK_ARRAY}" not in reader.specs for c in cameras):
+        raise ArtifactError(f"--masks: the demos {demos} hold no segmentation masks; generate them with masks "
+                            f"(peract generate records them) or drop --masks")
 
     with atomic_artifact(out_path, overwrite=overwrite) as tmp:
         g = open_group(Path(tmp) / STORE, "w-")
         ig = g.create_group("images")
         writers = {f"{c}_{n}": RaggedArrayWriter(ig, f"{c}_{n}", specs[n][0], specs[n][1], 1, IMAGE_SHARD)
-                   for c in cameras for n in IMAGE_ARRAYS}
+                   for c in cameras for n in arrays}
         parts: dict[str, list] = {name: [] for name in SAMPLE_COLUMNS}
         n_rows = 0
         for e in np.unique(ep).tolist():
@@ -151,6 +160,7 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
             "language_dim": int(encoder.dim), "max_tokens": int(encoder.max_tokens), "rotation_bins": ROTATION_BINS,
             "rotation_convention": ROTATION_CONVENTION, "proprio": list(PROPRIO_FIELDS),
             "episode_length": config.episode_length, "num_samples": S, "num_frames": n_rows,
+            **({"masks": True} if config.masks else {}),
             **({"task_modules": task_modules} if task_modules else {}),
         })
         verify_store(Path(tmp) / STORE)

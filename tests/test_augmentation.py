@@ -145,3 +145,47 @@ def test_config_validation():
     pts = np.ones((3, 3)) * 0.3
     pts2, pos2, quat2, info = augment_sample(pts, [0.3, 0.3, 0.3], [0, 0, 0, 1.0], np.random.default_rng(0), cfg)
     assert info.tries == 1 and info.yaw_degrees == 0 and np.allclose(pts2, pts)
+
+
+def _box(centre, half, n=6):
+    """Surface-ish samples of an axis-aligned box: an (n^3, 3) lattice through it."""
+    axes = [np.linspace(c - h, c + h, n) for c, h in zip(centre, half)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def test_the_body_under_the_target_moves_with_it_onto_free_table_and_nothing_else_moves():
+    from peract_data.augmentation import shift_target_body
+    from peract_data.scene import ROBOT_BODY, TABLE_BODY
+
+    table = _box((0.45, 0.0, -0.01), (0.45, 0.45, 0.005), 12)
+    block = _box((0.4, 0.1, 0.03), (0.03, 0.03, 0.03))          # body 2: under the target
+    other = _box((0.4, -0.1, 0.05), (0.05, 0.05, 0.05))         # body 3: in the way of some draws
+    arm = _box((0.0, 0.0, 0.3), (0.05, 0.05, 0.3))              # the robot: its base is in the way too
+    pts = torch.from_numpy(np.concatenate([table, block, other, arm]).astype(np.float32))
+    ids = np.concatenate([np.full(len(table), TABLE_BODY), np.full(len(block), 2), np.full(len(other), 3),
+                          np.full(len(arm), ROBOT_BODY)])
+    target = np.array([0.4, 0.1, 0.12])                          # a pre-grasp 9 cm above the block
+    moved_any = 0
+    for seed in range(40):
+        out, pos, moved = shift_target_body(pts, ids, target, np.random.default_rng(seed), 0.25)
+        d = out - pts
+        assert torch.all(d[ids != 2] == 0)                        # the table, the other body, the robot stay
+        if not moved:
+            assert torch.equal(out, pts) and np.array_equal(pos, target)
+            continue
+        moved_any += 1
+        shift = d[ids == 2]
+        assert torch.allclose(shift, shift[:1].expand_as(shift)) and float(shift[0, 2]) == 0.0
+        np.testing.assert_allclose(pos - target, [float(shift[0, 0]), float(shift[0, 1]), 0.0], atol=1e-6)
+        assert np.all(np.abs(pos - target)[:2] <= 0.25)
+        lo, hi = out[ids == 2, :2].min(0).values.numpy(), out[ids == 2, :2].max(0).values.numpy()
+        for body in (other, arm[arm[:, 2] < 0.15]):              # clear of the other footprints by 1 cm
+            blo, bhi = body[:, :2].min(0), body[:, :2].max(0)
+            assert np.any(lo > bhi + 0.01 - 1e-6) or np.any(hi < blo - 0.01 + 1e-6)
+        assert np.all(lo >= SCENE_BOUNDS[:2]) and np.all(hi <= SCENE_BOUNDS[3:5])
+    assert moved_any >= 20
+    again = shift_target_body(pts, ids, target, np.random.default_rng(3), 0.25)
+    assert torch.equal(again[0], shift_target_body(pts, ids, target, np.random.default_rng(3), 0.25)[0])
+    above_nothing = np.array([0.8, 0.4, 0.12])                   # no task body below: unchanged
+    out, pos, moved = shift_target_body(pts, ids, above_nothing, np.random.default_rng(0), 0.25)
+    assert not moved and torch.equal(out, pts) and np.array_equal(pos, above_nothing)

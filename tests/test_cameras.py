@@ -33,6 +33,17 @@ def test_four_paper_cameras(scene):
         assert np.allclose(im.extrinsics[:3, :3] @ im.extrinsics[:3, :3].T, np.eye(3), atol=1e-6)
 
 
+def test_the_masks_name_the_table_robot_and_task_bodies_by_the_scene_constants(scene):
+    """``peract_data.scene.TABLE_BODY`` and ``ROBOT_BODY`` are what the masks hold (the data layer's
+    augmentation reads them without the simulator); a task's body has a larger id."""
+    from peract_data.scene import ROBOT_BODY, TABLE_BODY
+
+    world, box, images = scene
+    assert (world.table, world.robot) == (TABLE_BODY, ROBOT_BODY) and box > ROBOT_BODY
+    seen = set(np.unique(np.concatenate([im.mask.reshape(-1) for im in images.values()])).tolist())
+    assert {TABLE_BODY, ROBOT_BODY, box} <= seen
+
+
 def test_render_without_mask_gives_the_same_images(scene):
     world, _, images = scene
     rig = CameraRig(world.client, image_size=128)

@@ -365,6 +365,51 @@ def test_a_zoom_batch_renders_a_jittered_cube_around_the_target(frames):
     assert all(torch.equal(again[k], b[k]) for k in ("fine_views", "fine_bounds", "fine_trans_coord"))
 
 
+def test_frames_with_masks_move_the_first_targets_body_in_rvt_batches(small_demos, small_keyframes, frames,
+                                                                     tmp_path):
+    """``peract frames --masks`` keeps each camera's body ids beside the same samples (the frames
+    without masks keep their config and content id); with ``first_object_shift`` an RVT batch
+    moves each first action's target in x, y only, the other targets stay, and training on frames
+    without masks is refused in one line before anything is written."""
+    from peract_data.frames import FrameSamples
+
+    masked = tmp_path / "frames-masks"
+    extract_frames(small_demos, small_keyframes, masked, FramesConfig(language_encoder="hash", masks=True))
+    plain, fm = FrameSamples(frames), FrameSamples(masked)
+    assert not plain.has_masks and fm.has_masks and "masks" not in plain.manifest["config"]
+    assert fm.manifest["config"]["masks"] is True and fm.content_id != plain.content_id
+    idx = np.arange(len(fm))
+    b, b0 = fm.batch(idx), plain.batch(idx)
+    for k in b0:
+        assert np.array_equal(np.asarray(b[k]), np.asarray(b0[k])), k
+    ids = np.unique(np.concatenate([b[f"{c}_mask"].reshape(-1) for c in fm.cameras]))
+    assert {-1, 0, 1} <= set(ids.tolist()) and ids.max() >= 2 and b["front_mask"].dtype == np.int16
+
+    m = get_method("rvt")
+    cfg = m.model_config("smoke_zoom", m.contract(fm)).replace(first_object_shift=0.15)
+    shifted = m.batch(fm, idx, cfg, None, np.random.default_rng(0))
+    still = m.batch(fm, idx, cfg.replace(first_object_shift=0.0), None, np.random.default_rng(0))
+    first = b["keyframe_step"].numpy() == 0
+    assert first.any() and not first.all()
+    n = cfg.image_size
+    moved = voxel_center(shifted["trans_coord"].double().numpy(), fm.bounds, n)
+    kept = voxel_center(still["trans_coord"].double().numpy(), fm.bounds, n)
+    np.testing.assert_allclose(moved[~first], kept[~first], atol=1e-9)
+    d = moved[first] - kept[first]
+    assert np.all(np.abs(d[:, 2]) < 1e-9) and np.all(np.abs(d[:, :2]) <= 0.15 + 1e-6) and np.any(np.abs(d) > 1e-3)
+    assert not torch.equal(shifted["views"][first], still["views"][first])
+    assert torch.equal(shifted["views"][~first], still["views"][~first])
+
+    with pytest.raises(ArtifactError, match=r"^RVTConfig\.first_object_shift reads the cameras' masks.*--masks$"):
+        m.check_data(plain, cfg)
+    m.check_data(fm, cfg)
+    r = CliRunner().invoke(cli, ["train", str(frames), "--recipe", "smoke", "--method", "rvt", "--model",
+                                 "cpu_zoom_object_shift", "--iterations", "1", "--out", str(tmp_path / "run"),
+                                 "--no-progress"])
+    assert r.exit_code != 0 and "rerun peract frames with --masks" in r.output
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_smoke_zoom_model_overfits_one_batch(frames):
     """On one repeated batch both stages' heatmap losses fall most of the way to their floor (the
     entropy of the Gaussian target) within 100 steps of LAMB."""

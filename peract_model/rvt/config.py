@@ -8,6 +8,7 @@
 ``smoke``  toy size for tests.
 ``cpu_zoom``, ``smoke_zoom``  ``cpu`` and ``smoke`` with RVT-2's second, zoomed stage (a 0.25 m cube: x4).
 ``cpu_zoom_action_index``  ``cpu_zoom`` with the one-hot action index beside the proprioception.
+``cpu_zoom_object_shift``  ``cpu_zoom`` whose first actions' target bodies move up to 15 cm in training.
 """
 from __future__ import annotations
 
@@ -79,6 +80,11 @@ class RVTConfig(MethodConfig):
     """LAMB and its schedule (:class:`~peract_model.optim.Optimizer`)."""
     zoom: Zoom = field(default_factory=Zoom)
     """RVT-2's second stage (:class:`Zoom`; off by default)."""
+    first_object_shift: float = 0.0
+    """Training: metres. In samples of the first action, the body under the target moves with the
+    target by a uniform x, y offset of up to this much, onto free table
+    (``peract_data.augmentation.shift_target_body``): the one action placed from the scene alone
+    sees more layouts than the demos' ten. Needs frames with masks (0: off)."""
 
     @property
     def grid_size(self) -> int:
@@ -99,6 +105,9 @@ class RVTConfig(MethodConfig):
                              f"{self.heatmap_sigma} and {self.heatmap_truncate}")
         if self.action_index_steps and not self.proprio_dim:
             raise ValueError("RVTConfig.action_index_steps needs the time: proprio_dim must be > 0")
+        v = self.first_object_shift
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < float("inf"):
+            raise ValueError(f"RVTConfig.first_object_shift must be a number of metres >= 0, got {v!r}")
         zoom = self.zoom
         for name in ("size", "jitter"):
             v = getattr(zoom, name)
@@ -119,8 +128,10 @@ SMOKE = CPU.replace(image_size=32, patch_size=8, dim=32, view_layers=1, joint_la
 CPU_ZOOM = CPU.replace(zoom=Zoom(size=0.25))
 SMOKE_ZOOM = SMOKE.replace(zoom=Zoom(size=0.25))
 CPU_ZOOM_ACTION_INDEX = CPU_ZOOM.replace(action_index_steps=EPISODE_LENGTH)
+CPU_ZOOM_OBJECT_SHIFT = CPU_ZOOM.replace(first_object_shift=0.15)
 PRESETS: dict[str, RVTConfig] = {"paper": PAPER, "cpu": CPU, "smoke": SMOKE, "cpu_zoom": CPU_ZOOM,
-                                 "smoke_zoom": SMOKE_ZOOM, "cpu_zoom_action_index": CPU_ZOOM_ACTION_INDEX}
+                                 "smoke_zoom": SMOKE_ZOOM, "cpu_zoom_action_index": CPU_ZOOM_ACTION_INDEX,
+                                 "cpu_zoom_object_shift": CPU_ZOOM_OBJECT_SHIFT}
 
 __all__ = ["RVTConfig", "Zoom", "PRESETS", "PAPER", "CPU", "SMOKE", "CPU_ZOOM", "SMOKE_ZOOM", "CPU_ZOOM_ACTION_INDEX",
-           "VIEW_CHANNELS"]
+           "CPU_ZOOM_OBJECT_SHIFT", "VIEW_CHANNELS"]

@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from peract_data.actions import ActionSpace, quaternion_to_rotation_bins, rotation_bins_to_quaternion
-from peract_data.augmentation import augment_sample
+from peract_data.augmentation import augment_sample, shift_target_body
 from peract_data.errors import ArtifactError
 from peract_data.observation import fused_point_cloud
 from peract_data.voxels import normalize_rgb, point_to_voxel_coordinate, point_to_voxel_index, voxel_center
@@ -379,16 +379,26 @@ class RVTMethod(FramesMethod):
                                 f"({float(np.min(hi - lo))} m): use a smaller cube")
         return cfg
 
+    def check_data(self, data, cfg):
+        if cfg.first_object_shift and not data.has_masks:
+            raise ArtifactError(f"RVTConfig.first_object_shift reads the cameras' masks, which {data.path} does "
+                                f"not keep: rerun peract frames with --masks")
+
     def batch(self, data, indices, cfg, augment, rng):
-        """The samples' fused clouds, each moved with its target by one SE(3) draw, rendered (with
+        """The samples' fused clouds (with ``first_object_shift``, a first action's target body
+        moved with its target first), each moved with its target by one SE(3) draw, rendered (with
         the zoom, also around the target: :func:`render_targets`); the target in lattice
         coordinates and its rotation bins."""
         b = data.batch(indices)
         poses = b["target_pose"].numpy()
         clouds, colours = [], []
         positions, quats = np.zeros((len(poses), 3)), np.zeros((len(poses), 4))
+        first = b["keyframe_step"].numpy() == 0
         for s, ((p, rgb), pose) in enumerate(zip(fused_clouds(b, data.cameras), poses)):
             pos, quat = pose[:3], pose[3:]
+            if cfg.first_object_shift and first[s]:
+                bodies = np.concatenate([b[f"{c}_mask"][s].reshape(-1) for c in data.cameras])
+                p, pos, _ = shift_target_body(p, bodies, pos, rng, cfg.first_object_shift, data.bounds)
             if augment is not None:
                 p, pos, quat, _ = augment_sample(p, pos, quat, rng, augment, data.bounds)
             clouds.append(p.float())
