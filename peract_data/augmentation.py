@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from peract_data.geometry import quat_multiply, quat_normalize
-from peract_data.scene import ROBOT_BODY, SCENE_BOUNDS
+from peract_data.scene import SCENE_BOUNDS
 
 
 @dataclass(frozen=True)
@@ -145,42 +145,3 @@ def augment_sample(points, target_position, target_quaternion, rng: np.random.Ge
     info = AugmentInfo(tries=config.max_tries, gave_up=True, center=center)
     same = points.clone() if isinstance(points, torch.Tensor) else np.array(points, copy=True)
     return same, pos.copy(), quat.copy(), info
-
-
-def shift_target_body(points: torch.Tensor, bodies: np.ndarray, target_position, rng: np.random.Generator,
-                      shift: float, bounds=SCENE_BOUNDS, *, reach: float = 0.05, clearance: float = 0.01,
-                      max_tries: int = 20):
-    """Move the task body under the target, and the target with it, by one uniform x, y offset of
-    up to ``shift`` metres: a layout the demos never showed, for an action placed from the scene
-    alone (the first one). ``bodies`` (P,) are the points' PyBullet body ids (``TABLE_BODY``,
-    ``ROBOT_BODY``, larger ids a task's bodies, -1 none); the body under the target is the task
-    body with the most points within ``reach`` of it in x, y and below it. A draw is kept when the
-    body's x, y box stays inside ``bounds`` and clear (by ``clearance``) of the other task bodies'
-    boxes and of the robot's lowest 15 cm. Returns (points, target position (3,), moved); the
-    inputs unchanged when no body is under the target or no draw of ``max_tries`` fits."""
-    pos = np.asarray(target_position, np.float64).reshape(3)
-    xyz = points.detach().cpu().numpy()
-    ids = np.asarray(bodies).reshape(-1)
-    task = ids > ROBOT_BODY
-    under = task & (np.linalg.norm(xyz[:, :2] - pos[:2], axis=1) < reach) & (xyz[:, 2] < pos[2])
-    if not under.any():
-        return points, pos, False
-    values, counts = np.unique(ids[under], return_counts=True)
-    body = int(values[np.argmax(counts)])
-    own = ids == body
-    lo, hi = xyz[own, :2].min(0), xyz[own, :2].max(0)
-    boxes = [(xyz[ids == i, :2].min(0), xyz[ids == i, :2].max(0)) for i in np.unique(ids[task & ~own])]
-    base = (ids == ROBOT_BODY) & (xyz[:, 2] < 0.15)
-    if base.any():
-        boxes.append((xyz[base, :2].min(0), xyz[base, :2].max(0)))
-    b = np.asarray(bounds, np.float64).reshape(6)
-    for _ in range(max_tries):
-        d = rng.uniform(-shift, shift, size=2)
-        a, z = lo + d, hi + d
-        inside = np.all(a >= b[:2]) and np.all(z <= b[3:5])
-        if inside and all(np.any(a > bh + clearance) or np.any(z < bl - clearance) for bl, bh in boxes):
-            moved = points.clone()
-            mask = torch.from_numpy(own).to(points.device)
-            moved[mask, :2] += torch.as_tensor(d, dtype=points.dtype, device=points.device)
-            return moved, pos + np.array([d[0], d[1], 0.0]), True
-    return points, pos, False

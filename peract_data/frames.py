@@ -123,7 +123,7 @@ class FrameSamples:
         (B, H, W) float32 metres, ``<cam>_intrinsics`` (B, 3, 3), ``<cam>_extrinsics`` (B, 4, 4)
         (numpy), and as torch tensors ``proprio`` (B, 4), ``lang_tokens`` (B, 77, D), ``lang_mask``
         (B, 77), ``target_pose`` (B, 7) float64, ``rotation`` (B, 3), ``gripper_open``,
-        ``ignore_collisions``, ``keyframe_step`` (B,) long, ``index`` and the id columns; with ``has_masks`` also
+        ``ignore_collisions`` (B,) long, ``index`` and the id columns; with ``has_masks`` also
         ``<cam>_mask`` (B, H, W) int16 body ids (numpy)."""
         idx = self._check(indices)
         cams = self.cameras if cameras is None else tuple(cameras)
@@ -144,7 +144,6 @@ class FrameSamples:
             "rotation": torch.from_numpy(cols["rotation"][idx].astype(np.int64)),
             "gripper_open": torch.from_numpy(cols["gripper_open"][idx].astype(np.int64)),
             "ignore_collisions": torch.from_numpy(cols["ignore_collisions"][idx].astype(np.int64)),
-            "keyframe_step": torch.from_numpy(cols["keyframe_step"][idx].astype(np.int64)),
             "index": torch.from_numpy(idx.copy()),
         })
         for name in ID_COLUMNS:

@@ -99,10 +99,6 @@ class Method:
         the data cannot feed it."""
         raise NotImplementedError
 
-    def check_data(self, data, cfg) -> None:
-        """ArtifactError when the training data lacks what ``cfg``'s training reads beyond the
-        contract (called before anything is written)."""
-
     def batch(self, data, indices: np.ndarray, cfg, augment, rng: np.random.Generator) -> dict:
         """One training batch: the model's inputs and targets, augmented with ``augment`` (an
         ``AugmentConfig`` or None) drawing from ``rng``; ``lang_tokens`` and ``lang_mask`` among them."""

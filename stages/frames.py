@@ -46,7 +46,8 @@ class FramesConfig:
     episode_length: int = EPISODE_LENGTH
     """Action budget used to normalise the proprio time, as voxelize's."""
     masks: bool = False
-    """Also keep each camera's segmentation mask (PyBullet body ids): RVT's ``first_object_shift`` reads it."""
+    """Also keep each camera's segmentation mask (PyBullet body ids, ``peract_data.scene.TABLE_BODY``...):
+    which points belong to which body, for augmentations that move or recolour one object."""
 
     def validated(self) -> "FramesConfig":
         option_int(self.episode_length, "episode length", 2)

@@ -189,7 +189,6 @@ def train(shards_path: str | os.PathLike, run: str | os.PathLike, config: TrainC
     check_rotation_convention(contract["rotation_convention"], f"{kind} {shards_path}",
                               f"rerun peract {method.data_stage} on its demos")
     model_cfg = with_method_overrides(method.model_config(config.model, contract), method_overrides)
-    method.check_data(shards, model_cfg)
     if kind == "voxels":
         check_batch_memory(config.batch_size, contract["voxel_size"])
     args = (method, shards_path, shards, contract, model_cfg, method_overrides, run, config,

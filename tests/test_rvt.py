@@ -313,32 +313,6 @@ def test_the_one_stage_presets_are_unchanged_and_a_bad_zoom_is_refused_in_one_li
         get_method("rvt").model_config("smoke_zoom", small_scene)
 
 
-def test_the_action_index_tells_each_action_apart_beyond_the_scalar_time():
-    """With ``action_index_steps`` the network tells action 0 from action 1 even where the scalar
-    time's own weights are zero (the one-hot reaches the tokens); off, the time's weights are the
-    only path. A config saved without the field loads with it off; without the time it is refused."""
-    from peract_data.observation import proprio_vector
-
-    n = PRESETS["smoke"].image_size
-    views, lang = torch.rand(2, 3, 9, n, n) * 2 - 1, torch.randn(2, 5, PRESETS["smoke"].lang_dim)
-    proprio = torch.from_numpy(np.stack([proprio_vector(True, (0.04, 0.04), step, 25) for step in (0, 1)]))
-    for steps, differ in ((25, True), (0, False)):
-        torch.manual_seed(0)
-        net = get_method("rvt").build(PRESETS["smoke"].replace(action_index_steps=steps)).eval()
-        assert net.proprio.in_features == 4 + steps
-        with torch.no_grad():
-            net.proprio.weight[:, 3] = 0                      # the scalar time's own path cut
-            out = net(views[:1].expand(2, -1, -1, -1, -1), proprio, lang[:1].expand(2, -1, -1))
-        assert (not torch.allclose(out["heatmaps"][0], out["heatmaps"][1])) is differ
-    assert PRESETS["cpu_zoom_action_index"] == PRESETS["cpu_zoom"].replace(action_index_steps=25)
-    saved = PRESETS["cpu_zoom"].to_dict()
-    del saved["action_index_steps"]
-    assert RVTConfig.from_dict(saved) == PRESETS["cpu_zoom"]
-    with pytest.raises(ValueError, match=r"^RVTConfig\.action_index_steps needs the time") as e:
-        PRESETS["smoke"].replace(proprio_dim=0, action_index_steps=25)
-    assert "\n" not in str(e.value)
-
-
 def test_a_zoom_batch_renders_a_jittered_cube_around_the_target(frames):
     from peract_data.augmentation import AugmentConfig
     from peract_data.frames import FrameSamples
@@ -365,13 +339,13 @@ def test_a_zoom_batch_renders_a_jittered_cube_around_the_target(frames):
     assert all(torch.equal(again[k], b[k]) for k in ("fine_views", "fine_bounds", "fine_trans_coord"))
 
 
-def test_frames_with_masks_move_the_first_targets_body_in_rvt_batches(small_demos, small_keyframes, frames,
-                                                                     tmp_path):
-    """``peract frames --masks`` keeps each camera's body ids beside the same samples (the frames
-    without masks keep their config and content id); with ``first_object_shift`` an RVT batch
-    moves each first action's target in x, y only, the other targets stay, and training on frames
-    without masks is refused in one line before anything is written."""
+def test_frames_with_masks_keep_each_cameras_body_ids_beside_the_same_samples(small_demos, small_keyframes, frames,
+                                                                            tmp_path):
+    """``peract frames --masks`` keeps each camera's body ids (the table, the robot, the task's
+    bodies) beside the same samples and images; the frames without masks keep their config and
+    content id."""
     from peract_data.frames import FrameSamples
+    from peract_data.scene import ROBOT_BODY, TABLE_BODY
 
     masked = tmp_path / "frames-masks"
     extract_frames(small_demos, small_keyframes, masked, FramesConfig(language_encoder="hash", masks=True))
@@ -380,34 +354,12 @@ def test_frames_with_masks_move_the_first_targets_body_in_rvt_batches(small_demo
     assert fm.manifest["config"]["masks"] is True and fm.content_id != plain.content_id
     idx = np.arange(len(fm))
     b, b0 = fm.batch(idx), plain.batch(idx)
+    assert set(b) - set(b0) == {f"{c}_mask" for c in fm.cameras}
     for k in b0:
         assert np.array_equal(np.asarray(b[k]), np.asarray(b0[k])), k
     ids = np.unique(np.concatenate([b[f"{c}_mask"].reshape(-1) for c in fm.cameras]))
-    assert {-1, 0, 1} <= set(ids.tolist()) and ids.max() >= 2 and b["front_mask"].dtype == np.int16
-
-    m = get_method("rvt")
-    cfg = m.model_config("smoke_zoom", m.contract(fm)).replace(first_object_shift=0.15)
-    shifted = m.batch(fm, idx, cfg, None, np.random.default_rng(0))
-    still = m.batch(fm, idx, cfg.replace(first_object_shift=0.0), None, np.random.default_rng(0))
-    first = b["keyframe_step"].numpy() == 0
-    assert first.any() and not first.all()
-    n = cfg.image_size
-    moved = voxel_center(shifted["trans_coord"].double().numpy(), fm.bounds, n)
-    kept = voxel_center(still["trans_coord"].double().numpy(), fm.bounds, n)
-    np.testing.assert_allclose(moved[~first], kept[~first], atol=1e-9)
-    d = moved[first] - kept[first]
-    assert np.all(np.abs(d[:, 2]) < 1e-9) and np.all(np.abs(d[:, :2]) <= 0.15 + 1e-6) and np.any(np.abs(d) > 1e-3)
-    assert not torch.equal(shifted["views"][first], still["views"][first])
-    assert torch.equal(shifted["views"][~first], still["views"][~first])
-
-    with pytest.raises(ArtifactError, match=r"^RVTConfig\.first_object_shift reads the cameras' masks.*--masks$"):
-        m.check_data(plain, cfg)
-    m.check_data(fm, cfg)
-    r = CliRunner().invoke(cli, ["train", str(frames), "--recipe", "smoke", "--method", "rvt", "--model",
-                                 "cpu_zoom_object_shift", "--iterations", "1", "--out", str(tmp_path / "run"),
-                                 "--no-progress"])
-    assert r.exit_code != 0 and "rerun peract frames with --masks" in r.output
-    assert not (tmp_path / "run").exists()
+    assert {-1, TABLE_BODY, ROBOT_BODY} <= set(ids.tolist()) and ids.max() > ROBOT_BODY
+    assert b["front_mask"].dtype == np.int16
 
 
 def test_a_smoke_zoom_model_overfits_one_batch(frames):

@@ -7,15 +7,12 @@
            trained the same way at a 2-core CPU's batch.
 ``smoke``  toy size for tests.
 ``cpu_zoom``, ``smoke_zoom``  ``cpu`` and ``smoke`` with RVT-2's second, zoomed stage (a 0.25 m cube: x4).
-``cpu_zoom_action_index``  ``cpu_zoom`` with the one-hot action index beside the proprioception.
-``cpu_zoom_object_shift``  ``cpu_zoom`` whose first actions' target bodies move up to 15 cm in training.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 from peract_data.actions import ROTATION_BINS
-from peract_data.observation import EPISODE_LENGTH
 from peract_model.method import MethodConfig, check_ints
 from peract_model.optim import Optimizer
 
@@ -66,10 +63,6 @@ class RVTConfig(MethodConfig):
     """The Gaussian target is zero beyond this many sigmas (then renormalised)."""
     proprio_dim: int = 4
     """Proprioception: gripper open, two finger positions, normalised time."""
-    action_index_steps: int = 0
-    """The one-hot action index (of an episode of this many actions, decoded from the time) joins
-    the proprioception's input, as PerAct's ``action_index_conditioning``: the scalar time moves by
-    1/12 an action, too little to tell the first action from the second (0: off, RVT)."""
     lang_dim: int = 512
     """Width of the language token features (set from the data: 512 CLIP, 384 MiniLM)."""
     lang_tokens: int = 77
@@ -80,11 +73,6 @@ class RVTConfig(MethodConfig):
     """LAMB and its schedule (:class:`~peract_model.optim.Optimizer`)."""
     zoom: Zoom = field(default_factory=Zoom)
     """RVT-2's second stage (:class:`Zoom`; off by default)."""
-    first_object_shift: float = 0.0
-    """Training: metres. In samples of the first action, the body under the target moves with the
-    target by a uniform x, y offset of up to this much, onto free table
-    (``peract_data.augmentation.shift_target_body``): the one action placed from the scene alone
-    sees more layouts than the demos' ten. Needs frames with masks (0: off)."""
 
     @property
     def grid_size(self) -> int:
@@ -94,7 +82,7 @@ class RVTConfig(MethodConfig):
     def validate(self) -> "RVTConfig":
         check_ints(self, ("image_size", "patch_size", "dim", "heads", "ff_mult", "decoder_channels", "head_hidden",
                           "lang_dim", "lang_tokens", "rotation_bins"))
-        check_ints(self, ("view_layers", "joint_layers", "proprio_dim", "action_index_steps"), 0)
+        check_ints(self, ("view_layers", "joint_layers", "proprio_dim"), 0)
         if self.image_size % self.patch_size:
             raise ValueError(f"RVTConfig.image_size ({self.image_size}) must be a multiple of patch_size "
                              f"({self.patch_size})")
@@ -103,11 +91,6 @@ class RVTConfig(MethodConfig):
         if not (self.heatmap_sigma > 0 and self.heatmap_truncate > 0):
             raise ValueError(f"RVTConfig.heatmap_sigma and heatmap_truncate must be > 0, got "
                              f"{self.heatmap_sigma} and {self.heatmap_truncate}")
-        if self.action_index_steps and not self.proprio_dim:
-            raise ValueError("RVTConfig.action_index_steps needs the time: proprio_dim must be > 0")
-        v = self.first_object_shift
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < float("inf"):
-            raise ValueError(f"RVTConfig.first_object_shift must be a number of metres >= 0, got {v!r}")
         zoom = self.zoom
         for name in ("size", "jitter"):
             v = getattr(zoom, name)
@@ -127,11 +110,7 @@ SMOKE = CPU.replace(image_size=32, patch_size=8, dim=32, view_layers=1, joint_la
                     decoder_channels=8, head_hidden=32, lang_dim=64)
 CPU_ZOOM = CPU.replace(zoom=Zoom(size=0.25))
 SMOKE_ZOOM = SMOKE.replace(zoom=Zoom(size=0.25))
-CPU_ZOOM_ACTION_INDEX = CPU_ZOOM.replace(action_index_steps=EPISODE_LENGTH)
-CPU_ZOOM_OBJECT_SHIFT = CPU_ZOOM.replace(first_object_shift=0.15)
 PRESETS: dict[str, RVTConfig] = {"paper": PAPER, "cpu": CPU, "smoke": SMOKE, "cpu_zoom": CPU_ZOOM,
-                                 "smoke_zoom": SMOKE_ZOOM, "cpu_zoom_action_index": CPU_ZOOM_ACTION_INDEX,
-                                 "cpu_zoom_object_shift": CPU_ZOOM_OBJECT_SHIFT}
+                                 "smoke_zoom": SMOKE_ZOOM}
 
-__all__ = ["RVTConfig", "Zoom", "PRESETS", "PAPER", "CPU", "SMOKE", "CPU_ZOOM", "SMOKE_ZOOM", "CPU_ZOOM_ACTION_INDEX",
-           "CPU_ZOOM_OBJECT_SHIFT", "VIEW_CHANNELS"]
+__all__ = ["RVTConfig", "Zoom", "PRESETS", "PAPER", "CPU", "SMOKE", "CPU_ZOOM", "SMOKE_ZOOM", "VIEW_CHANNELS"]

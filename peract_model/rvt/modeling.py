@@ -33,12 +33,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from peract_data.actions import ActionSpace, quaternion_to_rotation_bins, rotation_bins_to_quaternion
-from peract_data.augmentation import augment_sample, shift_target_body
+from peract_data.augmentation import augment_sample
 from peract_data.errors import ArtifactError
 from peract_data.observation import fused_point_cloud
 from peract_data.voxels import normalize_rgb, point_to_voxel_coordinate, point_to_voxel_index, voxel_center
 from peract_model.attention import Block
-from peract_model.layers import action_index_one_hot
 from peract_model.losses import rotation_loss, unflatten_voxel_index
 from peract_model.method import FramesMethod
 from peract_model.policy import PointCloudPolicy
@@ -171,7 +170,7 @@ class HeatmapTransformer(nn.Module):
         d, g, p, h = cfg.dim, cfg.grid_size, cfg.patch_size, cfg.decoder_channels
         self.patchify = nn.Conv2d(VIEW_CHANNELS, d, p, stride=p)
         self.view_pos = nn.Parameter(torch.randn(len(VIEWS), g * g, d) * 0.02)
-        self.proprio = nn.Linear(cfg.proprio_dim + cfg.action_index_steps, d) if cfg.proprio_dim else None
+        self.proprio = nn.Linear(cfg.proprio_dim, d) if cfg.proprio_dim else None
         self.lang_proj = nn.Linear(cfg.lang_dim, d)
         self.lang_pos = nn.Parameter(torch.randn(cfg.lang_tokens, d) * 0.02)
         heads = (d, None, cfg.heads, d // cfg.heads, cfg.ff_mult, 0.0)
@@ -192,8 +191,6 @@ class HeatmapTransformer(nn.Module):
         flat_views = views.flatten(0, 1)                                     # (B 3, 9, n, n)
         tok = self.patchify(flat_views).flatten(2).transpose(1, 2).reshape(b, v, g * g, d) + self.view_pos
         if self.proprio is not None:
-            if cfg.action_index_steps:
-                proprio = torch.cat([proprio, action_index_one_hot(proprio, cfg.action_index_steps).to(proprio.dtype)], -1)
             tok = tok + self.proprio(proprio.to(tok.dtype))[:, None, None, :]
         tok = tok.reshape(b * v, g * g, d)
         for block in self.view_blocks:
@@ -379,26 +376,16 @@ class RVTMethod(FramesMethod):
                                 f"({float(np.min(hi - lo))} m): use a smaller cube")
         return cfg
 
-    def check_data(self, data, cfg):
-        if cfg.first_object_shift and not data.has_masks:
-            raise ArtifactError(f"RVTConfig.first_object_shift reads the cameras' masks, which {data.path} does "
-                                f"not keep: rerun peract frames with --masks")
-
     def batch(self, data, indices, cfg, augment, rng):
-        """The samples' fused clouds (with ``first_object_shift``, a first action's target body
-        moved with its target first), each moved with its target by one SE(3) draw, rendered (with
+        """The samples' fused clouds, each moved with its target by one SE(3) draw, rendered (with
         the zoom, also around the target: :func:`render_targets`); the target in lattice
         coordinates and its rotation bins."""
         b = data.batch(indices)
         poses = b["target_pose"].numpy()
         clouds, colours = [], []
         positions, quats = np.zeros((len(poses), 3)), np.zeros((len(poses), 4))
-        first = b["keyframe_step"].numpy() == 0
         for s, ((p, rgb), pose) in enumerate(zip(fused_clouds(b, data.cameras), poses)):
             pos, quat = pose[:3], pose[3:]
-            if cfg.first_object_shift and first[s]:
-                bodies = np.concatenate([b[f"{c}_mask"][s].reshape(-1) for c in data.cameras])
-                p, pos, _ = shift_target_body(p, bodies, pos, rng, cfg.first_object_shift, data.bounds)
             if augment is not None:
                 p, pos, quat, _ = augment_sample(p, pos, quat, rng, augment, data.bounds)
             clouds.append(p.float())
