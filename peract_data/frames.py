@@ -33,6 +33,12 @@ FORMAT = "peract-frames"
 IMAGE_ARRAYS = ("rgb", "depth", "intrinsics", "extrinsics")
 MASK_ARRAY = "mask"
 """The optional per-camera segmentation (``images/<camera>_mask``, PyBullet body ids; ``peract frames --masks``)."""
+
+
+def image_arrays(masks: bool) -> tuple[str, ...]:
+    """The ``images/<camera>_<array>`` arrays of a frames store, with or without the masks."""
+    return IMAGE_ARRAYS + ((MASK_ARRAY,) if masks else ())
+
 IMAGE_SHARD = 64
 """Frames per shard file of the ``images/<camera>_<array>`` arrays (one frame per inner chunk)."""
 
@@ -42,7 +48,8 @@ SAMPLE_COLUMNS = sample_columns("frame_row", "task", "variation", "lang_index", 
 """The frames artifact's ``samples/*`` columns (``peract_data.dataset.SAMPLE_FIELDS``)."""
 ID_COLUMNS = ("task", "variation", "lang_index", "episode", "frame", "target_frame", "kind")
 
-__all__ = ["FrameSamples", "KIND", "SAMPLE_COLUMNS", "IMAGE_ARRAYS", "MASK_ARRAY", "frames_contract"]
+__all__ = ["FrameSamples", "KIND", "SAMPLE_COLUMNS", "IMAGE_ARRAYS", "MASK_ARRAY", "image_arrays",
+           "frames_contract"]
 
 
 class FrameSamples:
@@ -132,8 +139,7 @@ class FrameSamples:
             raise ArtifactError(f"{self.path} holds the cameras {list(self.cameras)}, not {unknown}: rerun "
                                 f"peract frames with --cameras {','.join(cams)} (or all cameras)")
         rows = self.columns["frame_row"][idx]
-        arrays = IMAGE_ARRAYS + ((MASK_ARRAY,) if self.has_masks else ())
-        out: dict = {f"{c}_{n}": self._rows(f"{c}_{n}", rows) for c in cams for n in arrays}
+        out: dict = {f"{c}_{n}": self._rows(f"{c}_{n}", rows) for c in cams for n in image_arrays(self.has_masks)}
         cols = self.columns
         li = torch.from_numpy(cols["lang_index"][idx].astype(np.int64))
         out.update({

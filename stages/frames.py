@@ -22,7 +22,8 @@ from peract_data.actions import ROTATION_BINS, ROTATION_CONVENTION, ActionSpace,
 from peract_data.dataset import RaggedArrayWriter
 from peract_data.demo_store import robot_visual_meshes_of, task_modules_of
 from peract_data.errors import ArtifactError, option_int
-from peract_data.frames import FORMAT, IMAGE_ARRAYS, IMAGE_SHARD, MASK_ARRAY, KIND, SAMPLE_COLUMNS, SCHEMA_VERSION, STORE
+from peract_data.frames import (FORMAT, IMAGE_SHARD, KIND, MASK_ARRAY, SAMPLE_COLUMNS, SCHEMA_VERSION, STORE,
+                                 image_arrays)
 from peract_data.geometry import quat_normalize
 from peract_data.keyframes import open_samples
 from peract_data.language import encode_unique, stage_encoder
@@ -95,6 +96,9 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     unknown = [c for c in cameras if c not in reader.cameras]
     if unknown:
         raise ArtifactError(f"--cameras {','.join(unknown)}: the demos have {', '.join(reader.cameras)}")
+    if config.masks and any(f"{c}_{MASK_ARRAY}" not in reader.specs for c in cameras):
+        raise ArtifactError(f"--masks: the demos {demos} hold no segmentation masks; generate them with masks "
+                            f"(peract generate records them) or drop --masks")
     out_path = check_output(out, overwrite=overwrite)
     encoder = stage_encoder(config.language_encoder)
     goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals), encoder)
@@ -114,16 +118,12 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     H = reader.image_size
     specs = {"rgb": ("uint8", (H, H, 3)), "depth": ("float32", (H, H)), "intrinsics": ("float64", (3, 3)),
              "extrinsics": ("float64", (4, 4)), MASK_ARRAY: ("int16", (H, H))}
-    arrays = IMAGE_ARRAYS + ((MASK_ARRAY,) if config.masks else ())
-    if config.masks and any(f"{c}_{MASK_ARRAY}" not in reader.specs for c in cameras):
-        raise ArtifactError(f"--masks: the demos {demos} hold no segmentation masks; generate them with masks "
-                            f"(peract generate records them) or drop --masks")
 
     with atomic_artifact(out_path, overwrite=overwrite) as tmp:
         g = open_group(Path(tmp) / STORE, "w-")
         ig = g.create_group("images")
         writers = {f"{c}_{n}": RaggedArrayWriter(ig, f"{c}_{n}", specs[n][0], specs[n][1], 1, IMAGE_SHARD)
-                   for c in cameras for n in arrays}
+                   for c in cameras for n in image_arrays(config.masks)}
         parts: dict[str, list] = {name: [] for name in SAMPLE_COLUMNS}
         n_rows = 0
         for e in np.unique(ep).tolist():

@@ -34,8 +34,8 @@ def test_four_paper_cameras(scene):
 
 
 def test_the_masks_name_the_table_robot_and_task_bodies_by_the_scene_constants(scene):
-    """``peract_data.scene.TABLE_BODY`` and ``ROBOT_BODY`` are what the masks hold (the data layer's
-    augmentation reads them without the simulator); a task's body has a larger id."""
+    """``peract_data.scene.TABLE_BODY`` and ``ROBOT_BODY`` are what the masks hold (the data layer
+    reads masks without importing the simulator); a task's body has a larger id."""
     from peract_data.scene import ROBOT_BODY, TABLE_BODY
 
     world, box, images = scene

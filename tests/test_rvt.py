@@ -342,8 +342,8 @@ def test_a_zoom_batch_renders_a_jittered_cube_around_the_target(frames):
 def test_frames_with_masks_keep_each_cameras_body_ids_beside_the_same_samples(small_demos, small_keyframes, frames,
                                                                             tmp_path):
     """``peract frames --masks`` keeps each camera's body ids (the table, the robot, the task's
-    bodies) beside the same samples and images; the frames without masks keep their config and
-    content id."""
+    bodies) beside the same samples and images; the frames without masks have no ``masks`` key in
+    their config (so their content id is the one made before the option)."""
     from peract_data.frames import FrameSamples
     from peract_data.scene import ROBOT_BODY, TABLE_BODY
 
