@@ -4,10 +4,12 @@ evaluation and replays share (:func:`seeded_episode`), and the oracle demo recor
 tasks built on it, so that ``peract_data.sim`` never imports the task registry."""
 from __future__ import annotations
 
+from collections.abc import Mapping
 from contextlib import contextmanager
 
 import numpy as np
 
+from peract_data.sim.colour_swap import repaint_scene, swap_goal_colours
 from peract_data.demos import CAMERA_NAMES, EpisodeRecord, Waypoint
 from peract_data.errors import DemoFailure
 from peract_data.sim.cameras import CameraRig
@@ -31,9 +33,12 @@ def variation_for_seed(task_cls, seed: int) -> tuple[int, np.random.Generator]:
 
 
 def record_demo(task: str, seed: int, image_size: int = 128, sim_config: SimConfig | None = None,
-                max_waypoints: int = 64, render: bool = True, variation: int | None = None) -> EpisodeRecord:
+                max_waypoints: int = 64, render: bool = True, variation: int | None = None,
+                colours: Mapping[str, str] | None = None) -> EpisodeRecord:
     """One oracle demo of ``task`` from ``seed``; ``variation`` None takes the seed's
     (:func:`variation_for_seed`), an int overrides it (the scene still comes from the seed).
+    ``colours`` (a permutation of the task's ``goal_colours``) repaints the scene and renames the
+    goal's colours after the reset (``peract_data.sim.colour_swap``): the same motions, other colours.
     Raises DemoFailure when a motion fails or the task's success check does not pass (the caller
     retries with the next seed and counts it).
 
@@ -43,6 +48,12 @@ def record_demo(task: str, seed: int, image_size: int = 128, sim_config: SimConf
     if cfg.image_size != image_size:
         raise ValueError("image_size disagrees with sim_config.image_size")
     with seeded_episode(task, seed, cfg, variation) as (t, variation, world, executor):
+        goal = t.goal(variation)
+        if colours is not None:
+            if t.goal_colours is None:
+                raise ValueError(f"{task}: its goal names no colours (Task.goal_colours is None); drop the colour swap")
+            repaint_scene(world, t.goal_colours, colours)
+            goal = swap_goal_colours(goal, colours)
         world.step_count = 0
         cameras = CameraRig(world.client, image_size=image_size) if render else None
         assert cameras is None or cameras.names == CAMERA_NAMES
@@ -60,7 +71,7 @@ def record_demo(task: str, seed: int, image_size: int = 128, sim_config: SimConf
         success = bool(t.success(world))
         if not success:
             raise DemoFailure(f"{task} seed {seed}: success check failed", "task_failed")
-        return EpisodeRecord(task=task, variation=variation, goal=t.goal(variation), seed=seed,
+        return EpisodeRecord(task=task, variation=variation, goal=goal, seed=seed,
                              success=success, waypoints=waypoints, frames=recorder.arrays())
 
 

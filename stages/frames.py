@@ -31,6 +31,10 @@ from peract_data.observation import EPISODE_LENGTH, PROPRIO_FIELDS, proprio_vect
 from peract_data.scene import SCENE_BOUNDS
 from peract_data.storage import (atomic_artifact, check_output, code_version, create_array, make_manifest, open_group,
                                  verify_store, write_manifest)
+from stages.generate import DEFAULT_RECORDER
+
+COLOUR_SWAP_STREAM = 0xC0105
+"""Seeds a demo's colour permutations apart from every other stream drawn from its seed."""
 
 __all__ = ["FramesConfig", "extract_frames", "format_frames_summary"]
 
@@ -49,13 +53,19 @@ class FramesConfig:
     masks: bool = False
     """Also keep each camera's segmentation mask (PyBullet body ids, ``peract_data.scene.TABLE_BODY``...):
     which points belong to which body, for augmentations that move or recolour one object."""
+    colour_swaps: int = 0
+    """Per demo of a task whose goal names colours (``Task.goal_colours``), this many replays under
+    random permutations of its palette (``peract_data.sim.colour_swap``): their samples join the demo's,
+    the same actions with other colours painted and named."""
 
     def validated(self) -> "FramesConfig":
         option_int(self.episode_length, "episode length", 2)
+        option_int(self.colour_swaps, "--colour-swaps", 0)
         if not isinstance(self.language_encoder, str) or not self.language_encoder.strip():
             raise ArtifactError("--language-encoder must be a name (minilm, hash, hash:DIM or clip:PATH)")
         return FramesConfig(cameras=tuple(self.cameras), language_encoder=self.language_encoder.strip(),
-                            episode_length=int(self.episode_length), masks=bool(self.masks))
+                            episode_length=int(self.episode_length), masks=bool(self.masks),
+                            colour_swaps=int(self.colour_swaps))
 
 
 def _episode_samples(reader, kf, e: int, rows: np.ndarray, episode_length: int) -> dict:
@@ -86,6 +96,48 @@ def _episode_samples(reader, kf, e: int, rows: np.ndarray, episode_length: int) 
     return cols
 
 
+def _colour_swap_plan(reader, demos_manifest: dict, episodes: list[int], swaps: int) -> dict[int, list[dict]]:
+    """Episode -> its ``swaps`` colour permutations and their goals (tasks without ``goal_colours``
+    get none), each drawn from the episode's seed; refuses demos it cannot replay."""
+    if not swaps:
+        return {}
+    from peract_data.sim.colour_swap import colour_permutation, swap_goal_colours  # noqa: PLC0415 - the simulator
+    from peract_data.tasks import TASKS  # noqa: PLC0415 - the simulator
+
+    cfg = demos_manifest.get("config", {})
+    if cfg.get("recorder", DEFAULT_RECORDER) != DEFAULT_RECORDER or "sim" not in cfg:
+        raise ArtifactError(f"--colour-swaps replays the oracle, but these demos come from recorder "
+                            f"{cfg.get('recorder')!r}; regenerate them with the default recorder or drop --colour-swaps")
+    plan: dict[int, list[dict]] = {}
+    for e in episodes:
+        meta = reader.episode_meta(e)
+        palette = TASKS[meta["task"]].goal_colours if meta["task"] in TASKS else None
+        if palette is None:
+            continue
+        perms = [colour_permutation(palette, meta["goal"], np.random.default_rng([meta["seed"], k, COLOUR_SWAP_STREAM]))
+                 for k in range(swaps)]
+        plan[e] = [{"colours": perm, "goal": swap_goal_colours(meta["goal"], perm)} for perm in perms]
+    return plan
+
+
+def _replayed_images(reader, demos_manifest: dict, e: int, colours: dict, frames: np.ndarray,
+                     names: list[str]) -> dict[str, np.ndarray]:
+    """The images ``names`` at ``frames`` of episode ``e`` replayed with ``colours``; refuses a
+    replay whose arm moved otherwise than the stored demo's."""
+    from peract_data.episodes import record_demo  # noqa: PLC0415 - the simulator
+    from peract_data.sim.world import SimConfig  # noqa: PLC0415 - the simulator
+
+    meta = reader.episode_meta(e)
+    sim = SimConfig(**demos_manifest["config"]["sim"])
+    ep = record_demo(meta["task"], meta["seed"], sim.image_size, sim_config=sim, variation=meta["variation"],
+                     colours=colours)
+    stored = reader.episode_frames(e, names=["joint_positions"])["joint_positions"]
+    if not np.array_equal(ep.frames["joint_positions"], stored):
+        raise ArtifactError(f"episode {e} ({meta['task']} seed {meta['seed']}) replays differently from its stored "
+                            "demo (another simulator build or task code?); regenerate the demos or drop --colour-swaps")
+    return {name: ep.frames[name][frames] for name in names}
+
+
 def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: str | os.PathLike,
                    config: FramesConfig = FramesConfig(), *, overwrite: bool = False) -> dict:
     """Write the frames artifact of every sample of ``keyframes`` (extracted from ``demos``) to
@@ -100,12 +152,20 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
         raise ArtifactError(f"--masks: the demos {demos} hold no segmentation masks; generate them with masks "
                             f"(peract generate records them) or drop --masks")
     out_path = check_output(out, overwrite=overwrite)
+    ep = np.asarray(kf.samples["episode"], np.int64)
+    swaps = _colour_swap_plan(reader, demos_manifest, np.unique(ep).tolist(), config.colour_swaps)
+    swapped_goals = [s["goal"] for e in sorted(swaps) for s in swaps[e]]
     encoder = stage_encoder(config.language_encoder)
-    goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals), encoder)
+    goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals) + swapped_goals, encoder)
+    swapped_index = dict(zip(((e, k) for e in sorted(swaps) for k in range(len(swaps[e]))),
+                             goal_index[len(reader.goals):].tolist()))
+    goal_index = goal_index[:len(reader.goals)]
     robot_meshes = robot_visual_meshes_of(demos_manifest)
     settings = asdict(config)
     if not config.masks:   # only then: frames without masks keep their config (and content id)
         del settings["masks"]
+    if not config.colour_swaps:   # likewise
+        del settings["colour_swaps"]
     resolved = {**settings, "cameras": list(cameras), "scene_bounds": list(SCENE_BOUNDS),
                 "robot_visual_meshes": robot_meshes, "rotation_bins": ROTATION_BINS,
                 "rotation_convention": ROTATION_CONVENTION, "language_dim": int(encoder.dim),
@@ -114,7 +174,6 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     if task_modules:   # only then: the suite's own data keeps its config (and content id)
         resolved["task_modules"] = task_modules
     inputs = {"demos": demos_manifest["content_id"], "keyframes": kf_manifest["content_id"]}
-    ep = np.asarray(kf.samples["episode"], np.int64)
     H = reader.image_size
     specs = {"rgb": ("uint8", (H, H, 3)), "depth": ("float32", (H, H)), "intrinsics": ("float64", (3, 3)),
              "extrinsics": ("float64", (4, 4)), MASK_ARRAY: ("int16", (H, H))}
@@ -141,6 +200,16 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
             cols["episode"][:] = e
             for name in SAMPLE_COLUMNS:
                 parts[name].append(cols[name])
+            for k, swap in enumerate(swaps.get(e, [])):
+                images = _replayed_images(reader, demos_manifest, e, swap["colours"], unique, list(writers))
+                for name, w in writers.items():
+                    w.append(images[name])
+                swapped = {name: col.copy() for name, col in cols.items()}
+                swapped["frame_row"] = n_rows + inverse.astype(np.int64)
+                swapped["lang_index"][:] = swapped_index[(e, k)]
+                n_rows += len(unique)
+                for name in SAMPLE_COLUMNS:
+                    parts[name].append(swapped[name])
         for w in writers.values():
             w.close()
         S = int(sum(len(p) for p in parts["frame_row"]))
@@ -169,6 +238,8 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
                         "episodes": int(len(np.unique(columns["episode"][columns["task"] == i])))}
                     for i, t in enumerate(reader.tasks)}
         summary = {"samples": S, "frames": n_rows, "cameras": list(cameras), "image_size": int(H), "tasks": per_task}
+        if config.colour_swaps:
+            summary["colour_swapped_episodes"] = len(swaps)
         manifest = make_manifest(KIND, resolved, schema_version=SCHEMA_VERSION, inputs=inputs, summary=summary,
                                  version=code_version(), store=Path(tmp) / STORE)
         write_manifest(tmp, manifest)

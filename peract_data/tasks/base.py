@@ -11,7 +11,7 @@ The base class does what every task repeats: ``reset`` checks the variation, sto
 """
 from __future__ import annotations
 
-from typing import ClassVar, Iterator, Sequence
+from typing import ClassVar, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -69,6 +69,9 @@ class Task:
     variation_words: ClassVar[Sequence[str | tuple[str, ...]] | None] = None
     """What fills the template's blanks for each variation (``variation_words[v]``: a word, or a
     tuple of words for a template with several blanks); set, it gives ``goal``."""
+    goal_colours: ClassVar[Mapping[str, tuple[float, float, float, float]] | None] = None
+    """The palette (name -> RGBA) whose names the goal uses for bodies of those colours; set, a
+    permutation of it applied to the bodies and to the goal is the same task (``peract_data.sim.colour_swap``)."""
     settle_steps: ClassVar[int] = 60
     """Physics steps after ``reset`` so that objects come to rest before the first frame."""
     paper_success_10_demos: ClassVar[float | None] = None

@@ -63,6 +63,7 @@ SEATED_RADIAL_TOL = jar.CLEARANCE + SEATED_MARGIN
 class CloseJar(Task):
     name = "close_jar"
     template = "close the ___ jar"
+    goal_colours = COLORS
     variation_words = COLOR_NAMES
     paper_success_10_demos = 32
     paper_keyframes = 6.0

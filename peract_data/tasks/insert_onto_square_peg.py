@@ -65,6 +65,7 @@ def _rot2(yaw: float) -> np.ndarray:
 class InsertOntoSquarePeg(Task):
     name = "insert_onto_square_peg"
     template = "put the ring on the ___ spoke"
+    goal_colours = COLORS
     variation_words = COLOR_NAMES
     paper_success_10_demos = 4
     paper_keyframes = 5.0

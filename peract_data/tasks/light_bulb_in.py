@@ -60,6 +60,7 @@ SEATED_RADIAL_TOL = lamp.CLEARANCE + SEATED_MARGIN
 class LightBulbIn(Task):
     name = "light_bulb_in"
     template = "screw in the ___ light bulb"
+    goal_colours = COLORS
     variation_words = COLOR_NAMES
     paper_success_10_demos = 28
     paper_keyframes = 7.0

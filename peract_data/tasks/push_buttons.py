@@ -49,6 +49,7 @@ class PushButtons(Task):
     name = "push_buttons"
     num_variations = 50
     template = "push the ___ button, [then the ___ button]"
+    goal_colours = COLORS
     paper_success_10_demos = 56
     paper_keyframes = 3.8
 

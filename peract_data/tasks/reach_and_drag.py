@@ -114,6 +114,7 @@ def _unit(v) -> np.ndarray:
 class ReachAndDrag(Task):
     name = "reach_and_drag"
     template = "use the stick to drag the cube onto the ___ target"
+    goal_colours = COLORS
     variation_words = COLOR_NAMES
     paper_success_10_demos = 36
     paper_keyframes = 6.0

@@ -28,6 +28,7 @@ PUSH_HEIGHT = 0.03  # tool point; the fingertips are ~1 cm lower
 class SlideBlockToColorTarget(Task):
     name = "slide_block_to_color_target"
     template = "slide the block to ___ target"
+    goal_colours = TARGET_COLORS
     variation_words = tuple(TARGET_COLORS)
     paper_success_10_demos = 32
     paper_keyframes = 4.7

@@ -77,6 +77,7 @@ class StackBlocks(Task):
     name = "stack_blocks"
     num_variations = 3 * len(COLOR_NAMES)
     template = "stack ___ ___ blocks"
+    goal_colours = COLORS
     variation_words = tuple((str(count), color) for color, count in map(variation_params, range(num_variations)))
     paper_success_10_demos = 12
     paper_keyframes = 14.6

@@ -61,6 +61,7 @@ MAX_TILT = np.radians(20.0)
 class StackCups(Task):
     name = "stack_cups"
     template = "stack the other cups on top of the ___ cup"
+    goal_colours = COLORS
     variation_words = COLOR_NAMES
     paper_success_10_demos = 0
     paper_keyframes = 10.0
