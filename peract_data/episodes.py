@@ -4,7 +4,7 @@ evaluation and replays share (:func:`seeded_episode`), and the oracle demo recor
 tasks built on it, so that ``peract_data.sim`` never imports the task registry."""
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from contextlib import contextmanager
 
 import numpy as np
@@ -34,11 +34,12 @@ def variation_for_seed(task_cls, seed: int) -> tuple[int, np.random.Generator]:
 
 def record_demo(task: str, seed: int, image_size: int = 128, sim_config: SimConfig | None = None,
                 max_waypoints: int = 64, render: bool = True, variation: int | None = None,
-                colours: Mapping[str, str] | None = None) -> EpisodeRecord:
+                colours: Mapping[str, str] | None = None, render_only: Collection[int] | None = None) -> EpisodeRecord:
     """One oracle demo of ``task`` from ``seed``; ``variation`` None takes the seed's
     (:func:`variation_for_seed`), an int overrides it (the scene still comes from the seed).
     ``colours`` (a permutation of the task's ``goal_colours``) repaints the scene and renames the
     goal's colours after the reset (``peract_data.sim.colour_swap``): the same motions, other colours.
+    ``render_only`` (frame indices) renders the cameras at those frames only, the rest left zero.
     Raises DemoFailure when a motion fails or the task's success check does not pass (the caller
     retries with the next seed and counts it).
 
@@ -57,7 +58,7 @@ def record_demo(task: str, seed: int, image_size: int = 128, sim_config: SimConf
         world.step_count = 0
         cameras = CameraRig(world.client, image_size=image_size) if render else None
         assert cameras is None or cameras.names == CAMERA_NAMES
-        recorder = FrameRecorder(world, executor, cameras)
+        recorder = FrameRecorder(world, executor, cameras, render_only)
         recorder.capture()
         world.step_hooks.append(recorder)
         waypoints: list[Waypoint] = []

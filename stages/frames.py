@@ -130,7 +130,7 @@ def _replayed_images(reader, demos_manifest: dict, e: int, colours: dict, frames
     meta = reader.episode_meta(e)
     sim = SimConfig(**demos_manifest["config"]["sim"])
     ep = record_demo(meta["task"], meta["seed"], sim.image_size, sim_config=sim, variation=meta["variation"],
-                     colours=colours)
+                     colours=colours, render_only=frames.tolist())
     stored = reader.episode_frames(e, names=["joint_positions"])["joint_positions"]
     if not np.array_equal(ep.frames["joint_positions"], stored):
         raise ArtifactError(f"episode {e} ({meta['task']} seed {meta['seed']}) replays differently from its stored "

@@ -110,3 +110,20 @@ def test_colour_swaps_are_refused_for_demos_of_another_recorder_before_anything_
     assert _colour_swap_plan(reader, {"config": {}}, [0, 1], 0) == {}
     with pytest.raises(ArtifactError, match="--colour-swaps must be >= 0"):
         FramesConfig(colour_swaps=-1).validated()
+
+
+def test_a_recording_that_renders_some_frames_has_their_images_and_zeros_elsewhere():
+    from peract_data.episodes import record_demo
+
+    full = record_demo("slide_block_to_color_target", 1, 32)
+    shown = [0, 3, full.num_frames - 1]
+    some = record_demo("slide_block_to_color_target", 1, 32, render_only=shown)
+    assert set(some.frames) == set(full.frames)
+    for name, arr in full.frames.items():
+        assert some.frames[name].shape == arr.shape, name
+        if name.startswith(("front_", "left_shoulder_", "right_shoulder_", "wrist_")):
+            assert np.array_equal(some.frames[name][shown], arr[shown]), name
+            hidden = np.setdiff1d(np.arange(full.num_frames), shown)
+            assert not np.any(some.frames[name][hidden]), name
+        else:
+            assert np.array_equal(some.frames[name], arr), name
