@@ -31,7 +31,6 @@ from peract_data.observation import EPISODE_LENGTH, PROPRIO_FIELDS, proprio_vect
 from peract_data.scene import SCENE_BOUNDS
 from peract_data.storage import (atomic_artifact, check_output, code_version, create_array, make_manifest, open_group,
                                  verify_store, write_manifest)
-from stages.generate import DEFAULT_RECORDER
 
 COLOUR_SWAP_STREAM = 0xC0105
 """Seeds a demo's colour permutations apart from every other stream drawn from its seed."""
@@ -105,9 +104,10 @@ def _colour_swap_plan(reader, demos_manifest: dict, episodes: list[int], swaps: 
     from peract_data.tasks import TASKS  # noqa: PLC0415 - the simulator
 
     cfg = demos_manifest.get("config", {})
-    if cfg.get("recorder", DEFAULT_RECORDER) != DEFAULT_RECORDER or "sim" not in cfg:
-        raise ArtifactError(f"--colour-swaps replays the oracle, but these demos come from recorder "
-                            f"{cfg.get('recorder')!r}; regenerate them with the default recorder or drop --colour-swaps")
+    if "sim" not in cfg:   # the generate stage records the simulator's settings for its own recorder alone
+        raise ArtifactError(f"--colour-swaps replays the oracle, but these demos were not recorded by peract generate's "
+                            f"simulator (recorder {cfg.get('recorder')!r}); regenerate them with the default recorder "
+                            f"or drop --colour-swaps")
     plan: dict[int, list[dict]] = {}
     for e in episodes:
         meta = reader.episode_meta(e)
