@@ -9,10 +9,10 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from peract_data.sim.colour_swap import repaint_scene, swap_goal_colours
 from peract_data.demos import CAMERA_NAMES, EpisodeRecord, Waypoint
 from peract_data.errors import DemoFailure
 from peract_data.sim.cameras import CameraRig
+from peract_data.sim.colour_swap import repaint_scene, swap_goal_colours
 from peract_data.sim.executor import MotionExecutor
 from peract_data.sim.recorder import FrameRecorder
 from peract_data.sim.world import SimConfig, World
