@@ -120,19 +120,17 @@ def _colour_swap_plan(reader, demos_manifest: dict, episodes: list[int], swaps: 
     return plan
 
 
-def _replayed_images(reader, demos_manifest: dict, e: int, colours: dict, frames: np.ndarray,
+def _replayed_images(meta: dict, stored_joints: np.ndarray, sim, colours: dict, frames: np.ndarray,
                      names: list[str]) -> dict[str, np.ndarray]:
-    """The images ``names`` at ``frames`` of episode ``e`` replayed with ``colours``; refuses a
-    replay whose arm moved otherwise than the stored demo's."""
+    """The images ``names`` at ``frames`` of the episode ``meta`` (``DemoReader.episode_meta``)
+    replayed under ``sim`` with ``colours``; refuses a replay whose arm moved otherwise than the
+    stored demo's ``stored_joints``."""
     from peract_data.episodes import record_demo  # noqa: PLC0415 - the simulator
-    from peract_data.sim.world import SimConfig  # noqa: PLC0415 - the simulator
 
-    meta = reader.episode_meta(e)
-    sim = SimConfig(**demos_manifest["config"]["sim"])
+    e = meta["episode"]
     ep = record_demo(meta["task"], meta["seed"], sim.image_size, sim_config=sim, variation=meta["variation"],
                      colours=colours, render_only=frames.tolist())
-    stored = reader.episode_frames(e, names=["joint_positions"])["joint_positions"]
-    if not np.array_equal(ep.frames["joint_positions"], stored):
+    if not np.array_equal(ep.frames["joint_positions"], stored_joints):
         raise ArtifactError(f"episode {e} ({meta['task']} seed {meta['seed']}) replays differently from its stored "
                             "demo (another simulator build or task code?); regenerate the demos or drop --colour-swaps")
     return {name: ep.frames[name][frames] for name in names}
@@ -154,12 +152,16 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
     out_path = check_output(out, overwrite=overwrite)
     ep = np.asarray(kf.samples["episode"], np.int64)
     swaps = _colour_swap_plan(reader, demos_manifest, np.unique(ep).tolist(), config.colour_swaps)
-    swapped_goals = [s["goal"] for e in sorted(swaps) for s in swaps[e]]
+    swapped = [s for e in sorted(swaps) for s in swaps[e]]
     encoder = stage_encoder(config.language_encoder)
-    goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals) + swapped_goals, encoder)
-    swapped_index = dict(zip(((e, k) for e in sorted(swaps) for k in range(len(swaps[e]))),
-                             goal_index[len(reader.goals):].tolist()))
+    goals, tokens, mask, pooled, goal_index = encode_unique(list(reader.goals) + [s["goal"] for s in swapped], encoder)
+    for swap, index in zip(swapped, goal_index[len(reader.goals):].tolist()):
+        swap["lang_index"] = index
     goal_index = goal_index[:len(reader.goals)]
+    if swaps:
+        from peract_data.sim.world import SimConfig  # noqa: PLC0415 - the simulator
+
+        sim = SimConfig(**demos_manifest["config"]["sim"])
     robot_meshes = robot_visual_meshes_of(demos_manifest)
     settings = asdict(config)
     if not config.masks:   # only then: frames without masks keep their config (and content id)
@@ -200,16 +202,19 @@ def extract_frames(demos: str | os.PathLike, keyframes: str | os.PathLike, out: 
             cols["episode"][:] = e
             for name in SAMPLE_COLUMNS:
                 parts[name].append(cols[name])
-            for k, swap in enumerate(swaps.get(e, [])):
-                images = _replayed_images(reader, demos_manifest, e, swap["colours"], unique, list(writers))
+            if e in swaps:
+                meta = reader.episode_meta(e)
+                stored_joints = reader.episode_frames(e, names=["joint_positions"])["joint_positions"]
+            for swap in swaps.get(e, []):
+                images = _replayed_images(meta, stored_joints, sim, swap["colours"], unique, list(writers))
                 for name, w in writers.items():
                     w.append(images[name])
-                swapped = {name: col.copy() for name, col in cols.items()}
-                swapped["frame_row"] = n_rows + inverse.astype(np.int64)
-                swapped["lang_index"][:] = swapped_index[(e, k)]
+                rows_of_swap = {name: col.copy() for name, col in cols.items()}
+                rows_of_swap["frame_row"] = n_rows + inverse.astype(np.int64)
+                rows_of_swap["lang_index"][:] = swap["lang_index"]
                 n_rows += len(unique)
                 for name in SAMPLE_COLUMNS:
-                    parts[name].append(swapped[name])
+                    parts[name].append(rows_of_swap[name])
         for w in writers.values():
             w.close()
         S = int(sum(len(p) for p in parts["frame_row"]))
